@@ -1,0 +1,1 @@
+"""One module per ``cohaptic`` subcommand (see ``server.cli``)."""

@@ -1,0 +1,31 @@
+"""Defaults in one place: the thesis's constants (Tables 4.1, 6.1, 8.1; digest §1).
+
+Every number here is SI. Sessions override them; nothing else should hard-code them.
+"""
+
+from __future__ import annotations
+
+CONTROL_PERIOD_S = 1e-3          # Tc, 1 kHz haptic rate
+PACKET_PERIOD_S = 8e-3           # Tt = N*Tc with N = 8 (125 Hz, Ch 7.1.5)
+HAND_MASS_KG = 0.1               # mh, hand + device
+BOX_MASS_KG = 0.4                # mo, each local copy
+BOX_HALF_EXTENTS_M = (0.02, 0.02, 0.02)
+BOX_DAMPING_N_S_PER_M = 1.0      # bw in free motion (Ch 6 A.1): stops the box once released
+WALL_SURFACE_Y_M = -0.06         # Figs 7.5, 8.7
+WALL_STIFFNESS_N_PER_M = 1000.0  # kw in contact
+WALL_DAMPING_N_S_PER_M = 10.0    # bw in contact
+FEEDBACK_GAIN = 1.0              # kfb, eq 5.8
+FEEDFORWARD_GAIN = 0.5           # kff, eq 5.8
+CONTACT_IMPULSE_SAMPLES = 2      # Nc, eq 7.2
+MAX_FORCE_N = 15.0               # a desktop device's peak force (pantograph / PHANTOM class)
+
+# Receiver behaviour (thesis 9.2: lost-packet recovery by extrapolation).
+MAX_EXTRAPOLATION_S = 0.05       # never extrapolate a peer further than this past its packet
+LINK_SILENT_AFTER_S = 0.25       # no packet for this long: the link is silent
+LINK_FADE_S = 0.5                # couplers fade out/in over this time (no jolt)
+
+# Simulated human arm (hand impedance toward the user's intended position).
+# Relaxed-grasp values of the order reported for the human arm/hand in haptics
+# (e.g. Hogan 1989; Kuchenbecker et al. 2003: damping a few N*s/m, stiffness 1e2 N/m).
+ARM_STIFFNESS_N_PER_M = 100.0
+ARM_DAMPING_N_S_PER_M = 4.0
