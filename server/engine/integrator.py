@@ -1,0 +1,34 @@
+"""Integration of point masses by the zero-order hold of the force (eq A.5).
+
+With the force held constant over the control period T (which is exactly what a sampled
+controller applies), the mass's motion over the period is solved exactly:
+
+    x ← x + T·v + T²/(2m)·f,    v ← v + (T/m)·f.
+
+This is the discretisation of the thesis's model (Appendix A.1.2), so the engine and the
+linear analysis share one discrete-time system. Energy: for a free mass under a constant
+force the update is exact (work = change of kinetic energy). For a spring rendered from
+the sampled position (f = −k·x), one step multiplies det(A) = 1 + k·T²/(2m) into the
+phase-space area, i.e. a sampled spring gains energy at that rate unless damped; the
+penalty contacts here all carry damping well above the T·k/2 needed to cancel it (the
+tests check both facts against these closed forms).
+"""
+
+from __future__ import annotations
+
+__all__ = ["zoh_step", "zoh_step_1d"]
+
+
+def zoh_step(x: list[float], v: list[float], f: list[float] | tuple[float, ...],
+             mass_kg: float, dt_s: float) -> None:
+    """In place: one ZOH step of a 3-D point mass (eq A.5)."""
+    half_dt2_m = 0.5 * dt_s * dt_s / mass_kg
+    dt_m = dt_s / mass_kg
+    for a in range(3):
+        x[a] += dt_s * v[a] + half_dt2_m * f[a]
+        v[a] += dt_m * f[a]
+
+
+def zoh_step_1d(x: float, v: float, f: float, mass_kg: float, dt_s: float) -> tuple[float, float]:
+    """One ZOH step of a 1-D point mass; returns the new (x, v)."""
+    return x + dt_s * v + 0.5 * dt_s * dt_s / mass_kg * f, v + dt_s / mass_kg * f

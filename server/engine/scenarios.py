@@ -1,0 +1,253 @@
+"""Scenarios: what the simulated people do (the experiments of Ch 7.2 and 8.4).
+
+Each user touches the box at a contact point on one face and pushes along that face's
+inward normal n. A behaviour is three smooth paths (minimum-jerk between keyframes, the
+standard model of point-to-point human arm movement, Flash & Hogan 1985):
+
+* the planned box position (the person's arm impedance pulls the hand along it),
+* the push force along n (the exogenous force f_h of the thesis's model),
+* a stand-off distance (hands leave the box by moving back along −n).
+
+So intent = planned box position + contact offset − n·standoff, and f_exo = n·push.
+
+Faces are assigned in site order: −y, +y, −x, +x, then again with offsets along x/z. A
+push needs a partner on the opposite face to push against; users whose opposite face is
+empty only keep a light touch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+from .session import Session
+from .users import Behaviour, HandCommand, Vec3
+
+__all__ = [
+    "SCENARIOS",
+    "DEFAULT_DURATION_S",
+    "Keyframes",
+    "FaceContact",
+    "ScriptedBehaviour",
+    "make_behaviours",
+    "initial_hand_position",
+    "face_contact",
+    "min_jerk",
+]
+
+SCENARIOS = ("push-together", "push-to-wall", "single-push", "hands-off")
+DEFAULT_DURATION_S = {"push-together": 12.0, "push-to-wall": 12.0, "single-push": 6.0,
+                      "hands-off": 8.0}
+
+PUSH_N = 2.0           # a firm but comfortable push (of the order of Fig 7.4's user forces)
+LIGHT_TOUCH_N = 0.3    # keeps contact without driving the box
+AMPLITUDE_M = 0.015    # push-together: the box travels between ±15 mm
+STANDOFF_M = 0.03      # how far a hand withdraws from the face when it lets go
+
+
+def min_jerk(tau: float) -> tuple[float, float]:
+    """Minimum-jerk blend s(τ) and ds/dτ for τ in [0, 1] (clamped outside)."""
+    if tau <= 0.0:
+        return 0.0, 0.0
+    if tau >= 1.0:
+        return 1.0, 0.0
+    t2 = tau * tau
+    return t2 * tau * (10.0 - 15.0 * tau + 6.0 * t2), 30.0 * t2 * (1.0 - 2.0 * tau + t2)
+
+
+@dataclass(frozen=True)
+class Keyframes:
+    """A scalar path through (time, value) keyframes, minimum-jerk between them.
+
+    Before the first keyframe it holds the first value, after the last the last value;
+    with ``period_s`` it repeats (the keyframes must then start and end on one value).
+    """
+
+    times_s: tuple[float, ...]
+    values: tuple[float, ...]
+    period_s: float | None = None
+
+    @staticmethod
+    def of(*points: tuple[float, float], period_s: float | None = None) -> "Keyframes":
+        times = tuple(float(t) for t, _ in points)
+        if any(b < a for a, b in zip(times, times[1:])):
+            raise ValueError("keyframe times must not decrease")
+        return Keyframes(times, tuple(float(v) for _, v in points), period_s)
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        """(value, rate of change) at ``t_s``."""
+        if self.period_s:
+            t_s = math.fmod(t_s, self.period_s)
+        ts, vs = self.times_s, self.values
+        if t_s <= ts[0]:
+            return vs[0], 0.0
+        for k in range(1, len(ts)):
+            if t_s < ts[k]:
+                span = ts[k] - ts[k - 1]
+                s, ds = min_jerk((t_s - ts[k - 1]) / span)
+                dv = vs[k] - vs[k - 1]
+                return vs[k - 1] + s * dv, ds * dv / span
+        return vs[-1], 0.0
+
+
+@dataclass(frozen=True)
+class FaceContact:
+    """Where a user touches the box: a point on a face (relative to the box centre) and
+    the inward normal along which they push."""
+
+    offset_m: Vec3
+    normal: Vec3
+
+
+@dataclass(frozen=True)
+class ScriptedBehaviour:
+    """A user following a planned box path along ``axis``, pushing and standing off."""
+
+    start_m: Vec3                 # box centre at t = 0
+    contact: FaceContact
+    axis: int                     # axis along which the planned box path moves
+    box_path: Keyframes           # planned box displacement along ``axis``
+    push_n: Keyframes             # push force along the inward normal
+    standoff_m: Keyframes         # distance of the hand back from the face
+
+    def command(self, t_s: float) -> HandCommand:
+        d, dd = self.box_path.at(t_s)
+        push, _ = self.push_n.at(t_s)
+        s, ds = self.standoff_m.at(t_s)
+        n, c = self.contact.normal, self.contact.offset_m
+        pos = [self.start_m[a] + c[a] - n[a] * s for a in range(3)]
+        vel = [-n[a] * ds for a in range(3)]
+        pos[self.axis] += d
+        vel[self.axis] += dd
+        return HandCommand(
+            intent_position_m=(pos[0], pos[1], pos[2]),
+            intent_velocity_m_per_s=(vel[0], vel[1], vel[2]),
+            exogenous_force_n=(n[0] * push, n[1] * push, n[2] * push),
+        )
+
+
+# --------------------------------------------------------------------------- geometry
+_FACES: tuple[tuple[int, float], ...] = ((1, -1.0), (1, 1.0), (0, -1.0), (0, 1.0))
+
+
+def face_contact(session: Session, site_id: int, *, top_only: bool = False) -> FaceContact:
+    """The face and point where ``site_id`` touches the box.
+
+    ``top_only`` puts every user on the +y face (side by side along x), pushing toward
+    the wall below (push-to-wall).
+    """
+    k = session.site_ids.index(site_id)
+    hx, hy, hz = session.box.half_extents_m
+    half = (hx, hy, hz)
+    if top_only:
+        n_users = len(session.site_ids)
+        x = 0.0 if n_users == 1 else (-0.5 + k / (n_users - 1)) * hx
+        return FaceContact((x, hy, 0.0), (0.0, -1.0, 0.0))
+    axis, side = _FACES[k % 4]
+    offset = [0.0, 0.0, 0.0]
+    offset[axis] = side * half[axis]
+    lap = k // 4                                   # 5th user and on: beside the first ones
+    other = 0 if axis == 1 else 1
+    offset[other] = ((lap + 1) // 2) * (0.4 if lap % 2 else -0.4) * half[other]
+    normal = [0.0, 0.0, 0.0]
+    normal[axis] = -side
+    return FaceContact((offset[0], offset[1], offset[2]), (normal[0], normal[1], normal[2]))
+
+
+def _has_partner(session: Session, site_id: int) -> bool:
+    """Is some other user on the opposite face (so a push has something to push on)?"""
+    mine = face_contact(session, site_id)
+    for other in session.site_ids:
+        if other != site_id:
+            n = face_contact(session, other).normal
+            if all(abs(n[a] + mine.normal[a]) < 1e-12 for a in range(3)):
+                return True
+    return False
+
+
+# --------------------------------------------------------------------------- scenarios
+def _push_together(session: Session, site_id: int) -> ScriptedBehaviour:
+    a = AMPLITUDE_M
+    push = PUSH_N if _has_partner(session, site_id) else LIGHT_TOUCH_N
+    return ScriptedBehaviour(
+        start_m=session.box.initial_position_m,
+        contact=face_contact(session, site_id),
+        axis=1,
+        box_path=Keyframes.of((0, 0), (0.5, 0), (1.5, a), (2.0, a), (4.0, -a), (4.5, -a),
+                              (5.5, 0), (6.0, 0), period_s=6.0),
+        push_n=Keyframes.of((0, 0), (0.3, push)),
+        standoff_m=Keyframes.of((0, 0)),
+    )
+
+
+def _push_to_wall(session: Session, site_id: int) -> ScriptedBehaviour:
+    box = session.box
+    gap = box.initial_position_m[1] - box.half_extents_m[1] - session.wall.surface_y_m
+    n_users = len(session.site_ids)
+    light, firm = 1.0 / n_users * 2.0, 4.0 / n_users * 2.0   # total 2 N resting, 8 N pressing
+    return ScriptedBehaviour(
+        start_m=box.initial_position_m,
+        contact=face_contact(session, site_id, top_only=True),
+        axis=1,
+        box_path=Keyframes.of((0, 0), (0.5, 0), (2.0, -gap)),
+        push_n=Keyframes.of((0, 0), (0.3, light), (2.5, light), (3.5, firm), (5.0, firm),
+                            (6.0, light), (7.5, light), (8.5, firm), (10.0, firm), (11.0, light)),
+        standoff_m=Keyframes.of((0, 0)),
+    )
+
+
+def _away(session: Session, site_id: int) -> ScriptedBehaviour:
+    return ScriptedBehaviour(
+        start_m=session.box.initial_position_m,
+        contact=face_contact(session, site_id),
+        axis=1,
+        box_path=Keyframes.of((0, 0)),
+        push_n=Keyframes.of((0, 0)),
+        standoff_m=Keyframes.of((0, STANDOFF_M)),
+    )
+
+
+def _single_push(session: Session, site_id: int, *, travel_m: float = 0.03,
+                 push_n: float = 1.5, release_s: float = 1.8) -> ScriptedBehaviour:
+    if site_id != session.site_ids[0]:
+        return _away(session, site_id)
+    return ScriptedBehaviour(
+        start_m=session.box.initial_position_m,
+        contact=face_contact(session, site_id),
+        axis=1,
+        box_path=Keyframes.of((0, 0), (0.3, 0), (1.5, travel_m)),
+        push_n=Keyframes.of((0, 0), (0.3, push_n), (release_s, push_n), (release_s + 0.1, 0)),
+        standoff_m=Keyframes.of((0, 0), (release_s, 0), (release_s + 0.3, STANDOFF_M)),
+    )
+
+
+def _hands_off(session: Session, site_id: int) -> ScriptedBehaviour:
+    """A quick shove by the first user, then everybody lets go: the copies must converge."""
+    return _single_push(session, site_id, travel_m=0.02, push_n=3.0, release_s=1.0)
+
+
+_BUILDERS = {
+    "push-together": _push_together,
+    "push-to-wall": _push_to_wall,
+    "single-push": _single_push,
+    "hands-off": _hands_off,
+}
+
+
+def make_behaviours(name: str, session: Session) -> dict[int, Behaviour]:
+    """One behaviour per site for scenario ``name`` (see :data:`SCENARIOS`)."""
+    try:
+        build = _BUILDERS[name]
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}") from None
+    return {sid: build(session, sid) for sid in session.site_ids}
+
+
+def initial_hand_position(name: str, session: Session, site_id: int) -> Vec3:
+    """Where the hand starts: where its behaviour wants it at t = 0."""
+    return make_behaviours(name, session)[site_id].command(0.0).intent_position_m
+
+
+def scenario_names() -> Sequence[str]:
+    return SCENARIOS
