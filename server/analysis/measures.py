@@ -1,0 +1,199 @@
+"""Transparency measures from frequency responses of the linear model (Ch 4.1–4.2, 8.2).
+
+Why: the thesis turns "does it feel right and do the copies agree" into three numbers:
+
+- f1 (eq 4.6, 8.1): admittance error, mean of |h_u − h_ideal| / |h_ideal|;
+- f2 (eq 4.7, 8.2): copy discrepancy under the user's force, mean over j ≠ u of
+  |g_u − g_j| / |g_ideal|;
+- f3 (eq 4.8, 8.3): copy discrepancy under a disturbance on copy u, mean over j ≠ u of
+  |d_u − d_j| / |g_ideal|;
+
+with h_u = v_hu/f_hu and g_i = x_oi/f_hu computed with only the forcing user coupled
+(m_eq = m_h + m_o), d_i = x_oi/f_dist with no user coupled (Fig 4.4), and the continuous
+ideals g_ideal = 1/(m_eq s² + bw s + kw), h_ideal = s·g_ideal (eq 4.2, 4.4).
+
+The weights w_i(ω) = l(ω)/|ideal| of eq 4.9 leave l(ω) unspecified and integrate over
+[0, π]; the reading that reproduces Tables 6.3 and 8.3 is a *uniform average over
+Ω ∈ (0, 10] rad/s* (digest §5), which is the default :class:`Band`. Both the band and
+l(ω) are parameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..engine.session import Session
+from .model import LinearModel, build_model, environment_impedance
+
+__all__ = [
+    "Band",
+    "DEFAULT_BAND",
+    "frequency_response",
+    "frequency_response_dense",
+    "Responses",
+    "responses",
+    "ideal_responses",
+    "transparency",
+]
+
+
+@dataclass(frozen=True)
+class Band:
+    """Frequencies Ω_k = hi·k/points (k = 1..points) in rad/s and a weighting l(Ω).
+
+    The measures are Σ l(Ω_k)·e(Ω_k) / Σ l(Ω_k): a weighted mean over the band.
+    """
+
+    hi_rad_s: float = 10.0
+    points: int = 200
+    lo_rad_s: float = 0.0
+    weight: Callable[[np.ndarray], np.ndarray] | None = None
+
+    def omegas(self) -> np.ndarray:
+        if not (self.hi_rad_s > self.lo_rad_s >= 0.0) or self.points < 1:
+            raise ValueError(f"bad band ({self.lo_rad_s}, {self.hi_rad_s}] with {self.points} points")
+        k = np.arange(1, self.points + 1)
+        return self.lo_rad_s + (self.hi_rad_s - self.lo_rad_s) * k / self.points
+
+    def mean(self, omegas: np.ndarray, values: np.ndarray) -> float:
+        w = np.ones_like(omegas) if self.weight is None else np.asarray(self.weight(omegas), float)
+        return float(np.sum(w * values) / np.sum(w))
+
+
+DEFAULT_BAND = Band()
+
+
+def frequency_response_dense(model: LinearModel, omegas: np.ndarray) -> np.ndarray:
+    """C (zI − A)⁻¹ B at z = e^{jΩTt}: (len(Ω), outputs, inputs). Slow; used in tests."""
+    z = np.exp(1j * np.asarray(omegas) * model.period_s)
+    n = model.A.shape[0]
+    out = np.empty((len(z), model.C.shape[0], model.B.shape[1]), complex)
+    for k, zk in enumerate(z):
+        out[k] = model.C @ np.linalg.solve(zk * np.eye(n) - model.A, model.B)
+    return out
+
+
+def frequency_response(model: LinearModel, omegas: np.ndarray) -> np.ndarray:
+    """C (zI − A)⁻¹ B at z = e^{jΩTt} without building the delay lines' states.
+
+    A delay line of n packets is z^{-n} in the frequency domain, so at each frequency only
+    the site states X and the sent signals Y are unknown (10 + 10 for two users instead of
+    ~120): ``(zI − Ã)X − B̃·u = B̃_w w`` and ``Y − C_y X − D_y u = D_y,w w``, with u the
+    received signals z^{-n}·Y plus the exogenous inputs. Solved for all Ω at once.
+    """
+    z = np.exp(1j * np.asarray(omegas, float) * model.period_s)
+    ids = model.session.site_ids
+    blocks = model.blocks
+    xo: dict[int, int] = {}
+    yo: dict[tuple[int, int], int] = {}
+    off = 0
+    for i in ids:
+        xo[i] = off
+        off += len(blocks[i].states)
+    nx = off
+    for i, j, _ in model.links:
+        yo[(i, j)] = off
+        off += len(blocks[i].sent[j][0])
+    size, nw = off, len(model.inputs)
+    delays = {(a, b): n for a, b, n in model.links}
+    ez = np.zeros((size, size))
+    m0 = np.eye(size)
+    md: dict[int, np.ndarray] = {}
+    rhs = np.zeros((size, nw))
+    for i in ids:
+        blk = blocks[i]
+        ns = len(blk.states)
+        r0 = xo[i]
+        ez[r0:r0 + ns, r0:r0 + ns] = np.eye(ns)
+        m0[r0:r0 + ns, r0:r0 + ns] = -blk.A
+        # u = Σ_d z^-d Ud·Y + Uw·w
+        ud: dict[int, np.ndarray] = {}
+        uw = np.zeros((len(blk.inputs), nw))
+        for r, name in enumerate(blk.inputs):
+            if isinstance(name, tuple):
+                j, sig = name
+                n = delays[(j, i)]
+                ud.setdefault(n, np.zeros((len(blk.inputs), size)))
+                ud[n][r, yo[(j, i)] + blocks[j].sent[i][0].index(sig)] = 1.0
+            else:
+                uw[r, model.inputs.index((name, i))] = 1.0
+        rows_maps = [(slice(r0, r0 + ns), blk.B)]
+        for j in model.session.peers(i):
+            names, cy, dy = blk.sent[j]
+            ys = slice(yo[(i, j)], yo[(i, j)] + len(names))
+            m0[ys, r0:r0 + ns] -= cy
+            rows_maps.append((ys, dy))
+        for rows, gain in rows_maps:
+            rhs[rows] += gain @ uw
+            for n, u in ud.items():
+                md.setdefault(n, np.zeros((size, size)))
+                md[n][rows] -= gain @ u
+    mat = z[:, None, None] * ez + m0
+    for n, mn in md.items():
+        mat = mat + (z ** -n)[:, None, None] * mn
+    sol = np.linalg.solve(mat, np.broadcast_to(rhs, (len(z), size, nw)).astype(complex))
+    cx = model.C[:, :nx]  # outputs read site states only
+    assert not np.any(model.C[:, nx:]), "outputs must be site states"
+    return np.einsum("oi,fin->fon", cx, sol[:, :nx, :])
+
+
+@dataclass
+class Responses:
+    """h_u, g_i, d_i at the band's frequencies (complex arrays), with the ideals."""
+
+    omegas: np.ndarray
+    forcing_site: int
+    h: np.ndarray
+    g: dict[int, np.ndarray]
+    d: dict[int, np.ndarray]
+    h_ideal: np.ndarray
+    g_ideal: np.ndarray
+
+
+def ideal_responses(session: Session, environment: str, forcing_site: int,
+                    omegas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(h_ideal, g_ideal) of eq 4.2, 4.4: m_eq = m_h,u + m_o on (kw, bw), at s = jΩ."""
+    kw, bw = environment_impedance(session, environment)
+    m_eq = session.site(forcing_site).hand_mass_kg + session.box.mass_kg
+    s = 1j * np.asarray(omegas)
+    g = 1.0 / (m_eq * s**2 + bw * s + kw)
+    return s * g, g
+
+
+def responses(session: Session, environment: str = "free", *, forcing_site: int | None = None,
+              band: Band = DEFAULT_BAND,
+              models: tuple[LinearModel, LinearModel] | None = None) -> Responses:
+    """h, g_i (forcing user only coupled) and d_i (no user coupled) in one environment."""
+    u = max(session.site_ids) if forcing_site is None else forcing_site
+    om = band.omegas()
+    m_user, m_none = models if models is not None else (
+        build_model(session, environment=environment, coupled=[u], hand_force_at=u),
+        build_model(session, environment=environment, coupled=[], disturbance_at=u),
+    )
+    gu = frequency_response(m_user, om)[:, :, m_user.input_index("f_hand", u)]
+    gd = frequency_response(m_none, om)[:, :, m_none.input_index("f_dist", u)]
+    ids = session.site_ids
+    h_id, g_id = ideal_responses(session, environment, u, om)
+    return Responses(
+        omegas=om,
+        forcing_site=u,
+        h=gu[:, m_user.output_index("v_h", u)],
+        g={i: gu[:, m_user.output_index("x_o", i)] for i in ids},
+        d={i: gd[:, m_none.output_index("x_o", i)] for i in ids},
+        h_ideal=h_id,
+        g_ideal=g_id,
+    )
+
+
+def transparency(r: Responses, band: Band = DEFAULT_BAND) -> dict[str, float]:
+    """f1, f2, f3 (eq 4.6–4.8, 8.1–8.3) from the responses of one environment."""
+    u = r.forcing_site
+    others = [j for j in r.g if j != u]
+    e1 = np.abs(r.h - r.h_ideal) / np.abs(r.h_ideal)
+    e2 = np.mean([np.abs(r.g[u] - r.g[j]) for j in others], axis=0) / np.abs(r.g_ideal)
+    e3 = np.mean([np.abs(r.d[u] - r.d[j]) for j in others], axis=0) / np.abs(r.g_ideal)
+    return {"f1": band.mean(r.omegas, e1), "f2": band.mean(r.omegas, e2),
+            "f3": band.mean(r.omegas, e3)}
