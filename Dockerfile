@@ -1,0 +1,32 @@
+# One cohaptic site, for the compose demo (docker-compose.yml, docs/docker.md).
+#
+# The container starts as root because changing qdiscs needs CAP_NET_ADMIN in the effective
+# set, which a non-root process does not get from `cap_add`; the entrypoint applies netem
+# and then runs the site as the unprivileged user `cohaptic` (COHAPTIC_RUN_AS).
+FROM python:3.11-slim-bookworm
+
+# iproute2: tc and ip for the netem entrypoint (setpriv comes with the base's util-linux).
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends iproute2 \
+ && rm -rf /var/lib/apt/lists/*
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
+WORKDIR /opt/cohaptic
+
+# Dependencies first, from pyproject.toml alone, so a source edit does not reinstall them.
+COPY pyproject.toml ./
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
+ && pip install -r /tmp/requirements.txt \
+ && rm /tmp/requirements.txt
+
+# The project from the source tree (.dockerignore keeps out the venv, git and any secret).
+# Editable, so the code finds its static assets beside it as in a checkout.
+COPY . .
+RUN pip install --no-deps -e . \
+ && chmod 755 docker/netem-entrypoint.sh \
+ && useradd --create-home --uid 10001 --user-group cohaptic
+
+ENV COHAPTIC_RUN_AS=cohaptic
+EXPOSE 8000 8080
+ENTRYPOINT ["/opt/cohaptic/docker/netem-entrypoint.sh"]
+CMD ["cohaptic", "--help"]

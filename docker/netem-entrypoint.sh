@@ -1,0 +1,172 @@
+#!/usr/bin/env bash
+# cohaptic-netem: the container entrypoint of a compose site (docs/docker.md).
+#
+# Before it execs the site command, it delays this site's packets to each peer by half
+# that link's round trip with `tc netem` in the kernel, so the other end adds the other
+# half and the pair sees the whole round trip. The peers come from the command's own
+# `--site ID` and `--peer ID=ws://HOST:PORT` arguments, so the compose file names each
+# peer once. Each peer's interface is found by asking the kernel how it routes to the
+# peer's address (`ip route get`), never by its name: docker does not keep eth0/eth1 in
+# network order.
+#
+# Only packets *to the peer* are delayed (a prio qdisc, one band per peer, a u32 filter
+# on the destination address): the host's browser and API calls, which docker may route
+# through the same interface, stay undelayed.
+#
+# Environment (documented defaults):
+#   COHAPTIC_LINK_<A>_<B>_RTT_S  round trip of link A-B (A < B), seconds; required per peer
+#   COHAPTIC_NETEM_JITTER_S      jitter (normal, std dev) of each one-way delay, s     [0]
+#   COHAPTIC_NETEM_LOSS          loss probability of each direction, 0..1              [0]
+#   COHAPTIC_NETEM_RATE_BIT_S    rate limit of each direction, bit/s; 0 = none         [0]
+#   COHAPTIC_NETEM               "off" skips shaping (sites on real, distinct networks) [on]
+#   COHAPTIC_RUN_AS              user the command runs as once shaping is done; empty
+#                                keeps the current user (changing qdiscs needs root
+#                                with CAP_NET_ADMIN, the command does not)           [empty]
+set -euo pipefail
+
+me="cohaptic-netem"
+say() { echo "$me: $*" >&2; }
+die() { echo "$me: error: $*" >&2; exit 1; }
+
+# A non-negative decimal number of seconds, bit/s or probability; the error names it.
+number() {  # NAME VALUE
+  [[ $2 =~ ^[0-9]+([.][0-9]*)?([eE][-+]?[0-9]+)?$ || $2 =~ ^[.][0-9]+$ ]] ||
+    die "$1 must be a number >= 0, got '$2'"
+}
+# awk does the arithmetic (bash has only integers); %g keeps tc's numbers short (88, 0.34).
+calc() { awk -v x="$1" "BEGIN { printf \"${3:-%g}\", ($2) }"; }  # X EXPR [FORMAT]
+
+# ---------------------------------------------------------------- the command's arguments
+site="" token_file="" peers=()
+args=("$@")
+for ((i = 0; i < ${#args[@]}; i++)); do
+  a=${args[i]} next=${args[i + 1]:-}
+  case $a in
+    --site) site=$next ;;
+    --site=*) site=${a#*=} ;;
+    --peer) peers+=("$next") ;;
+    --peer=*) peers+=("${a#*=}") ;;
+    --token-file) token_file=$next ;;
+    --token-file=*) token_file=${a#*=} ;;
+  esac
+done
+[[ $# -gt 0 ]] || die "no command given (expected e.g. cohaptic site --site 1 --peer 2=ws://HOST:PORT ...)"
+
+# The session token comes from a compose secret; a missing one is the usual first-run slip
+# (docker may even mount a missing file as an empty directory).
+if [[ -n $token_file && ( ! -f $token_file || ! -s $token_file ) ]]; then
+  die "token file $token_file is missing or empty; create it on the host with:
+  mkdir -p docker/secrets && (umask 022; python3 -c 'import secrets; print(secrets.token_urlsafe(32))' > docker/secrets/token.txt)"
+fi
+
+# ---------------------------------------------------------------- shaping
+shaping=${COHAPTIC_NETEM:-on}
+case $shaping in
+  on | off) ;;
+  *) die "COHAPTIC_NETEM must be 'on' or 'off', got '$shaping'" ;;
+esac
+
+# Runs tc; turns the kernel's terse refusals into what to do about them.
+tc_do() {
+  local out
+  if ! out=$(tc "$@" 2>&1); then
+    case $out in
+      *"Operation not permitted"*)
+        die "not permitted to change qdiscs (tc $*): the container needs CAP_NET_ADMIN" \
+          "(compose: cap_add: [NET_ADMIN]) and this entrypoint must run as root" ;;
+      *"kind is unknown"* | *"kind does not exist"* | *"Unknown filter"*)
+        die "the kernel lacks netem, prio or u32 (tc $*: $out); on a Linux host:" \
+          "sudo modprobe -a sch_netem sch_prio cls_u32" ;;
+      *) die "tc $* failed: $out" ;;
+    esac
+  fi
+}
+
+if [[ $shaping == off ]]; then
+  say "COHAPTIC_NETEM=off: no kernel link emulation; the network's own delay applies"
+elif [[ ${#peers[@]} -eq 0 ]]; then
+  say "no --peer in the command: no links to shape"
+else
+  command -v tc >/dev/null || die "tc not found on PATH: the image needs iproute2" \
+    "(or set COHAPTIC_NETEM=off to run without kernel link emulation)"
+  command -v ip >/dev/null || die "ip not found on PATH: the image needs iproute2"
+  [[ $site =~ ^[0-9]+$ ]] || die "the command needs --site ID (a number) to name its links, got '$site'"
+
+  jitter_s=${COHAPTIC_NETEM_JITTER_S:-0}
+  loss=${COHAPTIC_NETEM_LOSS:-0}
+  rate_bit_s=${COHAPTIC_NETEM_RATE_BIT_S:-0}
+  number COHAPTIC_NETEM_JITTER_S "$jitter_s"
+  number COHAPTIC_NETEM_LOSS "$loss"
+  number COHAPTIC_NETEM_RATE_BIT_S "$rate_bit_s"
+  [[ $(calc "$loss" 'x <= 1') == 1 ]] || die "COHAPTIC_NETEM_LOSS is a probability (0..1), got '$loss'"
+  # Impairments shared by every link, appended to each link's delay.
+  extra=()
+  [[ $(calc "$jitter_s" 'x > 0') == 1 ]] && extra+=("$(calc "$jitter_s" 'x * 1000')ms" distribution normal)
+  [[ $(calc "$loss" 'x > 0') == 1 ]] && extra+=(loss "$(calc "$loss" 'x * 100')%")
+  [[ $(calc "$rate_bit_s" 'x > 0') == 1 ]] && extra+=(rate "$(calc "$rate_bit_s" 'x' '%.0f')bit")
+
+  # Pass 1: each peer's address, interface and one-way delay.
+  dev_of=() addr_of=() delay_of=() label_of=()
+  for spec in "${peers[@]}"; do
+    peer=${spec%%=*} url=${spec#*=}
+    [[ $spec == *=* && $peer =~ ^[0-9]+$ ]] || die "--peer must be ID=ws://HOST:PORT, got '$spec'"
+    [[ $peer != "$site" ]] || die "site $site lists itself as a peer"
+    host=${url#*://} host=${host%%/*}
+    [[ $host != \[* ]] || die "peer $peer: IPv6 addresses are not supported here ($url)"
+    host=${host%:*}
+    if [[ $host =~ ^[0-9]+\.[0-9]+\.[0-9]+\.[0-9]+$ ]]; then
+      addr=$host
+    else
+      addr=$(getent ahostsv4 "$host" | awk 'NR == 1 { print $1 }') || true
+      [[ -n $addr ]] || die "peer $peer: cannot resolve '$host' to an IPv4 address"
+    fi
+    route=$(ip -o route get "$addr" 2>&1) || die "peer $peer: no route to $addr: $route"
+    [[ $route != local* ]] || die "peer $peer: $addr is this container's own address"
+    dev=$(awk '{ for (i = 1; i < NF; i++) if ($i == "dev") { print $(i + 1); exit } }' <<<"$route")
+    [[ -n $dev ]] || die "peer $peer: cannot find the interface in 'ip route get $addr': $route"
+
+    lo=$((site < peer ? site : peer)) hi=$((site < peer ? peer : site))
+    var=COHAPTIC_LINK_${lo}_${hi}_RTT_S
+    rtt_s=${!var:-}
+    [[ -n $rtt_s ]] || die "$var is not set: the round trip of link $lo-$hi in seconds (e.g. 0.176)"
+    number "$var" "$rtt_s"
+    dev_of+=("$dev") addr_of+=("$addr") delay_of+=("$(calc "$rtt_s" 'x * 500')ms")
+    label_of+=("site $site -> site $peer ($addr) on $dev: half of the $rtt_s s round trip")
+  done
+
+  # Pass 2: per interface, a prio qdisc whose bands 1-3 carry everything else as usual
+  # (the default priomap uses only those) and one extra band per peer, holding netem.
+  declare -A done_dev=()
+  for ((k = 0; k < ${#dev_of[@]}; k++)); do
+    dev=${dev_of[k]}
+    [[ -z ${done_dev[$dev]:-} ]] || continue
+    done_dev[$dev]=1
+    on_dev=()
+    for ((m = 0; m < ${#dev_of[@]}; m++)); do [[ ${dev_of[m]} == "$dev" ]] && on_dev+=("$m"); done
+    tc qdisc del dev "$dev" root >/dev/null 2>&1 || true  # a restart may find ours; none is fine
+    tc_do qdisc add dev "$dev" root handle 1: prio bands $((3 + ${#on_dev[@]}))
+    band=3
+    for m in "${on_dev[@]}"; do
+      band=$((band + 1))
+      hex=$(printf '%x' "$band")  # tc reads class and handle numbers as hex
+      tc_do qdisc add dev "$dev" parent "1:$hex" handle "${hex}0:" netem delay "${delay_of[m]}" "${extra[@]}"
+      tc_do filter add dev "$dev" parent 1: protocol ip prio 1 u32 match ip dst "${addr_of[m]}/32" flowid "1:$hex"
+      say "${label_of[m]}: netem delay ${delay_of[m]} ${extra[*]}"
+    done
+  done
+fi
+
+# ---------------------------------------------------------------- run the command
+run_as=${COHAPTIC_RUN_AS:-}
+if [[ -n $run_as && $(id -u) == 0 ]]; then
+  id "$run_as" >/dev/null 2>&1 || die "COHAPTIC_RUN_AS: no user '$run_as' in the image"
+  drop=(setpriv --reuid="$(id -u "$run_as")" --regid="$(id -g "$run_as")" --init-groups
+        --inh-caps=-all --bounding-set=-all --)
+  if [[ -n $token_file ]] && ! "${drop[@]}" test -r "$token_file"; then
+    die "token file $token_file is not readable by user $run_as; on the host: chmod 644 docker/secrets/token.txt"
+  fi
+  HOME=$(getent passwd "$run_as" | cut -d: -f6)
+  export HOME
+  exec "${drop[@]}" "$@"
+fi
+exec "$@"

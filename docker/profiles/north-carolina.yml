@@ -1,0 +1,14 @@
+# Manchester-North Carolina, 6062 km: 104 ms round trip, 0.038 ms jitter RMS.
+# Thesis Table 2.1 (digest §8), on every link; the packet rate stays the session's.
+#   docker compose -f docker-compose.yml -f docker/profiles/north-carolina.yml up
+x-netem: &netem
+  environment:
+    COHAPTIC_LINK_1_2_RTT_S: "0.104"
+    COHAPTIC_LINK_1_3_RTT_S: "0.104"
+    COHAPTIC_LINK_2_3_RTT_S: "0.104"
+    COHAPTIC_NETEM_JITTER_S: "0.000038"
+
+services:
+  site1: *netem
+  site2: *netem
+  site3: *netem
