@@ -40,7 +40,7 @@ SCENARIOS = ("push-together", "push-to-wall", "single-push", "hands-off")
 DEFAULT_DURATION_S = {"push-together": 12.0, "push-to-wall": 12.0, "single-push": 6.0,
                       "hands-off": 8.0}
 
-PUSH_N = 2.0           # a firm but comfortable push (of the order of Fig 7.4's user forces)
+PUSH_N = 1.0           # a deliberate push (of the order of Fig 7.4's user forces)
 LIGHT_TOUCH_N = 0.3    # keeps contact without driving the box
 AMPLITUDE_M = 0.015    # push-together: the box travels between ±15 mm
 STANDOFF_M = 0.03      # how far a hand withdraws from the face when it lets go
@@ -168,31 +168,48 @@ def _has_partner(session: Session, site_id: int) -> bool:
 
 # --------------------------------------------------------------------------- scenarios
 def _push_together(session: Session, site_id: int) -> ScriptedBehaviour:
-    a = AMPLITUDE_M
-    push = PUSH_N if _has_partner(session, site_id) else LIGHT_TOUCH_N
+    """Opposite users move the box toward each other in turns (Fig 7.4, 8.6): the user
+    whose turn it is pushes (PUSH_N), the other keeps a light touch and yields."""
+    a, p, light = AMPLITUDE_M, PUSH_N, LIGHT_TOUCH_N
+    normal = face_contact(session, site_id).normal
+    if not _has_partner(session, site_id):
+        push = Keyframes.of((0, 0), (0.3, light))
+    elif normal[1] > 0:      # on the -y face: leads the moves toward +y
+        push = Keyframes.of((0, light), (0.5, light), (0.8, p), (1.3, p), (1.6, light),
+                            (4.5, light), (4.8, p), (5.3, p), (5.6, light), (6.0, light),
+                            period_s=6.0)
+    else:                    # leads the move toward -y
+        push = Keyframes.of((0, light), (2.0, light), (2.4, p), (3.6, p), (4.0, light),
+                            (6.0, light), period_s=6.0)
     return ScriptedBehaviour(
         start_m=session.box.initial_position_m,
         contact=face_contact(session, site_id),
         axis=1,
         box_path=Keyframes.of((0, 0), (0.5, 0), (1.5, a), (2.0, a), (4.0, -a), (4.5, -a),
                               (5.5, 0), (6.0, 0), period_s=6.0),
-        push_n=Keyframes.of((0, 0), (0.3, push)),
+        push_n=push,
         standoff_m=Keyframes.of((0, 0)),
     )
 
 
 def _push_to_wall(session: Session, site_id: int) -> ScriptedBehaviour:
+    """Users bring the box down onto the wall below and press it there in turns (Fig 7.5,
+    8.7): one presses firmly while the others rest their hands on it."""
     box = session.box
     gap = box.initial_position_m[1] - box.half_extents_m[1] - session.wall.surface_y_m
-    n_users = len(session.site_ids)
-    light, firm = 1.0 / n_users * 2.0, 4.0 / n_users * 2.0   # total 2 N resting, 8 N pressing
+    k = session.site_ids.index(site_id)
+    light, firm = 0.5, 3.0
+    t0 = 2.5 + 2.0 * k                       # user k presses from t0 for 1.5 s
+    cycle = 2.0 * len(session.site_ids)
+    press = [(0.0, 0.0), (0.3, light)]
+    for start in (t0, t0 + cycle, t0 + 2 * cycle):
+        press += [(start, light), (start + 0.4, firm), (start + 1.5, firm), (start + 1.9, light)]
     return ScriptedBehaviour(
         start_m=box.initial_position_m,
         contact=face_contact(session, site_id, top_only=True),
         axis=1,
         box_path=Keyframes.of((0, 0), (0.5, 0), (2.0, -gap)),
-        push_n=Keyframes.of((0, 0), (0.3, light), (2.5, light), (3.5, firm), (5.0, firm),
-                            (6.0, light), (7.5, light), (8.5, firm), (10.0, firm), (11.0, light)),
+        push_n=Keyframes.of(*press),
         standoff_m=Keyframes.of((0, 0)),
     )
 

@@ -1,0 +1,82 @@
+"""The peer packet: what one site tells another every packet period (Ch 3.1.2, 5, 9.2).
+
+One typed record, used by the simulator and, unchanged, on the wire between site
+servers. It carries the sender's HIP, the copy state it transmits (the predicted state
+under the predictive schemes, eq 5.5), its local interaction force (the feedforward
+term, §5.2.2), its contact flag, and the timestamps needed to measure the link: the send
+time on the sender's clock and an echo of the newest packet received from the
+destination (RTT by timestamp echo, like NTP: rtt = now − echo_time − echo_hold).
+Under the centralized scheme the server's packet also carries the force the client
+must render (``user_force``).
+
+Wire format (little-endian, fixed 180 bytes; see ``docs/engine.md``):
+magic ``b"CHP1"``, version u8, flags u8 (bit0 contact, bit1 predicted), site_id u16,
+seq u32, send_time_s f64, echo_time_s f64, echo_hold_s f64, then 6 × 3 f64 vectors:
+hip_pos, hip_vel, copy_pos, copy_vel, interaction_force, user_force.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+
+from .errors import PacketError
+
+__all__ = ["PeerPacket", "PROTOCOL_VERSION", "PACKET_SIZE"]
+
+PROTOCOL_VERSION = 1
+_MAGIC = b"CHP1"
+_STRUCT = struct.Struct("<4sBBHIddd18d")
+PACKET_SIZE = _STRUCT.size
+_F_CONTACT, _F_PREDICTED = 1, 2
+
+Vec3 = tuple[float, float, float]
+_Z: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class PeerPacket:
+    site_id: int
+    seq: int
+    send_time_s: float
+    hip_pos: Vec3
+    hip_vel: Vec3
+    copy_pos: Vec3
+    copy_vel: Vec3
+    interaction_force: Vec3 = _Z
+    contact: bool = False
+    predicted: bool = False
+    user_force: Vec3 = _Z
+    echo_time_s: float = -1.0       # send_time_s of the newest packet from the destination; < 0: none yet
+    echo_hold_s: float = 0.0        # how long the sender held that packet before this send
+
+    def to_bytes(self) -> bytes:
+        flags = (_F_CONTACT if self.contact else 0) | (_F_PREDICTED if self.predicted else 0)
+        return _STRUCT.pack(
+            _MAGIC, PROTOCOL_VERSION, flags, self.site_id, self.seq & 0xFFFFFFFF,
+            self.send_time_s, self.echo_time_s, self.echo_hold_s,
+            *self.hip_pos, *self.hip_vel, *self.copy_pos, *self.copy_vel,
+            *self.interaction_force, *self.user_force,
+        )
+
+    @staticmethod
+    def from_bytes(data: bytes) -> "PeerPacket":
+        """Decode and validate; raises :class:`PacketError` with a countable reason."""
+        if len(data) != PACKET_SIZE:
+            raise PacketError("size", f"expected {PACKET_SIZE} bytes, got {len(data)}")
+        magic, version, flags, site_id, seq, t, echo_t, hold, *v = _STRUCT.unpack(data)
+        if magic != _MAGIC:
+            raise PacketError("magic", f"bad magic {magic!r}")
+        if version != PROTOCOL_VERSION:
+            raise PacketError("version", f"protocol version {version}, expected {PROTOCOL_VERSION}")
+        if not all(math.isfinite(x) for x in (t, echo_t, hold, *v)):
+            raise PacketError("non_finite", "a field is NaN or infinite")
+        return PeerPacket(
+            site_id=site_id, seq=seq, send_time_s=t,
+            hip_pos=(v[0], v[1], v[2]), hip_vel=(v[3], v[4], v[5]),
+            copy_pos=(v[6], v[7], v[8]), copy_vel=(v[9], v[10], v[11]),
+            interaction_force=(v[12], v[13], v[14]), user_force=(v[15], v[16], v[17]),
+            contact=bool(flags & _F_CONTACT), predicted=bool(flags & _F_PREDICTED),
+            echo_time_s=echo_t, echo_hold_s=hold,
+        )

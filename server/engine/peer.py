@@ -1,0 +1,128 @@
+"""What a site knows of one remote site: the newest packet, held, extrapolated, faded.
+
+Packets arrive late, jittered, lost, duplicated and out of order. The receiver keeps the
+newest packet by sequence number (older ones are counted and dropped) and holds it
+between arrivals, which is the zero-order hold of the thesis's multi-rate model (§3.3).
+When a packet is overdue it extrapolates the remote HIP and copy along their velocities
+(lost-packet recovery by extrapolation, thesis 9.2), for at most MAX_EXTRAPOLATION_S.
+A link that stays silent fades its couplers out smoothly (weight 1 → 0) so the site
+carries on alone; when packets return it fades them back in, so the copies re-converge
+without a jolt. All times are the receiving site's clock.
+"""
+
+from __future__ import annotations
+
+from . import defaults as D
+from .packet import PeerPacket
+
+__all__ = ["PeerLink", "smoothstep"]
+
+
+def smoothstep(u: float) -> float:
+    """C¹ ramp from 0 to 1 on [0, 1]: fades start and end with zero slope."""
+    if u <= 0.0:
+        return 0.0
+    if u >= 1.0:
+        return 1.0
+    return u * u * (3.0 - 2.0 * u)
+
+
+class PeerLink:
+    """Receive-side state of one link (at site i, about remote site j)."""
+
+    __slots__ = (
+        "remote_id", "packet_period_s", "max_extrapolation_s", "silent_after_s", "fade_s",
+        "packet", "arrival_s", "ramp", "weight",
+        "hip_pos", "hip_vel", "copy_pos", "copy_vel", "interaction_force", "user_force",
+        "received", "accepted", "stale", "duplicates", "lost", "extrapolating",
+    )
+
+    def __init__(self, remote_id: int, packet_period_s: float, *,
+                 max_extrapolation_s: float = D.MAX_EXTRAPOLATION_S,
+                 silent_after_s: float = D.LINK_SILENT_AFTER_S,
+                 fade_s: float = D.LINK_FADE_S) -> None:
+        self.remote_id = remote_id
+        self.packet_period_s = packet_period_s
+        self.max_extrapolation_s = max_extrapolation_s
+        self.silent_after_s = silent_after_s
+        self.fade_s = fade_s
+        self.packet: PeerPacket | None = None
+        self.arrival_s = 0.0
+        self.ramp = 0.0            # linear fade state in [0, 1]
+        self.weight = 0.0          # smoothstep(ramp): what multiplies the couplers
+        self.hip_pos = [0.0, 0.0, 0.0]
+        self.hip_vel = [0.0, 0.0, 0.0]
+        self.copy_pos = [0.0, 0.0, 0.0]
+        self.copy_vel = [0.0, 0.0, 0.0]
+        self.interaction_force = [0.0, 0.0, 0.0]
+        self.user_force = [0.0, 0.0, 0.0]
+        self.received = self.accepted = self.stale = self.duplicates = self.lost = 0
+        self.extrapolating = False
+
+    def seed(self, packet: PeerPacket, now_s: float) -> None:
+        """Start as if ``packet`` had just arrived and the link were fully faded in (a
+        session whose sites start from one agreed initial state)."""
+        self.packet, self.arrival_s = packet, now_s
+        self.ramp = self.weight = 1.0
+        self._hold(packet)
+
+    def accept(self, packet: PeerPacket, now_s: float) -> bool:
+        """Offer a packet; keep it only if it is newer than what we hold."""
+        self.received += 1
+        held = self.packet
+        if held is not None:
+            if packet.seq == held.seq:
+                self.duplicates += 1
+                return False
+            if packet.seq < held.seq:
+                self.stale += 1
+                return False
+            self.lost += max(0, packet.seq - held.seq - 1)
+        self.accepted += 1
+        self.packet, self.arrival_s = packet, now_s
+        self._hold(packet)
+        return True
+
+    def _hold(self, p: PeerPacket) -> None:
+        for a in range(3):
+            self.hip_pos[a] = p.hip_pos[a]
+            self.hip_vel[a] = p.hip_vel[a]
+            self.copy_pos[a] = p.copy_pos[a]
+            self.copy_vel[a] = p.copy_vel[a]
+            self.interaction_force[a] = p.interaction_force[a]
+            self.user_force[a] = p.user_force[a]
+
+    def age_s(self, now_s: float) -> float:
+        return now_s - self.arrival_s if self.packet is not None else float("inf")
+
+    @property
+    def silent_since_fade(self) -> bool:
+        return self.weight == 0.0
+
+    def refresh(self, now_s: float, dt_s: float) -> None:
+        """Once per control period: extrapolate if overdue, advance the fade."""
+        p = self.packet
+        if p is None:
+            self.ramp = self.weight = 0.0
+            return
+        age = now_s - self.arrival_s
+        overdue = age - self.packet_period_s
+        self.extrapolating = overdue > 0.5 * self.packet_period_s
+        if self.extrapolating:
+            extra = min(overdue, self.max_extrapolation_s)
+            for a in range(3):
+                self.hip_pos[a] = p.hip_pos[a] + p.hip_vel[a] * extra
+                self.copy_pos[a] = p.copy_pos[a] + p.copy_vel[a] * extra
+        step = dt_s / self.fade_s if self.fade_s > 0 else 1.0
+        if age > self.silent_after_s:
+            self.ramp = max(0.0, self.ramp - step)
+        else:
+            self.ramp = min(1.0, self.ramp + step)
+        self.weight = smoothstep(self.ramp)
+
+    def stats(self) -> dict[str, float | int | bool]:
+        return {
+            "received": self.received, "accepted": self.accepted, "stale": self.stale,
+            "duplicates": self.duplicates, "lost": self.lost, "weight": self.weight,
+            "extrapolating": self.extrapolating,
+        }

@@ -1,0 +1,185 @@
+"""The deterministic multi-site simulator: every site at Tc, packets through channels.
+
+Each tick k: packets due at k are delivered; every simulated hand's state is given to
+its site as the HIP sample; every site steps (forces, packets, ZOH); packets go into the
+channel of their link direction; every hand then advances one period under the force
+its site rendered on the *previous* tick and its person's command of the previous tick
+(the one-sample computation delay of eq A.6–A.7, so the simulator and the multi-rate
+linear model describe one and the same discrete system). Nothing reads a clock; a seed
+fixes every random draw, so two runs with one seed give identical traces.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import random
+from dataclasses import dataclass, field
+from typing import Mapping
+
+from .channel import Channel
+from .metrics import WORKSPACE_LIMIT_M, RunMetrics, compute_metrics
+from .packet import PeerPacket
+from .scenarios import DEFAULT_DURATION_S, face_contact, make_behaviours
+from .session import Session
+from .site import SiteVE
+from .trace import TraceRecorder
+from .users import ZERO3, Behaviour, HandCommand, SimulatedHand
+
+__all__ = ["Simulator", "SimulationResult", "run_scenario", "USER_MODELS"]
+
+USER_MODELS = ("impedance", "linear")
+
+
+@dataclass
+class SimulationResult:
+    session: Session
+    scenario: str
+    seed: int
+    trace: TraceRecorder
+    metrics: RunMetrics
+    sim_seconds: float
+    wall_seconds: float
+    channel_stats: dict[str, dict[str, int]] = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        """The ``cohaptic simulate --json`` object (finite numbers only)."""
+        m = self.metrics
+        return {
+            "session": self.session.name,
+            "scheme": self.session.scheme,
+            "scenario": self.scenario,
+            "sites": list(self.session.site_ids),
+            "seed": self.seed,
+            "rtt_ms": {f"{ln.a}-{ln.b}": round(ln.rtt_s * 1e3, 3) for ln in self.session.links},
+            "rms_discrepancy_m": m.rms_discrepancy_m,
+            "peak_discrepancy_m": m.peak_discrepancy_m,
+            "final_discrepancy_m": m.final_discrepancy_m,
+            "rms_user_force_n": m.rms_user_force_n,
+            "stable": m.stable,
+            "stability_reason": m.reason,
+            "sim_seconds": self.sim_seconds,
+            "wall_seconds": self.wall_seconds,
+            "realtime_factor": self.sim_seconds / self.wall_seconds if self.wall_seconds > 0 else 0.0,
+            "channels": self.channel_stats,
+        }
+
+
+class Simulator:
+    """Sites, simulated hands and channels of one session, stepped together."""
+
+    def __init__(
+        self,
+        session: Session,
+        behaviours: Mapping[int, Behaviour],
+        *,
+        user_model: str = "impedance",
+        seed: int = 0,
+        hand_start: Mapping[int, tuple[float, float, float]] | None = None,
+        grasp_offsets: Mapping[int, tuple[float, float, float]] | None = None,
+    ) -> None:
+        if user_model not in USER_MODELS:
+            raise ValueError(f"unknown user model {user_model!r}; choose one of {USER_MODELS}")
+        self.session = session
+        self.dt = session.control_period_s
+        self.behaviours = dict(behaviours)
+        self.tick = 0
+        ids = session.site_ids
+        start = {i: (hand_start or {}).get(i) or self.behaviours[i].command(0.0).intent_position_m
+                 for i in ids}
+        self.hands: dict[int, SimulatedHand] = {}
+        for i in ids:
+            mh = session.site(i).hand_mass_kg
+            self.hands[i] = (SimulatedHand.linear(mass_kg=mh, position_m=start[i], control_period_s=self.dt)
+                             if user_model == "linear"
+                             else SimulatedHand(mass_kg=mh, position_m=start[i], control_period_s=self.dt))
+        self.sites: dict[int, SiteVE] = {
+            i: SiteVE(session, i, hip_pos=start[i], grasp_offsets=grasp_offsets) for i in ids
+        }
+        # Every site starts from the agreed initial state of the others (delay lines at rest).
+        initial = {i: s.initial_packet() for i, s in self.sites.items()}
+        for i, s in self.sites.items():
+            for j in s.peer_ids:
+                s.links[j].seed(initial[j], 0.0)
+        rng = random.Random(seed)
+        self.channels: dict[tuple[int, int], Channel] = {}
+        for i, s in self.sites.items():
+            for j in s.peer_ids:
+                ch_cfg = session.link(i, j).channel_from(i)
+                self.channels[(i, j)] = Channel(ch_cfg, self.dt, random.Random(rng.getrandbits(64)))
+        self._inflight: list[tuple[int, int, int, PeerPacket]] = []
+        self._order = 0
+        self._prev_cmd: dict[int, HandCommand] = {i: HandCommand(start[i]) for i in ids}
+        self._prev_force: dict[int, tuple[float, float, float]] = {i: ZERO3 for i in ids}
+        self.aborted = ""
+
+    def step(self) -> None:
+        k = self.tick
+        t = k * self.dt
+        inflight = self._inflight
+        while inflight and inflight[0][0] <= k:
+            _, _, dest, pkt = heapq.heappop(inflight)
+            self.sites[dest].receive(pkt)
+        for i, site in self.sites.items():
+            hand = self.hands[i]
+            site.set_hip(hand.position, hand.velocity)
+            for dest, pkt in site.step():
+                for arrival in self.channels[(i, dest)].transmit(k):
+                    self._order += 1
+                    heapq.heappush(inflight, (arrival, self._order, dest, pkt))
+        for i, hand in self.hands.items():
+            hand.step(self._prev_cmd[i], self._prev_force[i])
+            self._prev_cmd[i] = self.behaviours[i].command(t)
+            uf = self.sites[i].user_force
+            self._prev_force[i] = (uf[0], uf[1], uf[2])
+        self.tick += 1
+
+    def diverged(self) -> str:
+        """Non-empty reason if the state is no longer physical (stop the run cleanly)."""
+        for i, s in self.sites.items():
+            for v in (s.box_pos, s.box_vel, self.hands[i].position):
+                for c in v:
+                    if not math.isfinite(c):
+                        return f"site {i}: non-finite state"
+                    if abs(c) > 10 * WORKSPACE_LIMIT_M:
+                        return f"site {i}: state beyond {10 * WORKSPACE_LIMIT_M:g} m"
+        return ""
+
+    def run(self, duration_s: float, *, record: bool = True) -> TraceRecorder:
+        n = int(round(duration_s / self.dt))
+        rec = TraceRecorder(self.session.site_ids, n if record else 0)
+        sites = [self.sites[i] for i in self.session.site_ids]
+        for k in range(n):
+            self.step()
+            if record:
+                rec.record(self.tick * self.dt, sites)
+            if k % 100 == 0:
+                reason = self.diverged()
+                if reason:
+                    self.aborted = reason
+                    break
+        return rec
+
+    def channel_stats(self) -> dict[str, dict[str, int]]:
+        return {f"{i}->{j}": {"sent": c.sent, "dropped": c.dropped, "duplicated": c.duplicated}
+                for (i, j), c in self.channels.items()}
+
+
+def run_scenario(session: Session, scenario: str, *, duration_s: float | None = None,
+                 seed: int = 0, user_model: str = "impedance") -> SimulationResult:
+    """Simulate ``scenario`` and compute its metrics (``cohaptic simulate``).
+
+    ``wall_seconds`` is left 0: the engine reads no clock; callers that time it set it.
+    """
+    behaviours = make_behaviours(scenario, session)
+    offsets = {i: face_contact(session, i).offset_m for i in session.site_ids}
+    sim = Simulator(session, behaviours, user_model=user_model, seed=seed, grasp_offsets=offsets)
+    duration = duration_s if duration_s is not None else DEFAULT_DURATION_S[scenario]
+    trace = sim.run(duration)
+    ids = session.site_ids
+    metrics = compute_metrics([trace.positions("box", i) for i in ids],
+                              [trace.positions("force", i) for i in ids],
+                              mass_kg=session.box.mass_kg, dt_s=session.control_period_s,
+                              aborted=sim.aborted)
+    return SimulationResult(session, scenario, seed, trace, metrics, trace.rows * sim.dt, 0.0,
+                            sim.channel_stats())

@@ -1,0 +1,376 @@
+"""One site's copy of the virtual environment, stepped at the control period (Ch 3.3, 7.1.2).
+
+Per tick k, in this order (the order of the thesis's discrete model, Appendix A):
+
+1. the device's HIP sample for tick k is set (:meth:`SiteVE.set_hip`), packets that have
+   arrived are offered (:meth:`SiteVE.receive`);
+2. forces are computed from the state at k: the local user through k_ii, b_ii (push or
+   grasp), each remote user j (feedback eq 5.6 through k_ij, b_ij against the *local*
+   copy, and/or feedforward eq 5.7–5.8 from j's transmitted interaction force), each
+   copy–copy coupler ko_ij, bo_ij, the wall and the box's own damping (eq A.8);
+3. packets due at tick k are built from the state at k: under the predictive schemes the
+   copy state predicted one link delay ahead from the net force at k (eq 5.5);
+4. the box is integrated by ZOH (eq A.5), and the force to render on the device is
+   stored; the device applies it over the next period, which is the thesis's one-sample
+   computation delay (eq A.6–A.7).
+
+Under ``centralized`` (Ch 3.1.1) only the hub has a box; it computes every user's
+interaction from their (delayed) HIP and sends each client the force to render; clients
+show the hub's box as received and render the force they get back, late.
+
+Pure code: no clock, no I/O. ``time_s`` is ``tick × Tc``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+from .contact import FaceContact, OnsetImpulse, box_face_force, grasp_force, wall_force
+from .integrator import zoh_step
+from .packet import PeerPacket
+from .peer import PeerLink
+from .predictor import predict
+from .session import PairGains, Session
+
+__all__ = ["SiteVE", "SiteSnapshot", "PeerSnapshot"]
+
+Vec3 = tuple[float, float, float]
+
+
+def _t(v: Sequence[float]) -> Vec3:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+@dataclass(frozen=True)
+class PeerSnapshot:
+    """What a site shows of one peer: its copy and avatar as last received."""
+
+    site_id: int
+    copy_pos: Vec3
+    copy_vel: Vec3
+    hip_pos: Vec3
+    weight: float
+    age_s: float
+    extrapolating: bool
+    prediction_horizon_s: float
+    coupling_force: Vec3           # force on the local copy from this peer (copy + remote user)
+
+
+@dataclass(frozen=True)
+class SiteSnapshot:
+    """A consistent read of one site's VE after a tick (for API, viewer, recordings)."""
+
+    site_id: int
+    tick: int
+    time_s: float
+    scheme: str
+    box_pos: Vec3
+    box_vel: Vec3
+    hip_pos: Vec3
+    hip_vel: Vec3
+    user_force: Vec3              # rendered to this site's device (after clipping)
+    local_force: Vec3             # this user's force on the local copy
+    sync_force: Vec3              # all peers' forces on the local copy
+    wall_force: Vec3
+    contact: bool                 # this user touches the local copy
+    wall_contact: bool
+    force_clipped: bool
+    predicted_pos: Vec3           # the copy state last transmitted (predicted if predictive)
+    peers: tuple[PeerSnapshot, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict[str, Any]:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+class SiteVE:
+    """The local VE of ``site_id``: its box copy, its avatar, and its view of the peers."""
+
+    def __init__(
+        self,
+        session: Session,
+        site_id: int,
+        *,
+        hip_pos: Sequence[float] = (0.0, 0.0, 0.0),
+        grasp_offsets: Mapping[int, Sequence[float]] | None = None,
+        seed_peers: Mapping[int, PeerPacket] | None = None,
+    ) -> None:
+        self.session = session
+        self.site_id = site_id
+        me = session.site(site_id)
+        self.config = me
+        self.dt = session.control_period_s
+        self.tick = 0
+        self.centralized = session.scheme == "centralized"
+        self.is_hub = self.centralized and site_id == session.hub_id
+        self.has_box = not self.centralized or self.is_hub
+        self.push = session.interaction == "push"
+        self.kfb = session.feedback_gain
+        self.kff = session.feedforward_gain if session.uses_feedforward else 0.0
+        self.use_fb = session.scheme != "centralized"
+        self.predictive = session.uses_prediction
+        self.planar = session.planar
+        self.mass = session.box.mass_kg
+        self.half = session.box.half_extents_m
+        self.box_damping = session.box.damping_n_s_per_m
+        self.wall = session.wall
+        # state
+        self.box_pos = list(session.box.initial_position_m)
+        self.box_vel = [0.0, 0.0, 0.0]
+        self.hip_pos = [float(c) for c in hip_pos]
+        self.hip_vel = [0.0, 0.0, 0.0]
+        offsets = grasp_offsets or {}
+        self._offset = {sid: _t(offsets.get(sid, (0.0, 0.0, 0.0))) for sid in session.site_ids}
+        # peers
+        self.peer_ids = session.peers(site_id)
+        self.links: dict[int, PeerLink] = {
+            j: PeerLink(j, session.packet_period_s(site_id, j)) for j in self.peer_ids
+        }
+        self.gains: dict[int, PairGains] = {}
+        for j in self.peer_ids:
+            self.gains[j] = (session.gains(site_id, j) if not self.centralized
+                             else PairGains(session.site(j).local_stiffness_n_per_m,
+                                            session.site(j).local_damping_n_s_per_m, 0.0, 0.0))
+        self.horizon_s: dict[int, float] = {
+            j: session.one_way_delay_s(site_id, j) for j in self.peer_ids
+        }
+        self.period_ticks: dict[int, int] = {
+            j: max(1, round(session.packet_period_s(site_id, j) / self.dt)) for j in self.peer_ids
+        }
+        self._seq: dict[int, int] = {j: 0 for j in self.peer_ids}
+        self._remote_contact: dict[int, FaceContact] = {j: FaceContact() for j in self.peer_ids}
+        self._local_contact = FaceContact()
+        self._hip_wall_touching = False
+        self._impulse = OnsetImpulse(me.hand_mass_kg, self.dt, session.contact_impulse_samples)
+        # outputs of the last step
+        self.local_force = [0.0, 0.0, 0.0]
+        self.sync_force = [0.0, 0.0, 0.0]
+        self.peer_force: dict[int, list[float]] = {j: [0.0, 0.0, 0.0] for j in self.peer_ids}
+        self.wall_force = [0.0, 0.0, 0.0]
+        self.net_force = [0.0, 0.0, 0.0]
+        self.user_force = [0.0, 0.0, 0.0]
+        self.force_clipped = False
+        self.contact = False
+        self.wall_contact = False
+        self.sent_pos = list(self.box_pos)
+        self.sent_vel = [0.0, 0.0, 0.0]
+        self._f_ex = [0.0, 0.0, 0.0]
+        self._damp = (self.box_damping, self.box_damping, self.box_damping)
+        self._tmp = [0.0, 0.0, 0.0]
+        self._hub_user_force: dict[int, list[float]] = {j: [0.0, 0.0, 0.0] for j in self.peer_ids}
+        for j, pkt in (seed_peers or {}).items():
+            if j in self.links:
+                self.links[j].seed(pkt, 0.0)
+
+    # ------------------------------------------------------------------ inputs
+    @property
+    def time_s(self) -> float:
+        return self.tick * self.dt
+
+    def set_hip(self, pos: Sequence[float], vel: Sequence[float]) -> None:
+        """The device's HIP sample for this tick (metres, m/s, VE frame)."""
+        hp, hv = self.hip_pos, self.hip_vel
+        hp[0], hp[1], hp[2] = pos[0], pos[1], pos[2]
+        hv[0], hv[1], hv[2] = vel[0], vel[1], vel[2]
+
+    def receive(self, packet: PeerPacket) -> bool:
+        """Offer a packet from a peer; False if it is from no peer of ours or not newer."""
+        link = self.links.get(packet.site_id)
+        if link is None:
+            return False
+        return link.accept(packet, self.time_s)
+
+    def set_prediction_horizon(self, peer_id: int, horizon_s: float) -> None:
+        """Predict what we send to ``peer_id`` this far ahead (its measured one-way delay)."""
+        if not math.isfinite(horizon_s) or horizon_s < 0.0:
+            raise ValueError(f"horizon_s must be finite and >= 0, got {horizon_s!r}")
+        self.horizon_s[peer_id] = horizon_s
+
+    def set_gains(self, peer_id: int, gains: PairGains) -> None:
+        self.gains[peer_id] = gains
+
+    # ------------------------------------------------------------------ the tick
+    def step(self) -> list[tuple[int, PeerPacket]]:
+        """Advance one control period; returns the packets due now, as (dest, packet)."""
+        now = self.time_s
+        for link in self.links.values():
+            link.refresh(now, self.dt)
+        if self.has_box:
+            self._box_forces()
+            out = self._packets(now)
+            self._integrate_box()
+        else:
+            self._client_view()
+            out = self._packets(now)
+        self._render()
+        self.tick += 1
+        return out
+
+    def _box_forces(self) -> None:
+        bp, bv, hp, hv, half = self.box_pos, self.box_vel, self.hip_pos, self.hip_vel, self.half
+        me = self.config
+        lf = self.local_force
+        if self.push:
+            onset, vc = box_face_force(self._local_contact, hp, hv, bp, bv, half,
+                                       me.local_stiffness_n_per_m, me.local_damping_n_s_per_m, lf)
+            if onset:
+                n = [0.0, 0.0, 0.0]
+                n[self._local_contact.axis] = self._local_contact.side
+                self._impulse.trigger(n, vc)
+            self.contact = self._local_contact.touching
+        else:
+            grasp_force(hp, hv, bp, bv, self._offset[self.site_id],
+                        me.local_stiffness_n_per_m, me.local_damping_n_s_per_m, lf)
+            self.contact = True
+        sf = self.sync_force
+        sf[0] = sf[1] = sf[2] = 0.0
+        tmp = self._tmp
+        for j, link in self.links.items():
+            pf = self.peer_force[j]
+            w = link.weight
+            if w == 0.0:
+                pf[0] = pf[1] = pf[2] = 0.0
+                continue
+            g = self.gains[j]
+            # remote user j on the local copy: feedback (eq 5.6) ...
+            if self.push:
+                box_face_force(self._remote_contact[j], link.hip_pos, link.hip_vel, bp, bv, half,
+                               g.user_stiffness_n_per_m, g.user_damping_n_s_per_m, tmp)
+            else:
+                grasp_force(link.hip_pos, link.hip_vel, bp, bv, self._offset[j],
+                            g.user_stiffness_n_per_m, g.user_damping_n_s_per_m, tmp)
+            if self.is_hub:
+                hub_f = self._hub_user_force[j]
+                hub_f[0], hub_f[1], hub_f[2] = -tmp[0], -tmp[1], -tmp[2]
+            kfb = self.kfb if self.use_fb else 1.0
+            kff, ff = self.kff, link.interaction_force
+            ko, bo = g.copy_stiffness_n_per_m, g.copy_damping_n_s_per_m
+            cp, cv = link.copy_pos, link.copy_vel
+            for a in range(3):
+                f = kfb * tmp[a] + kff * ff[a] + ko * (cp[a] - bp[a]) + bo * (cv[a] - bv[a])
+                f *= w
+                pf[a] = f
+                sf[a] += f
+        # wall (box against the half-space y >= surface)
+        depth = self.wall.surface_y_m - (bp[1] - half[1])
+        fw = wall_force(depth, bv[1], self.wall.stiffness_n_per_m, self.wall.damping_n_s_per_m)
+        self.wall_contact = fw > 0.0
+        wf = self.wall_force
+        wf[0], wf[1], wf[2] = 0.0, fw, 0.0
+        # net force, and the same without the model's damping terms (for eq 5.5)
+        fx, nf, b0 = self._f_ex, self.net_force, self.box_damping
+        for a in range(3):
+            fx[a] = lf[a] + sf[a]
+        if self.wall_contact:
+            fx[1] += self.wall.stiffness_n_per_m * depth
+            self._damp = (b0, b0 + self.wall.damping_n_s_per_m, b0)
+        else:
+            self._damp = (b0, b0, b0)
+        for a in range(3):
+            nf[a] = fx[a] - self._damp[a] * bv[a]
+        if self.planar:
+            nf[2] = fx[2] = 0.0
+
+    def _integrate_box(self) -> None:
+        zoh_step(self.box_pos, self.box_vel, self.net_force, self.mass, self.dt)
+        if self.planar:
+            self.box_vel[2] = 0.0
+
+    def _client_view(self) -> None:
+        """Centralized client: the box is the hub's, as received; the force is the hub's."""
+        link = self.links[self.session.hub_id]
+        for a in range(3):
+            self.box_pos[a] = link.copy_pos[a]
+            self.box_vel[a] = link.copy_vel[a]
+            self.local_force[a] = -link.user_force[a] * link.weight
+        self.contact = link.packet is not None and link.packet.contact
+
+    def _render(self) -> None:
+        """Force for the device: the reaction of the local interaction, the wall on the HIP,
+        the onset impulse (eq 7.2); clipped to the device's maximum."""
+        uf, lf, hp, hv = self.user_force, self.local_force, self.hip_pos, self.hip_vel
+        imp = self._impulse.next()
+        for a in range(3):
+            uf[a] = -lf[a] + imp[a]
+        if self.has_box:
+            depth = self.wall.surface_y_m - hp[1]
+            fw = wall_force(depth, hv[1], self.wall.stiffness_n_per_m, self.wall.damping_n_s_per_m)
+            touching = depth > 0.0
+            if touching and not self._hip_wall_touching:
+                self._impulse.trigger((0.0, 1.0, 0.0), max(0.0, -hv[1]))
+            self._hip_wall_touching = touching
+            uf[1] += fw
+        mag = math.sqrt(uf[0] * uf[0] + uf[1] * uf[1] + uf[2] * uf[2])
+        fmax = self.config.max_force_n
+        self.force_clipped = mag > fmax
+        if self.force_clipped:
+            s = fmax / mag
+            uf[0] *= s
+            uf[1] *= s
+            uf[2] *= s
+
+    # ------------------------------------------------------------------ packets
+    def _packets(self, now: float) -> list[tuple[int, PeerPacket]]:
+        out: list[tuple[int, PeerPacket]] = []
+        for j in self.peer_ids:
+            if self.tick % self.period_ticks[j]:
+                continue
+            out.append((j, self.make_packet(j, now)))
+        return out
+
+    def make_packet(self, dest: int, now: float) -> PeerPacket:
+        """The packet for ``dest`` from the state and forces of the current tick."""
+        pos, vel = self.box_pos, self.box_vel
+        predicted = False
+        if self.predictive and self.has_box:
+            predict(pos, vel, self._f_ex, mass_kg=self.mass, damping_n_s_per_m=self._damp,
+                    horizon_s=self.horizon_s[dest], out_pos=self.sent_pos, out_vel=self.sent_vel)
+            pos, vel, predicted = self.sent_pos, self.sent_vel, True
+        else:
+            self.sent_pos[:] = pos
+            self.sent_vel[:] = vel
+        link = self.links[dest]
+        echo_t, hold = -1.0, 0.0
+        if link.packet is not None:
+            echo_t, hold = link.packet.send_time_s, now - link.arrival_s
+        seq = self._seq[dest] = self._seq[dest] + 1
+        user_force = _t(self._hub_user_force[dest]) if self.is_hub else (0.0, 0.0, 0.0)
+        return PeerPacket(
+            site_id=self.site_id, seq=seq, send_time_s=now,
+            hip_pos=_t(self.hip_pos), hip_vel=_t(self.hip_vel),
+            copy_pos=_t(pos), copy_vel=_t(vel),
+            interaction_force=_t(self.local_force), contact=self.contact, predicted=predicted,
+            user_force=user_force, echo_time_s=echo_t, echo_hold_s=hold,
+        )
+
+    def initial_packet(self) -> PeerPacket:
+        """The packet this site would send from its initial state (to seed peers)."""
+        return PeerPacket(site_id=self.site_id, seq=0, send_time_s=0.0,
+                          hip_pos=_t(self.hip_pos), hip_vel=(0.0, 0.0, 0.0),
+                          copy_pos=_t(self.box_pos), copy_vel=(0.0, 0.0, 0.0))
+
+    # ------------------------------------------------------------------ reads
+    def snapshot(self) -> SiteSnapshot:
+        now = self.time_s
+        peers = tuple(
+            PeerSnapshot(
+                site_id=j, copy_pos=_t(ln.copy_pos), copy_vel=_t(ln.copy_vel),
+                hip_pos=_t(ln.hip_pos), weight=ln.weight,
+                age_s=ln.age_s(now) if ln.packet is not None else -1.0,
+                extrapolating=ln.extrapolating, prediction_horizon_s=self.horizon_s[j],
+                coupling_force=_t(self.peer_force[j]),
+            )
+            for j, ln in self.links.items()
+        )
+        return SiteSnapshot(
+            site_id=self.site_id, tick=self.tick, time_s=now, scheme=self.session.scheme,
+            box_pos=_t(self.box_pos), box_vel=_t(self.box_vel),
+            hip_pos=_t(self.hip_pos), hip_vel=_t(self.hip_vel),
+            user_force=_t(self.user_force), local_force=_t(self.local_force),
+            sync_force=_t(self.sync_force), wall_force=_t(self.wall_force),
+            contact=self.contact, wall_contact=self.wall_contact,
+            force_clipped=self.force_clipped, predicted_pos=_t(self.sent_pos), peers=peers,
+        )
