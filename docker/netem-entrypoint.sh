@@ -165,8 +165,10 @@ if [[ -n $run_as && $(id -u) == 0 ]]; then
   if [[ -n $token_file ]] && ! "${drop[@]}" test -r "$token_file"; then
     die "token file $token_file is not readable by user $run_as; on the host: chmod 644 docker/secrets/token.txt"
   fi
-  HOME=$(getent passwd "$run_as" | cut -d: -f6)
-  export HOME
+  # The user's own home (caches, matplotlib's config), not root's: from /etc/passwd,
+  # where an image keeps its users.
+  HOME=$(awk -F: -v u="$run_as" '$1 == u { print $6 }' /etc/passwd)
+  export HOME=${HOME:-/}
   exec "${drop[@]}" "$@"
 fi
 exec "$@"
