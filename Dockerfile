@@ -6,6 +6,8 @@
 FROM python:3.11-slim-bookworm
 
 # iproute2: tc and ip for the netem entrypoint (setpriv comes with the base's util-linux).
+# Unpinned on purpose: the base's Debian release fixes the version.
+# hadolint ignore=DL3008
 RUN apt-get update \
  && apt-get install -y --no-install-recommends iproute2 \
  && rm -rf /var/lib/apt/lists/*

@@ -15,8 +15,7 @@
 # Site n serves its API on host port 800n and its viewer on 808n.
 
 x-site: &site
-  build: .
-  image: cohaptic:local
+  build: .                   # no fixed image name: `down --rmi local` removes the image too
   init: true                 # a real PID 1 reaps and forwards signals: `down` is quick
   cap_add: [NET_ADMIN]       # tc needs it; the entrypoint then drops to an unprivileged user
   secrets: [cohaptic_token]  # mounted at /run/secrets/cohaptic_token, never in the image

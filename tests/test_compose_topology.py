@@ -9,6 +9,8 @@ also validated by that real compose implementation, which needs no daemon.
 from __future__ import annotations
 
 import itertools
+import json
+import os
 import re
 import shutil
 import subprocess
@@ -186,6 +188,27 @@ def test_down_leaves_nothing_behind(compose):
     assert not any(net.get("external") for net in compose["networks"].values())
     for svc in compose["services"].values():
         assert "volumes" not in svc and "container_name" not in svc
+        # No fixed image name either, so `down --rmi local` removes the built image.
+        assert "image" not in svc and svc["build"] == "."
+
+
+def test_the_image_runs_the_entrypoint_from_the_source_tree():
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    lines = [ln.split(None, 1) for ln in dockerfile.splitlines() if ln and not ln.startswith("#")]
+    instr = {}
+    for words in lines:
+        if words[0].isupper() and len(words) == 2:
+            instr.setdefault(words[0], []).append(words[1])
+    assert instr["FROM"][0].startswith("python:3.11-slim")
+    assert "iproute2" in dockerfile
+    (workdir,) = instr["WORKDIR"]
+    (entrypoint,) = json.loads(instr["ENTRYPOINT"][0])
+    script = ROOT / Path(entrypoint).relative_to(workdir)
+    assert script.is_file() and os.access(script, os.X_OK), script
+    assert str(script.relative_to(ROOT).parent) not in (ROOT / ".dockerignore").read_text().split()
+    # Run as the user the image creates, not as root.
+    (run_as,) = re.findall(r"COHAPTIC_RUN_AS=(\S+)", dockerfile)
+    assert re.search(rf"useradd .*\b{run_as}$", dockerfile, re.M)
 
 
 # --------------------------------------------------------------------------- delays
