@@ -164,11 +164,12 @@ def ideal_responses(session: Session, environment: str, forcing_site: int,
 
 
 def responses(session: Session, environment: str = "free", *, forcing_site: int | None = None,
-              band: Band = DEFAULT_BAND,
+              band: Band = DEFAULT_BAND, omegas: np.ndarray | None = None,
               models: tuple[LinearModel, LinearModel] | None = None) -> Responses:
-    """h, g_i (forcing user only coupled) and d_i (no user coupled) in one environment."""
+    """h, g_i (forcing user only coupled) and d_i (no user coupled) in one environment,
+    at the band's frequencies or at explicit ``omegas`` (rad/s)."""
     u = max(session.site_ids) if forcing_site is None else forcing_site
-    om = band.omegas()
+    om = band.omegas() if omegas is None else np.asarray(omegas, float)
     m_user, m_none = models if models is not None else (
         build_model(session, environment=environment, coupled=[u], hand_force_at=u),
         build_model(session, environment=environment, coupled=[], disturbance_at=u),

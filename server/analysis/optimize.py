@@ -62,10 +62,11 @@ class Goals:
     f1_contact: float = 0.5
     delta: float = DEFAULT_DELTA
     configurations: tuple[str, ...] = ("forcing_user", "no_user")
-    # Beyond the thesis: with every user coupled at once the loop must at least be
-    # stable (ρ < 1). The thesis checks only its two configurations, and its optimum
-    # pushes k12 to gains that go unstable as soon as both users hold the box.
-    all_users_limit: float | None = 1.0
+    # Beyond the thesis: with every user coupled at once (pure-mass hands) the loop must
+    # decay too, ρ < 0.999 (time constant under 8 s at 125 Hz). The thesis checks only
+    # its two configurations, and without this its optimum pushes k12 to gains that go
+    # unstable as soon as both users hold the box. None switches it off.
+    all_users_limit: float | None = 0.999
 
 
 @dataclass(frozen=True)
