@@ -130,8 +130,10 @@ class Simulator:
         for i, hand in self.hands.items():
             hand.step(self._prev_cmd[i], self._prev_force[i])
             self._prev_cmd[i] = self.behaviours[i].command(t)
-            uf = self.sites[i].user_force
+            site = self.sites[i]
+            uf = site.user_force
             self._prev_force[i] = (uf[0], uf[1], uf[2])
+            site.set_hip(hand.position, hand.velocity)   # the site's state, all at k+1
         self.tick += 1
 
     def diverged(self) -> str:

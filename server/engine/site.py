@@ -192,6 +192,26 @@ class SiteVE:
     def set_gains(self, peer_id: int, gains: PairGains) -> None:
         self.gains[peer_id] = gains
 
+    def apply_session(self, new: Session) -> None:
+        """Swap in a new scheme and gains live, keeping every state (no jolt: the forces
+        change, the positions do not). Masses, periods, sites and topology must not
+        change, nor the move to or from ``centralized`` (who owns the box)."""
+        old = self.session
+        if (new.site_ids != old.site_ids or new.box != old.box
+                or new.control_period_s != old.control_period_s
+                or (new.scheme == "centralized") != (old.scheme == "centralized")
+                or set(new.peers(self.site_id)) != set(self.peer_ids)):
+            raise ValueError("apply_session only changes the scheme and gains of a running site")
+        self.session = new
+        self.config = new.site(self.site_id)
+        self.kfb = new.feedback_gain
+        self.kff = new.feedforward_gain if new.uses_feedforward else 0.0
+        self.predictive = new.uses_prediction
+        self.wall = new.wall
+        if not self.centralized:
+            for j in self.peer_ids:
+                self.gains[j] = new.gains(self.site_id, j)
+
     # ------------------------------------------------------------------ the tick
     def step(self) -> list[tuple[int, PeerPacket]]:
         """Advance one control period; returns the packets due now, as (dest, packet)."""
