@@ -14,6 +14,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -168,6 +169,42 @@ def test_ports_capabilities_health_and_token(compose):
         (secret,) = svc["secrets"]
         assert secret in secrets and option(svc["command"], "--token-file") == TOKEN_FILE
         assert TOKEN_FILE == f"/run/secrets/{secret}"
+
+
+@pytest.mark.parametrize("reply, healthy", [({"status": "ok", "site": 1}, True),
+                                            ({"status": "starting"}, False), (None, False)])
+def test_the_healthcheck_probe_passes_only_on_an_ok_health(compose, reply, healthy):
+    """The probe run as written, against a stand-in /api/health on a free loopback port."""
+    import http.server
+    import threading
+
+    class Health(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 (the handler's required name)
+            body = json.dumps(reply).encode()
+            self.send_response(200 if self.path == "/api/health" else 404)
+            self.send_header("Content-Type", "application/json")
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), Health)
+    port = server.server_address[1]
+    if reply is None:
+        server.server_close()  # nothing listens: the site is down
+    else:
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        cmd, *probe = compose["services"]["site1"]["healthcheck"]["test"]
+        assert cmd == "CMD" and probe[0] == "python"
+        probe = [sys.executable] + [a.replace(f":{API_PORT}/", f":{port}/") for a in probe[1:]]
+        result = subprocess.run(probe, capture_output=True, timeout=30)
+        assert (result.returncode == 0) == healthy, result.stderr
+    finally:
+        if reply is not None:
+            server.shutdown()
+            server.server_close()
 
 
 def test_the_token_stays_out_of_git_and_the_image(compose):

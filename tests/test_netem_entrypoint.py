@@ -13,14 +13,18 @@ import os
 import shutil
 import stat
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-from test_compose_topology import (
+from server.engine import load_session
+
+# The compose file's reader lives beside this test; found under any pytest import mode.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_compose_topology import (  # noqa: E402
     TOKEN_FILE, link_rtt_var, load_compose, peers, resolve, site_id,
 )
-from server.engine import load_session
 
 ROOT = Path(__file__).resolve().parents[1]
 ENTRYPOINT = ROOT / "docker" / "netem-entrypoint.sh"
