@@ -8,6 +8,7 @@ also validated by that real compose implementation, which needs no daemon.
 
 from __future__ import annotations
 
+import importlib.util
 import itertools
 import json
 import os
@@ -154,6 +155,20 @@ def test_sites_run_the_session_without_application_level_emulation(compose):
         assert option(command, "--api-port") == str(API_PORT)
         assert option(command, "--viewer-port") == str(VIEWER_PORT)
         assert "--realtime" in command
+
+
+@pytest.mark.skipif(importlib.util.find_spec("server.commands.site") is None,
+                    reason="the site command is not built yet")
+def test_the_site_command_accepts_each_compose_command(compose, tmp_path):
+    from server.cli import build_parser
+
+    token = tmp_path / "token.txt"  # the secret as mounted, in case the parser opens it
+    token.write_text("s3cret\n")
+    parser = build_parser()
+    for name, svc in compose["services"].items():
+        argv = [str(token) if a == TOKEN_FILE else a for a in svc["command"][1:]]
+        args = parser.parse_args(argv)  # an unknown option or bad value exits here
+        assert args.command == "site" and not getattr(args, "emulate_links", False), name
 
 
 def test_ports_capabilities_health_and_token(compose):
