@@ -18,6 +18,8 @@ from client_sim.hand_client import ClientError, ClientOptions, HandClient
 from server.devices import ws_protocol as W
 
 TOKEN = "s3cret"
+from test_serial_device import wait_until  # noqa: E402 - shared polling helper
+
 TIMEOUT_S = 15.0
 SPRING_TARGET_Y_M = 0.03
 SPRING_N_PER_M = 200.0
@@ -77,14 +79,6 @@ class FakeSite:
         finally:
             self.close_codes.append(ws.close_code)
 
-
-def wait_until(pred, timeout_s=TIMEOUT_S):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 class ClientThread:

@@ -5,23 +5,16 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
 from server.devices.device_config import DeviceConfig
 from server.devices.serial_device import SerialDevice
 
+from test_serial_device import wait_until  # noqa: E402 - shared polling helper
+
 TIMEOUT_S = 15.0
 
-
-def wait_until(pred, timeout_s=TIMEOUT_S):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 @pytest.mark.parametrize("protocol", ["binary", "text"])
