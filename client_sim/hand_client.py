@@ -87,6 +87,7 @@ class ClientStats:
     site_id: int | None = None
     max_force_n: float | None = None
     max_rendered_force_n: float = 0.0
+    rendered_force_n: tuple[float, float, float] = (0.0, 0.0, 0.0)   # on the hand, last step
     round_trips_s: list[float] = field(default_factory=list)
 
 
@@ -241,6 +242,7 @@ class HandClient:
         hand.step(behaviour.command(self._behaviour_t_s), f, period)
         if self.options.dof == 2:
             hand.position[2] = hand.velocity[2] = 0.0
+        self.stats.rendered_force_n = f
         self.stats.max_rendered_force_n = max(self.stats.max_rendered_force_n, math.hypot(*f))
         self._behaviour_t_s += period
         self._connected_s += period

@@ -30,8 +30,9 @@ class FakeSite:
     """Accepts hello with the right token; answers every sample with a spring force toward
     y = 30 mm plus a deliberately excessive 50 N along x (the client must clamp it)."""
 
-    def __init__(self, port: int = 0) -> None:
+    def __init__(self, port: int = 0, *, mute_after: int | None = None) -> None:
         self.port = port
+        self.mute_after = mute_after      # stop sending forces after this many samples
         self.hellos: list[W.Hello] = []
         self.samples: list[W.Sample] = []
         self.close_codes: list[int | None] = []
@@ -72,6 +73,8 @@ class FakeSite:
             async for raw in ws:
                 s = W.parse_device_message(raw)
                 self.samples.append(s)
+                if self.mute_after is not None and len(self.samples) > self.mute_after:
+                    continue
                 fy = SPRING_N_PER_M * (SPRING_TARGET_Y_M - s.position_m[1])
                 await ws.send(W.encode_force(seq=s.seq, t_s=s.t_s, force_n=(50.0, fy, 0.0)))
         except ConnectionClosed:
@@ -125,6 +128,37 @@ def test_streams_samples_and_renders_clamped_forces():
         assert wait_until(lambda: c.client.hand.position[0] > 0.01)
         assert c.client.hand.position[0] < 0.045
         assert wait_until(lambda: c.client.hand.position[1] > 0.001)    # pulled toward +y
+    finally:
+        c.stop()
+        site.stop()
+    assert c.error is None
+
+
+def test_forces_fade_to_zero_when_the_site_stops_sending_them():
+    site = FakeSite(mute_after=300).start()
+    c = ClientThread(opts(site.port))
+    try:
+        assert wait_until(lambda: c.client.stats.rendered_force_n[0] > 3.0)
+        assert wait_until(lambda: c.client.stats.rendered_force_n == (0.0, 0.0, 0.0))
+        assert len(site.samples) > 300        # still streaming: only the forces stopped
+    finally:
+        c.stop()
+        site.stop()
+    assert c.error is None
+
+
+@pytest.mark.parametrize("dof", [2, 3])
+def test_z_is_sent_by_3dof_devices_only(dof, tmp_path):
+    script = tmp_path / "lift.toml"
+    script.write_text('[[step]]\nkind = "reach"\nduration_s = 0.3\nby_m = [0.0, 0.0, 0.02]\n'
+                      '[[step]]\nkind = "hold"\nduration_s = 10\n')
+    site = FakeSite().start()
+    c = ClientThread(opts(site.port, dof=dof, behaviour="script", script=str(script)))
+    try:
+        assert wait_until(lambda: len(site.samples) > 400)
+        assert site.hellos[0].dof == dof
+        top = max(s.position_m[2] for s in site.samples)
+        assert (top > 0.01) if dof == 3 else (top == 0.0)
     finally:
         c.stop()
         site.stop()
