@@ -83,7 +83,8 @@ def _read_token(path: str | None) -> str:
     if not path:
         raise CohapticError("--token-file is required with --site")
     try:
-        token = Path(path).read_text().strip()
+        text = Path(path).read_text()
+        token = text.splitlines()[0].strip() if text.strip() else ""   # the site's rule: line 1
     except OSError as exc:
         raise CohapticError(f"cannot read --token-file {path}: {exc.strerror}") from None
     if not token:

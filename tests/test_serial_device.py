@@ -169,3 +169,17 @@ def test_device_may_be_plugged_in_after_start(tmp_path):
             emu.stop()
     finally:
         dev.stop()
+
+
+def test_a_second_adapter_cannot_grab_the_same_port():
+    emu, dev = pair("binary")
+    assert dev.wait_connected(TIMEOUT_S)
+    other = SerialDevice(emu.path, dev.config, reopen_interval_s=0.05).start()
+    try:
+        assert wait_until(lambda: dev.status()["frames"] > 20)
+        assert wait_until(lambda: (other.status()["last_error"] or "").startswith("open failed"))
+        assert other.status()["state"] == "connecting" and other.latest() is None
+    finally:
+        other.stop()
+        dev.stop()
+        emu.stop()

@@ -69,6 +69,7 @@ class SerialDevice:
         self._clock = clock
         self._port: serial.Serial | None = None
         self._port_lock = threading.Lock()
+        self._count_lock = threading.Lock()
         self._stop = threading.Event()
         self._wake_writer = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -144,9 +145,8 @@ class SerialDevice:
 
     def status(self) -> dict[str, Any]:
         """A snapshot for ``/api/state``: connection, rates, and rejections by reason."""
-        rejected = dict(self._rejected_before)
-        for reason, n in self._decoder.rejected.items():
-            rejected[reason] = rejected.get(reason, 0) + n
+        with self._count_lock:
+            rejected = self._merged_rejections()
         rejected["range"] = rejected.get("range", 0) + self._range_rejects
         s = self._latest
         age = self._clock() - s.received_s if s is not None else math.inf
@@ -174,16 +174,18 @@ class SerialDevice:
     # ------------------------------------------------------------------ port handling
     def _open(self) -> bool:
         try:
+            # exclusive: two sites driving one device would fight over its motors.
             port = serial.Serial(self.path, baudrate=self.config.baudrate, timeout=READ_TIMEOUT_S,
-                                 write_timeout=WRITE_TIMEOUT_S)
+                                 write_timeout=WRITE_TIMEOUT_S, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as exc:
             self._last_error = f"open failed: {exc}"
             return False
         port.reset_input_buffer()
         with self._port_lock:
             self._port = port
-        self._rejected_before = self._merged_rejections()
-        self._decoder = make_decoder(self.config.protocol, "position")
+        with self._count_lock:           # status() must not see the swap half done
+            self._rejected_before = self._merged_rejections()
+            self._decoder = make_decoder(self.config.protocol, "position")
         was_unplugged = self._unplugs > 0
         self._connects += 1
         self._state = "connected"
