@@ -47,24 +47,21 @@ class FaceContact:
         slab the point was outside of on the previous tick (deepest excursion wins); with
         no history, the face of least penetration.
         """
-        inside = abs(rel[0]) < half[0] and abs(rel[1]) < half[1] and abs(rel[2]) < half[2]
-        prev, self._prev_rel = self._prev_rel, [rel[0], rel[1], rel[2]]
-        if not inside:
-            self.axis, self.side = -1, 0.0
+        prev, self._prev_rel = self._prev_rel, rel
+        r0, r1, r2 = rel
+        if not (-half[0] < r0 < half[0] and -half[1] < r1 < half[1] and -half[2] < r2 < half[2]):
+            self.axis = -1
             return False
         if self.axis >= 0:
             return False
-        best, best_score = 0, -1e300
+        ref = prev if prev is not None else rel    # came in through / nearest face
+        best, best_score = 0, -1.0
         for a in range(3):
-            if prev is not None:
-                score = abs(prev[a]) / half[a]           # > 1 on the axes it came in through
-            else:
-                score = abs(rel[a]) / half[a]            # least penetration = nearest face
+            score = abs(ref[a]) / half[a]
             if score > best_score:
                 best, best_score = a, score
         self.axis = best
-        ref = prev[best] if prev is not None else rel[best]
-        self.side = 1.0 if ref >= 0.0 else -1.0
+        self.side = 1.0 if ref[best] >= 0.0 else -1.0
         return True
 
 
@@ -78,15 +75,16 @@ def box_face_force(contact: FaceContact, hip: list[float], hip_vel: list[float],
     rel = [hip[0] - box[0], hip[1] - box[1], hip[2] - box[2]]
     onset = contact.update(rel, half)
     out_on_box[0] = out_on_box[1] = out_on_box[2] = 0.0
-    if not contact.touching:
+    a = contact.axis
+    if a < 0:
         return False, 0.0
-    a, side = contact.axis, contact.side
+    side = contact.side
     depth = half[a] - side * rel[a]
     v_out = side * (hip_vel[a] - box_vel[a])          # > 0: the point is leaving the face
     mag = k * depth - b * v_out
     if mag > 0.0:
         out_on_box[a] = -side * mag                    # pushes the box away from the HIP
-    return onset, max(0.0, -v_out)
+    return onset, (-v_out if v_out < 0.0 else 0.0)
 
 
 def grasp_force(hip: list[float], hip_vel: list[float], box: list[float], box_vel: list[float],

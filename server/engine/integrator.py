@@ -22,11 +22,15 @@ __all__ = ["zoh_step", "zoh_step_1d"]
 def zoh_step(x: list[float], v: list[float], f: list[float] | tuple[float, ...],
              mass_kg: float, dt_s: float) -> None:
     """In place: one ZOH step of a 3-D point mass (eq A.5)."""
-    half_dt2_m = 0.5 * dt_s * dt_s / mass_kg
-    dt_m = dt_s / mass_kg
-    for a in range(3):
-        x[a] += dt_s * v[a] + half_dt2_m * f[a]
-        v[a] += dt_m * f[a]
+    h = 0.5 * dt_s * dt_s / mass_kg
+    g = dt_s / mass_kg
+    f0, f1, f2 = f[0], f[1], f[2]
+    x[0] += dt_s * v[0] + h * f0
+    x[1] += dt_s * v[1] + h * f1
+    x[2] += dt_s * v[2] + h * f2
+    v[0] += g * f0
+    v[1] += g * f1
+    v[2] += g * f2
 
 
 def zoh_step_1d(x: float, v: float, f: float, mass_kg: float, dt_s: float) -> tuple[float, float]:

@@ -114,11 +114,14 @@ class PeerLink:
                 self.hip_pos[a] = p.hip_pos[a] + p.hip_vel[a] * extra
                 self.copy_pos[a] = p.copy_pos[a] + p.copy_vel[a] * extra
         step = dt_s / self.fade_s if self.fade_s > 0 else 1.0
+        ramp = self.ramp
         if age > self.silent_after_s:
-            self.ramp = max(0.0, self.ramp - step)
-        else:
-            self.ramp = min(1.0, self.ramp + step)
-        self.weight = smoothstep(self.ramp)
+            if ramp > 0.0:
+                self.ramp = max(0.0, ramp - step)
+                self.weight = smoothstep(self.ramp)
+        elif ramp < 1.0:
+            self.ramp = min(1.0, ramp + step)
+            self.weight = smoothstep(self.ramp)
 
     def stats(self) -> dict[str, float | int | bool]:
         return {

@@ -17,6 +17,7 @@ empty only keep a light touch.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -77,18 +78,23 @@ class Keyframes:
 
     def at(self, t_s: float) -> tuple[float, float]:
         """(value, rate of change) at ``t_s``."""
+        ts, vs = self.times_s, self.values
+        if len(ts) == 1:
+            return vs[0], 0.0
         if self.period_s:
             t_s = math.fmod(t_s, self.period_s)
-        ts, vs = self.times_s, self.values
         if t_s <= ts[0]:
             return vs[0], 0.0
-        for k in range(1, len(ts)):
-            if t_s < ts[k]:
-                span = ts[k] - ts[k - 1]
-                s, ds = min_jerk((t_s - ts[k - 1]) / span)
-                dv = vs[k] - vs[k - 1]
-                return vs[k - 1] + s * dv, ds * dv / span
-        return vs[-1], 0.0
+        if t_s >= ts[-1]:
+            return vs[-1], 0.0
+        k = bisect.bisect_right(ts, t_s)
+        t_a, v_a = ts[k - 1], vs[k - 1]
+        dv = vs[k] - v_a
+        if dv == 0.0:
+            return v_a, 0.0
+        span = ts[k] - t_a
+        s, ds = min_jerk((t_s - t_a) / span)
+        return v_a + s * dv, ds * dv / span
 
 
 @dataclass(frozen=True)
@@ -115,16 +121,16 @@ class ScriptedBehaviour:
         d, dd = self.box_path.at(t_s)
         push, _ = self.push_n.at(t_s)
         s, ds = self.standoff_m.at(t_s)
-        n, c = self.contact.normal, self.contact.offset_m
-        pos = [self.start_m[a] + c[a] - n[a] * s for a in range(3)]
-        vel = [-n[a] * ds for a in range(3)]
-        pos[self.axis] += d
-        vel[self.axis] += dd
-        return HandCommand(
-            intent_position_m=(pos[0], pos[1], pos[2]),
-            intent_velocity_m_per_s=(vel[0], vel[1], vel[2]),
-            exogenous_force_n=(n[0] * push, n[1] * push, n[2] * push),
-        )
+        n, c, x0 = self.contact.normal, self.contact.offset_m, self.start_m
+        px, py, pz = x0[0] + c[0] - n[0] * s, x0[1] + c[1] - n[1] * s, x0[2] + c[2] - n[2] * s
+        vx, vy, vz = -n[0] * ds, -n[1] * ds, -n[2] * ds
+        if self.axis == 0:
+            px += d; vx += dd
+        elif self.axis == 1:
+            py += d; vy += dd
+        else:
+            pz += d; vz += dd
+        return HandCommand((px, py, pz), (vx, vy, vz), (n[0] * push, n[1] * push, n[2] * push))
 
 
 # --------------------------------------------------------------------------- geometry

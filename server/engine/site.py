@@ -269,11 +269,13 @@ class SiteVE:
             kff, ff = self.kff, link.interaction_force
             ko, bo = g.copy_stiffness_n_per_m, g.copy_damping_n_s_per_m
             cp, cv = link.copy_pos, link.copy_vel
-            for a in range(3):
-                f = kfb * tmp[a] + kff * ff[a] + ko * (cp[a] - bp[a]) + bo * (cv[a] - bv[a])
-                f *= w
-                pf[a] = f
-                sf[a] += f
+            f0 = w * (kfb * tmp[0] + kff * ff[0] + ko * (cp[0] - bp[0]) + bo * (cv[0] - bv[0]))
+            f1 = w * (kfb * tmp[1] + kff * ff[1] + ko * (cp[1] - bp[1]) + bo * (cv[1] - bv[1]))
+            f2 = w * (kfb * tmp[2] + kff * ff[2] + ko * (cp[2] - bp[2]) + bo * (cv[2] - bv[2]))
+            pf[0], pf[1], pf[2] = f0, f1, f2
+            sf[0] += f0
+            sf[1] += f1
+            sf[2] += f2
         # wall (box against the half-space y >= surface)
         depth = self.wall.surface_y_m - (bp[1] - half[1])
         fw = wall_force(depth, bv[1], self.wall.stiffness_n_per_m, self.wall.damping_n_s_per_m)
@@ -282,15 +284,17 @@ class SiteVE:
         wf[0], wf[1], wf[2] = 0.0, fw, 0.0
         # net force, and the same without the model's damping terms (for eq 5.5)
         fx, nf, b0 = self._f_ex, self.net_force, self.box_damping
-        for a in range(3):
-            fx[a] = lf[a] + sf[a]
+        fx[0] = lf[0] + sf[0]
+        fx[1] = lf[1] + sf[1]
+        fx[2] = lf[2] + sf[2]
+        by = b0
         if self.wall_contact:
             fx[1] += self.wall.stiffness_n_per_m * depth
-            self._damp = (b0, b0 + self.wall.damping_n_s_per_m, b0)
-        else:
-            self._damp = (b0, b0, b0)
-        for a in range(3):
-            nf[a] = fx[a] - self._damp[a] * bv[a]
+            by = b0 + self.wall.damping_n_s_per_m
+        self._damp = (b0, by, b0)
+        nf[0] = fx[0] - b0 * bv[0]
+        nf[1] = fx[1] - by * bv[1]
+        nf[2] = fx[2] - b0 * bv[2]
         if self.planar:
             nf[2] = fx[2] = 0.0
 
@@ -313,8 +317,9 @@ class SiteVE:
         the onset impulse (eq 7.2); clipped to the device's maximum."""
         uf, lf, hp, hv = self.user_force, self.local_force, self.hip_pos, self.hip_vel
         imp = self._impulse.next()
-        for a in range(3):
-            uf[a] = -lf[a] + imp[a]
+        uf[0] = imp[0] - lf[0]
+        uf[1] = imp[1] - lf[1]
+        uf[2] = imp[2] - lf[2]
         if self.has_box:
             depth = self.wall.surface_y_m - hp[1]
             fw = wall_force(depth, hv[1], self.wall.stiffness_n_per_m, self.wall.damping_n_s_per_m)
