@@ -140,21 +140,36 @@ class Replay:
         return HandCommand(_add(a, d, u), _add(ZERO3, d, 1.0 / span), force)
 
 
-def load_replay(path: str | Path, *, loop: bool = False) -> Replay:
+def _hip_columns(header: Sequence[str], site_id: int | None) -> tuple[str, str, str] | None:
+    """The HIP columns of an engine/site trace (``hip{i}_x_m``...) for ``site_id`` (or the
+    first site in the trace)."""
+    sites = [c[3:-4] for c in header if c.startswith("hip") and c.endswith("_x_m")]
+    if not sites:
+        return None
+    i = str(site_id) if site_id is not None and str(site_id) in sites else sites[0]
+    return (f"hip{i}_x_m", f"hip{i}_y_m", f"hip{i}_z_m")
+
+
+def load_replay(path: str | Path, *, loop: bool = False, site_id: int | None = None) -> Replay:
     """A :class:`Replay` from a CSV with a header ``t_s,x_m,y_m,z_m`` (and optionally
-    ``fx_n,fy_n,fz_n``: the exogenous push recorded with it)."""
+    ``fx_n,fy_n,fz_n``: the exogenous push recorded with it), or from a trace written by
+    ``cohaptic simulate``/the site recorder, whose ``hip{site_id}_*`` columns are replayed
+    as the intent (its forces were rendered *to* the user, so they are not replayed)."""
     p = Path(path)
     try:
         rows = list(csv.DictReader(p.read_text().splitlines()))
     except FileNotFoundError:
         raise BehaviourError(f"no replay trace {str(p)!r}") from None
-    need = ("t_s", "x_m", "y_m", "z_m")
-    if not rows or any(c not in rows[0] for c in need):
-        raise BehaviourError(f"{p}: a replay CSV needs columns {', '.join(need)}")
-    has_force = all(c in rows[0] for c in ("fx_n", "fy_n", "fz_n"))
+    header = list(rows[0]) if rows else []
+    cols = ("x_m", "y_m", "z_m") if all(c in header for c in ("x_m", "y_m", "z_m")) \
+        else _hip_columns(header, site_id)
+    if "t_s" not in header or cols is None:
+        raise BehaviourError(f"{p}: a replay CSV needs columns t_s,x_m,y_m,z_m "
+                             "(or an engine trace with hip<i>_x_m...)")
+    has_force = cols[0] == "x_m" and all(c in header for c in ("fx_n", "fy_n", "fz_n"))
     try:
         times = tuple(float(r["t_s"]) for r in rows)
-        pos = tuple(_v([float(r["x_m"]), float(r["y_m"]), float(r["z_m"])]) for r in rows)
+        pos = tuple(_v([float(r[cols[0]]), float(r[cols[1]]), float(r[cols[2]])]) for r in rows)
         forces = tuple(_v([float(r["fx_n"]), float(r["fy_n"]), float(r["fz_n"])]) for r in rows) \
             if has_force else None
     except (TypeError, ValueError) as exc:
@@ -329,7 +344,7 @@ def make_behaviour(name: str, *, session: Session | None = None, site_id: int | 
     if name == "replay":
         if trace is None:
             raise BehaviourError("behaviour 'replay' needs a trace CSV (--trace FILE)")
-        return load_replay(trace, loop=True)
+        return load_replay(trace, loop=True, site_id=site_id)
     if name == "script":
         if script is None:
             raise BehaviourError("behaviour 'script' needs a TOML script (--script FILE)")

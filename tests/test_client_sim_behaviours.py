@@ -69,9 +69,25 @@ def test_replay_interpolates_and_loops(tmp_path):
     assert c.intent_velocity_m_per_s == pytest.approx((0.1, 0.0, 0.0))
     assert c.exogenous_force_n == pytest.approx((0.0, 1.0, 0.0))
     assert b.command(2.5).intent_position_m == pytest.approx(c.intent_position_m)  # looped
-    p.write_text("t_s,x_m\n0,1\n")
+    p.write_text("t_s,x_m\n0,1\n0.1,2\n")
     with pytest.raises(BehaviourError, match="columns"):
         load_replay(p)
+
+
+def test_replay_of_an_engine_trace_follows_that_sites_hip(tmp_path, session):
+    from server.engine.trace import trace_columns, write_csv
+    import numpy as np
+
+    cols = trace_columns(session.site_ids)
+    table = np.zeros((3, len(cols)))
+    table[:, 0] = [0.0, 0.001, 0.002]
+    table[:, cols.index("hip2_y_m")] = [0.01, 0.02, 0.03]
+    table[:, cols.index("force2_y_n")] = 5.0           # rendered to the user: not replayed
+    p = write_csv(tmp_path / "trace.csv", cols, table)
+    b = make_behaviour("replay", session=session, site_id=2, trace=p)
+    c = b.command(0.0015)
+    assert c.intent_position_m == pytest.approx((0.0, 0.025, 0.0))
+    assert c.exogenous_force_n == (0.0, 0.0, 0.0)
 
 
 def test_script_sequence(tmp_path):
