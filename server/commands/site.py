@@ -1,0 +1,159 @@
+"""``cohaptic site``: run one site (its haptic loop process, REST API, device and peer
+websockets, viewer) until Ctrl-C or SIGTERM.
+
+Composition only: the session is loaded, a :class:`SiteRuntime` (the loop process) is
+wrapped by the FastAPI app, the peer bridge and the viewer are attached when their
+packages are present, and uvicorn serves it on 127.0.0.1 unless told otherwise. On
+SIGINT/SIGTERM uvicorn shuts down gracefully and the app's lifespan stops the viewer,
+the bridge and the loop process, in that order.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import socket
+import sys
+from typing import Any
+
+from ..engine.errors import CohapticError
+
+__all__ = ["register", "parse_peers", "parse_device"]
+
+log = logging.getLogger("cohaptic.site")
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "site", help="run one site server (haptic loop, REST API, peers, device, viewer)",
+        description="Run one site of a shared haptic VE. Everything binds to 127.0.0.1 "
+                    "unless --api-host/--viewer-host say otherwise.")
+    p.add_argument("--session", required=True, metavar="NAME|FILE",
+                   help="a preset (two-user-prediction, three-user, ...) or a session TOML file")
+    p.add_argument("--site", required=True, type=int, metavar="ID", help="this site's id in the session")
+    p.add_argument("--api-host", default="127.0.0.1", metavar="H")
+    p.add_argument("--api-port", type=int, default=None, metavar="P", help="default 8000 + site id")
+    p.add_argument("--peer", action="append", default=[], metavar="ID=ws://HOST:PORT",
+                   help="another site's API address (repeat per peer)")
+    p.add_argument("--device", default="ws", metavar="sim|ws|serial:PATH",
+                   help="sim: simulated user acting out the scenarios; ws: wait for a /ws/device "
+                        "client (default); serial:PATH: a serial haptic device")
+    p.add_argument("--token-file", default=None, metavar="F",
+                   help="file whose first line is the session token (default: a random token, printed)")
+    p.add_argument("--emulate-links", action="store_true",
+                   help="apply the session's delay/jitter/loss to outgoing peer packets in the application")
+    p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO for the haptic loop")
+    p.add_argument("--viewer-host", default="127.0.0.1", metavar="H")
+    p.add_argument("--viewer-port", type=int, default=None, metavar="P", help="default 8080 + site id")
+    p.add_argument("--no-viewer", action="store_true", help="do not start the 3-D viewer")
+    p.set_defaults(func=run)
+
+
+def parse_device(text: str) -> str:
+    if text in ("sim", "ws"):
+        return text
+    if text.startswith("serial:") and len(text) > len("serial:"):
+        return text
+    raise CohapticError(f"--device {text!r}: choose sim, ws or serial:PATH")
+
+
+def parse_peers(items: list[str], session: Any, site_id: int) -> dict[int, str]:
+    peers: dict[int, str] = {}
+    allowed = set(session.peers(site_id))
+    for item in items:
+        sid, sep, url = item.partition("=")
+        try:
+            j = int(sid)
+        except ValueError:
+            raise CohapticError(f"--peer {item!r}: expected ID=ws://HOST:PORT") from None
+        if not sep or not url.startswith(("ws://", "wss://")):
+            raise CohapticError(f"--peer {item!r}: expected ID=ws://HOST:PORT")
+        if j not in allowed:
+            raise CohapticError(f"--peer {item!r}: site {j} is not a peer of site {site_id} in "
+                                f"session {session.name!r} (peers: {', '.join(map(str, sorted(allowed)))})")
+        if j in peers:
+            raise CohapticError(f"--peer: site {j} given twice")
+        peers[j] = url.rstrip("/")
+    return peers
+
+
+def _check_port(host: str, port: int, what: str) -> None:
+    if not 0 < port < 65536:
+        raise CohapticError(f"{what} {port} is not a valid port")
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise CohapticError(f"cannot listen on {host}:{port} ({what}): {exc.strerror}") from None
+
+
+def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool) -> Any:
+    try:
+        from ..bridge import PeerBridge
+    except ImportError as exc:
+        log.warning("site %d: peer bridge unavailable (%s); running without peers", runtime.site_id, exc)
+        if peers:
+            print(f"warning: no peer bridge installed; ignoring --peer {', '.join(map(str, peers))}",
+                  file=sys.stderr)
+        return None
+    return PeerBridge(runtime, peers=peers, token=token, emulate_links=emulate)
+
+
+def _make_viewer(runtime: Any, host: str, port: int, control: Any) -> Any:
+    try:
+        from ..viewer import SiteViewer
+    except ImportError as exc:
+        log.warning("site %d: viewer unavailable (%s); running without it", runtime.site_id, exc)
+        return None
+    return SiteViewer(runtime, host=host, port=port, session_control=control)
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    import uvicorn
+
+    from ..engine import load_session
+    from ..site.app import SiteContext, create_app
+    from ..site.runtime import SiteRuntime
+    from ..site.session_control import SessionControl
+    from ..site.tokens import load_token
+
+    session = load_session(args.session)
+    if args.site not in session.site_ids:
+        raise CohapticError(f"--site {args.site}: session {session.name!r} has sites "
+                            f"{', '.join(map(str, session.site_ids))}")
+    device = parse_device(args.device)
+    peers = parse_peers(args.peer, session, args.site)
+    token, generated = load_token(args.token_file)
+    api_port = args.api_port if args.api_port is not None else 8000 + args.site
+    viewer_port = args.viewer_port if args.viewer_port is not None else 8080 + args.site
+    _check_port(args.api_host, api_port, "--api-port")
+    if not args.no_viewer:
+        _check_port(args.viewer_host, viewer_port, "--viewer-port")
+
+    runtime = SiteRuntime(session, args.site, device=device, realtime=args.realtime)
+    ctx = SiteContext(runtime=runtime, token=token)
+    ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
+    ctx.bridge = _make_bridge(runtime, peers, token, args.emulate_links)
+    if ctx.bridge is not None:
+        ctx.bridge.on_session_change = ctx.session_control.apply_remote
+    if not args.no_viewer:
+        ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control)
+    app = create_app(ctx)
+
+    print(f"cohaptic site {args.site} of session {session.name!r} ({session.scheme}, "
+          f"fingerprint {session.fingerprint()})")
+    print(f"  api:    http://{args.api_host}:{api_port}/api/health   (docs: /docs)")
+    if ctx.viewer is not None:
+        print(f"  viewer: http://{args.viewer_host}:{viewer_port}/")
+    print(f"  device: {device}; peers: "
+          + (", ".join(f"{j}={u}" for j, u in peers.items()) or "none"))
+    if generated:
+        print(f"  token:  {token}")
+    sys.stdout.flush()
+    config = uvicorn.Config(app, host=args.api_host, port=api_port, log_level="warning",
+                            ws_max_size=64 * 1024, lifespan="on")
+    server = uvicorn.Server(config)
+    server.run()
+    return 0

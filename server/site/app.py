@@ -1,0 +1,92 @@
+"""The FastAPI app of one site: routers composed over one :class:`SiteContext`.
+
+One router per resource (``routes_*.py``), the device websocket, the peer websocket
+(served by the bridge when it is present), and the dashboard in ``static/`` at ``/``
+when it has an ``index.html``. The app's lifespan starts the loop process, then the
+bridge and the viewer, and stops them in the reverse order. Routes stay thin: they call
+into the runtime and :mod:`server.site.session_control`; no physics here.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, AsyncIterator
+
+from fastapi import FastAPI, WebSocket
+
+from .runtime import SiteRuntime
+
+__all__ = ["SiteContext", "create_app", "STATIC_DIR"]
+
+log = logging.getLogger("cohaptic.site")
+
+STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
+
+
+@dataclass
+class SiteContext:
+    """What the routes share: the runtime, the token, and the optional parts."""
+
+    runtime: SiteRuntime
+    token: str
+    bridge: Any = None                       # server.bridge.PeerBridge, when present
+    viewer: Any = None                       # server.viewer.SiteViewer, when present
+    session_control: Any = None              # server.site.session_control.SessionControl
+    recordings_dir: Path = field(default_factory=lambda: Path("out/recordings"))
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> FastAPI:
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if ctx.session_control is None:
+            from .session_control import SessionControl
+            ctx.session_control = SessionControl(ctx.runtime, lambda: ctx.bridge)
+        ctx.session_control.bind_loop(asyncio.get_running_loop())
+        await ctx.runtime.start()
+        try:
+            if ctx.bridge is not None:
+                await ctx.bridge.start()
+            if ctx.viewer is not None:
+                try:
+                    ctx.viewer.start()
+                except Exception as exc:      # the site serves on without its viewer
+                    log.error("site %d: viewer failed to start: %s", ctx.runtime.site_id, exc)
+                    ctx.viewer = None
+            yield
+        finally:
+            if ctx.viewer is not None:
+                with contextlib.suppress(Exception):
+                    ctx.viewer.stop()
+            if ctx.bridge is not None:
+                with contextlib.suppress(Exception):
+                    await ctx.bridge.stop()
+            await ctx.runtime.stop()
+
+    app = FastAPI(title=f"cohaptic site {ctx.runtime.site_id}",
+                  description="One site of a shared haptic VE: its loop, devices, peers.",
+                  lifespan=lifespan)
+    app.state.ctx = ctx
+    from . import (routes_health, routes_metrics, routes_recording, routes_session,
+                   routes_state)
+    from .device_endpoint import device_websocket
+    for module in (routes_health, routes_state, routes_metrics, routes_session, routes_recording):
+        app.include_router(module.router)
+    app.add_api_websocket_route("/ws/device", device_websocket)
+
+    @app.websocket("/ws/peer")
+    async def peer_websocket(websocket: WebSocket) -> None:
+        if ctx.bridge is None:
+            ctx.runtime.rejected["peer:no_bridge"] += 1
+            await websocket.close(code=1013, reason="this site runs without a peer bridge")
+            return
+        await ctx.bridge.handle_incoming(websocket)
+
+    if static_dir is not None and (static_dir / "index.html").is_file():
+        from fastapi.staticfiles import StaticFiles
+        app.mount("/", StaticFiles(directory=str(static_dir), html=True), name="static")
+    return app

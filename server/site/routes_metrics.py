@@ -1,0 +1,57 @@
+"""``GET /api/metrics``: loop timing, synchronisation and rejected input.
+
+* loop: rate and lateness (p50/p99/p99.9/max over the last 1000 ticks, and since start),
+  late ticks (> 1 ms), as computed in the loop process;
+* sync: the copy discrepancy, |x_o,local − x_o,j| between this site's box copy and the
+  copy state last received from each peer j (the quantity the thesis's f2/f3 measure in
+  the frequency domain, here as the live distance, in metres);
+* rejected: messages refused, by source and reason (``peer:size``, ``device:json``, ...).
+"""
+
+from __future__ import annotations
+
+import math
+
+from fastapi import APIRouter, Request
+
+__all__ = ["router", "copy_discrepancy"]
+
+router = APIRouter(tags=["metrics"])
+
+
+def copy_discrepancy(snap) -> dict[str, float]:
+    out = {}
+    for p in snap.peers:
+        d = math.dist(snap.box_pos, p.copy_pos)
+        out[str(p.site_id)] = d
+    return out
+
+
+@router.get("/api/metrics")
+def metrics(request: Request) -> dict:
+    ctx = request.app.state.ctx
+    rt = ctx.runtime
+    snap = rt.latest_snapshot()
+    rejected = dict(rt.rejected)
+    counters = rt.loop_counters()
+    if counters.get("ipc_bad"):
+        rejected["loop:bad_message"] = counters["ipc_bad"]
+    doc = {
+        "site": rt.site_id,
+        "loop": rt.loop_stats(),
+        "sync": {
+            "copy_discrepancy_m": copy_discrepancy(snap) if snap is not None else {},
+            "peer_weight": {str(p.site_id): p.weight for p in snap.peers} if snap else {},
+            "peer_packets": counters.get("peer_packets", 0),
+            "peer_not_newer": counters.get("peer_not_newer", 0),
+        },
+        "rejected": rejected,
+        "rejected_total": sum(rejected.values()),
+    }
+    bridge = ctx.bridge
+    if bridge is not None and hasattr(bridge, "metrics"):
+        try:
+            doc["bridge"] = bridge.metrics()
+        except Exception as exc:          # the metrics page must not fail for a bridge bug
+            doc["bridge"] = {"error": str(exc)}
+    return doc

@@ -1,0 +1,56 @@
+"""``/api/session``: read the session; change the scheme or gains live (token required).
+
+Thin over :class:`server.site.session_control.SessionControl`: a bad field is a 422
+naming it, gains the analysis finds unstable a 409 with the spectral radius (unless
+``force``), and an accepted change is applied here and broadcast to every peer.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Body, Depends, HTTPException, Request
+
+from ..engine.errors import SessionError
+from .auth import require_token
+from .session_control import UnstableChange
+
+__all__ = ["router"]
+
+router = APIRouter(tags=["session"])
+
+
+@router.get("/api/session")
+def get_session(request: Request) -> dict:
+    rt = request.app.state.ctx.runtime
+    doc = rt.session.to_dict()
+    return {"site": rt.site_id, "fingerprint": rt.session.fingerprint(), "session": doc}
+
+
+def _run(fn: Any, *args: Any) -> dict:
+    try:
+        return fn(*args)
+    except SessionError as exc:
+        raise HTTPException(422, {"field": exc.field, "problem": exc.problem}) from None
+    except UnstableChange as exc:
+        raise HTTPException(409, {"error": "unstable", "spectral_radius": exc.spectral_radius,
+                                  "delta": exc.delta, "message": str(exc)}) from None
+
+
+@router.put("/api/session/scheme", dependencies=[Depends(require_token)])
+def put_scheme(request: Request, body: dict = Body(..., examples=[{"scheme": "predictive"}])) -> dict:
+    extra = sorted(set(body) - {"scheme"})
+    if extra:
+        raise HTTPException(422, {"field": extra[0], "problem": "unknown field"})
+    if "scheme" not in body:
+        raise HTTPException(422, {"field": "scheme", "problem": "missing"})
+    return _run(request.app.state.ctx.session_control.change_scheme, body["scheme"])
+
+
+@router.put("/api/session/gains", dependencies=[Depends(require_token)])
+def put_gains(request: Request, body: dict = Body(..., examples=[
+        {"site": 1, "peer": 2, "copy_stiffness_n_per_m": 40.0, "force": False}])) -> dict:
+    force = body.get("force", False)
+    if not isinstance(force, bool):
+        raise HTTPException(422, {"field": "force", "problem": "must be true or false"})
+    return _run(request.app.state.ctx.session_control.change_gains, body, force)

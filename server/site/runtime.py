@@ -1,0 +1,353 @@
+"""``SiteRuntime``: the main process's handle on the haptic loop process.
+
+Every other part of the site (REST API, device endpoint, peer bridge, viewer) goes
+through this facade: it reads the newest snapshot from the seqlock block and posts
+commands to the loop over the non-blocking message socket (:mod:`server.site.ipc`). No
+method waits for the loop, so a slow client can never make the loop late; and nothing
+here computes physics: the loop process owns the engine's :class:`SiteVE`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import math
+import multiprocessing
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ..engine.errors import CohapticError, PacketError
+from ..engine.packet import PeerPacket
+from ..engine.session import Session
+from ..engine.site import SiteSnapshot
+from ..engine.trace import write_csv
+from . import ipc
+from .loop import DEFAULT_SPIN_S, LoopConfig, run_loop
+
+__all__ = ["SiteRuntime", "RuntimeError_", "MAX_RECORDING_S", "MAX_HAND_ABS_M"]
+
+log = logging.getLogger("cohaptic.site")
+
+START_TIMEOUT_S = 20.0
+STOP_TIMEOUT_S = 3.0
+TRACE_DRAIN_S = 0.05
+MAX_RECORDING_S = 600.0        # a recording stops growing after ten minutes
+MAX_HAND_ABS_M = 1.0           # the viewer's hand must stay within a metre of the origin
+
+
+class RuntimeError_(CohapticError):
+    """The loop process could not be started or commanded (message says why)."""
+
+
+class SiteRuntime:
+    """One site's loop process and the main-process view of it."""
+
+    def __init__(self, session: Session, site_id: int, *, device: str = "ws",
+                 realtime: bool = False, spin_s: float = DEFAULT_SPIN_S,
+                 trace_capacity: int = 16384) -> None:
+        if site_id not in session.site_ids:
+            raise RuntimeError_(f"site {site_id} is not in session {session.name!r} "
+                                f"(sites {', '.join(map(str, session.site_ids))})")
+        self.session = session
+        self.site_id = site_id
+        self.device = device
+        self.realtime = realtime
+        self.spin_s = spin_s
+        self.rejected: collections.Counter = collections.Counter()
+        self.layout = ipc.SnapshotLayout(site_id, session.peers(site_id))
+        self._trace_capacity = trace_capacity
+        self._block: ipc.SeqlockBlock | None = None
+        self._trace: ipc.TraceRing | None = None
+        self._channel: ipc.Channel | None = None
+        self._process: Any = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._outgoing: Callable[[int, bytes], None] | None = None
+        self._force_handler: Callable[[int, float, tuple[float, float, float]], None] | None = None
+        self._last: tuple[SiteSnapshot, dict[str, float]] | None = None
+        self._started_wall = 0.0
+        self.logs: collections.deque[str] = collections.deque(maxlen=50)
+        # recording
+        self._rec_path: Path | None = None
+        self._rec_rows: list[tuple[float, ...]] = []
+        self._rec_pos = 0
+        self._rec_lost = 0
+        self._rec_task: asyncio.Task | None = None
+        self._rec_started = 0.0
+
+    # ------------------------------------------------------------------ lifecycle
+    async def start(self) -> None:
+        """Spawn the loop process and wait until it has published its first snapshot."""
+        if self._process is not None:
+            return
+        self._loop = asyncio.get_running_loop()
+        self._block = ipc.SeqlockBlock(self.layout.size)
+        self._trace = ipc.TraceRing(self.site_id, self._trace_capacity)
+        main_end, loop_end = ipc.channel_pair()
+        self._channel = ipc.Channel(main_end)
+        config = LoopConfig(session=self.session, site_id=self.site_id, device=self.device,
+                            snapshot_name=self._block.name, trace_name=self._trace.name,
+                            trace_capacity=self._trace_capacity, realtime=self.realtime,
+                            spin_s=self.spin_s)
+        ctx = multiprocessing.get_context("spawn")
+        self._process = ctx.Process(target=run_loop, args=(config, loop_end),
+                                    name=f"cohaptic-loop-{self.site_id}", daemon=True)
+        self._process.start()
+        self._loop.add_reader(self._channel.fileno(), self._on_readable)
+        deadline = time.monotonic() + START_TIMEOUT_S
+        try:
+            while self._block.read() is None:
+                if not self._process.is_alive():
+                    raise RuntimeError_(f"the loop process exited at start (code {self._process.exitcode})")
+                if time.monotonic() > deadline:
+                    raise RuntimeError_(f"the loop process did not start within {START_TIMEOUT_S:g} s")
+                await asyncio.sleep(0.01)
+        finally:
+            loop_end.close()            # the child holds its own copy now
+        self._started_wall = time.monotonic()
+        log.info("site %d: loop process %d running (device %s)", self.site_id,
+                 self._process.pid, self.device)
+
+    async def stop(self) -> None:
+        """Ask the loop to quit, wait for it (terminate if it does not), free the IPC."""
+        proc = self._process
+        if proc is None:
+            return
+        if self._rec_path is not None:
+            try:
+                self.recording_stop()
+            except Exception as exc:            # pragma: no cover - best effort at shutdown
+                log.warning("site %d: recording lost at shutdown: %s", self.site_id, exc)
+        if self._channel is not None:
+            self._channel.send(bytes((ipc.TAG_QUIT,)))
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        while proc.is_alive() and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)
+        if proc.is_alive():
+            log.warning("site %d: loop process did not quit; terminating it", self.site_id)
+            proc.terminate()
+            proc.join(1.0)
+        if self._loop is not None and self._channel is not None:
+            try:
+                self._loop.remove_reader(self._channel.fileno())
+            except (ValueError, OSError):
+                pass
+        for res in (self._channel, self._block, self._trace):
+            if res is not None:
+                res.close()
+        self._channel = self._block = self._trace = None
+        self._process = None
+
+    @property
+    def loop_pid(self) -> int | None:
+        return self._process.pid if self._process is not None else None
+
+    @property
+    def running(self) -> bool:
+        return self._process is not None and self._process.is_alive()
+
+    # ------------------------------------------------------------------ reads
+    def _read(self) -> tuple[SiteSnapshot, dict[str, float]] | None:
+        if self._block is not None:
+            data = self._block.read()
+            if data is not None:
+                self._last = self.layout.decode(data)
+        return self._last
+
+    def latest_snapshot(self) -> SiteSnapshot | None:
+        """The newest snapshot the loop published (None before the first). Never blocks."""
+        got = self._read()
+        return got[0] if got is not None else None
+
+    def loop_stats(self) -> dict[str, Any]:
+        """Timing of the loop: window of the last 1000 ticks, and since the start."""
+        got = self._read()
+        if got is None:
+            return {"running": False}
+        snap, s = got
+        return {
+            "running": self.running,
+            "ticks": snap.tick,
+            "time_s": snap.time_s,
+            "rate_hz": s["rate_hz"],
+            "lateness_p50_ms": s["lateness_p50_ms"], "lateness_p99_ms": s["lateness_p99_ms"],
+            "lateness_p999_ms": s["lateness_p999_ms"], "lateness_max_ms": s["lateness_max_ms"],
+            "late_ticks": int(s["late_ticks"]),
+            "total": {"p50_ms": s["total_p50_ms"], "p99_ms": s["total_p99_ms"],
+                      "p999_ms": s["total_p999_ms"], "max_ms": s["total_max_ms"],
+                      "late_ticks": int(s["total_late_ticks"])},
+            "step_p99_ms": s["step_p99_ms"],
+            "resyncs": int(s["resyncs"]),
+            "realtime": bool(s["realtime"]),
+            "ipc_dropped_by_loop": int(s["ipc_dropped"]),
+            "ipc_dropped_by_main": self._channel.dropped if self._channel else 0,
+            "loop_pid": self.loop_pid,
+        }
+
+    def device_status(self) -> dict[str, Any]:
+        got = self._read()
+        if got is None:
+            return {"kind": self.device}
+        _, s = got
+        return {
+            "kind": "serial" if self.device.startswith("serial:") else self.device,
+            "attached": bool(s["device_attached"]),
+            "sample_age_s": s["device_age_s"] if s["device_age_s"] >= 0 else None,
+            "force_scale": s["device_scale"],
+            "max_force_n": s["device_max_force_n"],
+            "force_n": [s["device_fx_n"], s["device_fy_n"], s["device_fz_n"]],
+            "clamped_ticks": int(s["device_clamped"]),
+            "samples": int(s["device_samples"]),
+            "browser_hand": bool(s["browser_hand"]),
+            "sim_scenario": int(s["sim_scenario"]),
+        }
+
+    def loop_counters(self) -> dict[str, int]:
+        got = self._read()
+        if got is None:
+            return {}
+        s = got[1]
+        return {k: int(s[k]) for k in ("peer_packets", "peer_not_newer", "ipc_bad", "session_errors")}
+
+    # ------------------------------------------------------------------ to the loop
+    def _send(self, msg: bytes, what: str) -> bool:
+        ch = self._channel
+        if ch is None or not ch.send(msg):
+            self.rejected[f"{what}:ipc_full"] += 1
+            return False
+        return True
+
+    def deliver_peer_packet(self, data: bytes) -> None:
+        """Validate a peer packet and post it to the loop (counted by reason if bad)."""
+        try:
+            PeerPacket.from_bytes(data)
+        except PacketError as exc:
+            self.rejected[f"peer:{exc.reason}"] += 1
+            return
+        self._send(ipc.encode_peer_packet(data), "peer")
+
+    def set_outgoing_handler(self, handler: Callable[[int, bytes], None]) -> None:
+        self._outgoing = handler
+
+    def set_force_handler(self, handler: Callable[[int, float, tuple[float, float, float]], None] | None) -> None:
+        """For ``/ws/device``: called with (echoed seq, echoed t_s, force) each tick."""
+        self._force_handler = handler
+
+    def set_prediction_horizon(self, peer_id: int, horizon_s: float) -> None:
+        if not math.isfinite(horizon_s) or horizon_s < 0.0 or horizon_s > 10.0:
+            self.rejected["api:horizon"] += 1
+            return
+        self._send(ipc.encode_horizon(peer_id, horizon_s), "command")
+
+    def set_link_active(self, peer_id: int, active: bool) -> None:
+        self._send(ipc.encode_link_active(peer_id, active), "command")
+
+    def set_browser_hand(self, position_m: tuple[float, float, float] | None) -> None:
+        if position_m is not None:
+            if len(position_m) != 3 or not all(
+                    isinstance(c, (int, float)) and math.isfinite(c) and abs(c) <= MAX_HAND_ABS_M
+                    for c in position_m):
+                self.rejected["api:browser_hand"] += 1
+                return
+        self._send(ipc.encode_browser_hand(position_m), "command")
+
+    def apply_session_change(self, new_session: Session) -> None:
+        """Post an already validated scheme/gain change; the loop swaps it in."""
+        self.session = new_session
+        self._send(ipc.encode_session(new_session), "command")
+
+    # ---- websocket device
+    def device_attached(self, max_force_n: float) -> None:
+        self._send(ipc.encode_device(True, max_force_n), "device")
+
+    def device_detached(self) -> None:
+        self._send(ipc.encode_device(False, 0.0), "device")
+
+    def deliver_device_sample(self, seq: int, t_s: float, position_m: Any,
+                              velocity_m_per_s: Any | None) -> None:
+        self._send(ipc.encode_sample(seq, t_s, position_m, velocity_m_per_s, time.monotonic()),
+                   "device")
+
+    # ------------------------------------------------------------------ from the loop
+    def _on_readable(self) -> None:
+        ch = self._channel
+        if ch is None:
+            return
+        for _ in range(1000):
+            msg = ch.recv()
+            if msg is None:
+                return
+            tag = msg[0]
+            if tag == ipc.TAG_OUT:
+                if self._outgoing is not None:
+                    dest, data = ipc.decode_outgoing(msg)
+                    try:
+                        self._outgoing(dest, data)
+                    except Exception:          # a bridge bug must not stop the reader
+                        log.exception("site %d: outgoing handler failed", self.site_id)
+            elif tag == ipc.TAG_FORCE:
+                if self._force_handler is not None:
+                    self._force_handler(*ipc.decode_force(msg))
+            elif tag == ipc.TAG_LOG:
+                text = msg[1:].decode("utf-8", "replace")
+                self.logs.append(text)
+                log.warning("site %d: %s", self.site_id, text)
+
+    # ------------------------------------------------------------------ recording
+    @property
+    def recording_path(self) -> str | None:
+        return str(self._rec_path) if self._rec_path is not None else None
+
+    def recording_start(self, path: str) -> None:
+        """Record this site's trace (``server.engine.trace`` format) until stopped."""
+        if self._rec_path is not None:
+            raise RuntimeError_(f"already recording to {self._rec_path}")
+        if self._trace is None:
+            raise RuntimeError_("the site is not running")
+        target = Path(path)
+        if not target.parent.is_dir():
+            raise RuntimeError_(f"directory {target.parent} does not exist")
+        self._rec_path = target
+        self._rec_rows = []
+        self._rec_lost = 0
+        self._rec_pos = self._trace.written()
+        self._rec_started = time.monotonic()
+        self._send(bytes((ipc.TAG_REC_START,)), "command")
+        self._rec_task = asyncio.get_running_loop().create_task(self._drain_trace_forever())
+
+    async def _drain_trace_forever(self) -> None:
+        while True:
+            await asyncio.sleep(TRACE_DRAIN_S)
+            self._drain_trace()
+
+    def _drain_trace(self) -> None:
+        if self._trace is None:
+            return
+        rows, self._rec_pos, lost = self._trace.read_since(self._rec_pos)
+        self._rec_lost += lost
+        room = int(MAX_RECORDING_S / self.session.control_period_s) - len(self._rec_rows)
+        if room > 0:
+            self._rec_rows.extend(rows[:room])
+
+    def recording_stop(self) -> dict[str, Any]:
+        """Stop, write the CSV, and say what was written."""
+        if self._rec_path is None:
+            raise RuntimeError_("not recording")
+        self._send(bytes((ipc.TAG_REC_STOP,)), "command")
+        if self._rec_task is not None:
+            self._rec_task.cancel()
+            self._rec_task = None
+        time.sleep(0.003)                   # the loop sees the stop on its next tick
+        self._drain_trace()
+        path, rows = self._rec_path, self._rec_rows
+        self._rec_path, self._rec_rows = None, []
+        assert self._trace is not None or rows is not None
+        columns = ipc.TraceRing.columns_for(self.site_id)
+        table = np.asarray(rows, dtype=float).reshape(-1, len(columns))
+        write_csv(path, columns, table)
+        return {"path": str(path), "rows": int(table.shape[0]), "lost_rows": self._rec_lost,
+                "duration_s": table.shape[0] * self.session.control_period_s,
+                "columns": columns}

@@ -1,0 +1,205 @@
+"""The one validated path for live scheme and gain changes (REST API and viewer alike).
+
+A change is checked field by field (a bad value names its field: HTTP 422), then the
+new session is run through the linear analysis (``server.analysis.is_stable``, the
+spectral radius of the packet-rate closed loop, thesis Ch 6 B / 8.2); gains it finds
+unstable are refused with that radius (HTTP 409) unless the caller forces them. An
+accepted change goes to this site's loop (``SiteVE.apply_session``, which keeps every
+state so nothing jolts) and to every peer (``bridge.broadcast_session``), so all sites
+run one session and keep agreeing on its fingerprint.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import logging
+import math
+import threading
+from typing import Any, Callable, Mapping
+
+from ..engine.errors import CohapticError, SessionError
+from ..engine.session import SCHEMES, Session
+
+__all__ = [
+    "UnstableChange", "PAIR_KEYS", "LOCAL_KEYS", "validate_scheme_change",
+    "validate_gain_change", "stability", "SessionControl",
+]
+
+log = logging.getLogger("cohaptic.site")
+
+PAIR_KEYS = ("user_stiffness_n_per_m", "user_damping_n_s_per_m",
+             "copy_stiffness_n_per_m", "copy_damping_n_s_per_m")
+LOCAL_KEYS = ("local_stiffness_n_per_m", "local_damping_n_s_per_m")
+MAX_GAIN = 1e6          # N/m or N·s/m: far beyond any device, catches unit slips
+
+
+class UnstableChange(CohapticError):
+    """The analysis finds the changed session unstable (``spectral_radius`` ≥ δ)."""
+
+    def __init__(self, spectral_radius: float, delta: float) -> None:
+        self.spectral_radius = spectral_radius
+        self.delta = delta
+        super().__init__(f"the new gains are unstable: spectral radius {spectral_radius:.6g} "
+                         f">= {delta:g} (send force: true to apply them anyway)")
+
+
+def stability(session: Session) -> tuple[bool | None, float | None]:
+    """(stable, worst spectral radius); (None, None) when the analysis does not cover
+    the scheme (``centralized``) or is not installed."""
+    try:
+        from ..analysis import is_stable
+    except ImportError:
+        return None, None
+    try:
+        ok, radius = is_stable(session)
+    except SessionError:
+        return None, None
+    return bool(ok), float(radius)
+
+
+def _delta() -> float:
+    try:
+        from ..analysis import DEFAULT_DELTA
+        return float(DEFAULT_DELTA)
+    except ImportError:               # pragma: no cover
+        return 0.99
+
+
+def validate_scheme_change(session: Session, scheme: Any) -> Session:
+    """The session under ``scheme``; a running site cannot move to or from centralized
+    (that changes who owns the box), and the scheme must be known."""
+    if not isinstance(scheme, str) or scheme not in SCHEMES:
+        raise SessionError("scheme", f"unknown scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
+    if (scheme == "centralized") != (session.scheme == "centralized"):
+        raise SessionError("scheme", "a running session cannot switch to or from centralized "
+                           "(the box changes owner); restart the sites with the new session")
+    return session.with_scheme(scheme)
+
+
+def _gain_value(key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SessionError(key, f"must be a number, got {value!r}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise SessionError(key, f"must be finite, got {value!r}")
+    if not 0.0 <= x <= MAX_GAIN:
+        raise SessionError(key, f"must be in [0, {MAX_GAIN:g}], got {x:g}")
+    return x
+
+
+def _site_id(session: Session, key: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise SessionError(key, f"must be a site id (integer), got {value!r}")
+    if value not in session.site_ids:
+        raise SessionError(key, f"site {value} is not in the session (sites "
+                           f"{', '.join(map(str, session.site_ids))})")
+    return value
+
+
+def validate_gain_change(session: Session, changes: Mapping[str, Any], force: bool) -> Session:
+    """The session with ``changes`` applied, checked for stability unless ``force``.
+
+    ``changes``: ``{"site": i, "peer": j, <any of PAIR_KEYS>}`` for the gains used at
+    site i for remote site j, and/or ``{"site": i, <any of LOCAL_KEYS>}`` for site i's
+    local coupler. Raises :class:`SessionError` (field, problem) or :class:`UnstableChange`.
+    """
+    if not isinstance(changes, Mapping):
+        raise SessionError("body", "must be a JSON object")
+    known = {"site", "peer", "force", *PAIR_KEYS, *LOCAL_KEYS}
+    for key in changes:
+        if key not in known:
+            raise SessionError(str(key), "unknown field")
+    if "site" not in changes:
+        raise SessionError("site", "missing")
+    i = _site_id(session, "site", changes["site"])
+    pair = {k: _gain_value(k, changes[k]) for k in PAIR_KEYS if k in changes}
+    local = {k: _gain_value(k, changes[k]) for k in LOCAL_KEYS if k in changes}
+    if not pair and not local:
+        raise SessionError("body", f"no gain to change; give any of {', '.join(PAIR_KEYS + LOCAL_KEYS)}")
+    new = session
+    if pair:
+        if "peer" not in changes:
+            raise SessionError("peer", f"missing: {', '.join(pair)} are gains for one remote site")
+        j = _site_id(session, "peer", changes["peer"])
+        if j == i or not session.has_link(i, j):
+            raise SessionError("peer", f"site {i} has no link to site {j}")
+        link = session.link(i, j)
+        attr = "gains_at_a" if i == link.a else "gains_at_b"
+        gains = dataclasses.replace(getattr(link, attr), **pair)
+        links = tuple(dataclasses.replace(ln, **{attr: gains}) if ln is link else ln
+                      for ln in session.links)
+        new = new.replace(links=links)
+    elif "peer" in changes:
+        _site_id(session, "peer", changes["peer"])
+    if local:
+        sites = tuple(dataclasses.replace(s, **local) if s.site_id == i else s for s in new.sites)
+        new = new.replace(sites=sites)
+    if not force:
+        ok, radius = stability(new)
+        if ok is False:
+            raise UnstableChange(radius if radius is not None else math.inf, _delta())
+    return new
+
+
+class SessionControl:
+    """Validate, apply here, broadcast to the peers; also applies peers' changes.
+
+    Thread-safe entry points (the viewer calls from its own threads): the broadcast is
+    scheduled on the asyncio loop the site runs in.
+    """
+
+    def __init__(self, runtime: Any, bridge_getter: Callable[[], Any]) -> None:
+        self.runtime = runtime
+        self._bridge = bridge_getter
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._lock = threading.Lock()
+        self.changes = 0
+
+    def bind_loop(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+
+    def change_scheme(self, scheme: Any) -> dict[str, Any]:
+        with self._lock:
+            new = validate_scheme_change(self.runtime.session, scheme)
+            return self._apply(new)
+
+    def change_gains(self, changes: Mapping[str, Any], force: bool = False) -> dict[str, Any]:
+        with self._lock:
+            new = validate_gain_change(self.runtime.session, changes, bool(force))
+            return self._apply(new)
+
+    def apply_remote(self, new: Session) -> None:
+        """A peer's validated change (the bridge's ``on_session_change``): apply here only."""
+        with self._lock:
+            self.runtime.apply_session_change(new)
+            self.changes += 1
+            log.info("site %d: applied a peer's session change (scheme %s, fingerprint %s)",
+                     self.runtime.site_id, new.scheme, new.fingerprint())
+
+    def _apply(self, new: Session) -> dict[str, Any]:
+        self.runtime.apply_session_change(new)
+        self.changes += 1
+        broadcast = self._broadcast(new)
+        ok, radius = stability(new)
+        return {"scheme": new.scheme, "fingerprint": new.fingerprint(), "stable": ok,
+                "spectral_radius": radius, "broadcast": broadcast}
+
+    def _broadcast(self, new: Session) -> bool:
+        bridge = self._bridge()
+        if bridge is None:
+            return False
+        coro = bridge.broadcast_session(new)
+        loop = self._loop
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is not None:
+            running.create_task(coro)
+        elif loop is not None:
+            asyncio.run_coroutine_threadsafe(coro, loop)
+        else:
+            coro.close()
+            return False
+        return True
