@@ -1,0 +1,72 @@
+"""The peer bridge's binary wire frame: a 32-byte link header + the 180-byte peer packet.
+
+The engine's :class:`~server.engine.packet.PeerPacket` is stamped with the *loop's* clock
+(tick × Tc), which the bridge in the main process cannot read without a round trip
+through the IPC. So the bridge wraps each packet, unchanged, in its own header stamped
+with its own monotonic clock (``time.monotonic``): a per-connection sequence number, the
+send time, and the echo of the newest frame received from the destination plus how long
+it was held. The receiving bridge measures the link from the header alone (RTT by
+timestamp echo, rtt = now − echo_time − echo_hold, like NTP; RFC 3550 jitter from the
+send times; loss and reordering from the sequence numbers) and hands the 180 bytes to
+its loop as they came.
+
+Header (little-endian, 32 bytes): kind u8 (1 = packet), version u8, reserved u16,
+seq u32, send_time_s f64, echo_time_s f64 (< 0: nothing received yet), echo_hold_s f64.
+
+Decoding never raises anything but :class:`~server.engine.errors.PacketError`, whose
+``reason`` (``size``, ``kind``, ``version``, ``non_finite``, ``range``) is what the bridge
+counts rejections by.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+
+from ..engine.errors import PacketError
+from ..engine.packet import PACKET_SIZE
+
+__all__ = [
+    "FRAME_VERSION", "KIND_PACKET", "HEADER_SIZE", "PACKET_FRAME_SIZE", "MAX_CONTROL_BYTES",
+    "MAX_ECHO_HOLD_S", "FrameHeader", "encode_packet_frame", "decode_packet_frame",
+]
+
+FRAME_VERSION = 1
+KIND_PACKET = 1
+_HEADER = struct.Struct("<BBHIddd")
+HEADER_SIZE = _HEADER.size                      # 32
+PACKET_FRAME_SIZE = HEADER_SIZE + PACKET_SIZE   # 212: the only binary frame there is
+MAX_CONTROL_BYTES = 64 * 1024                   # a JSON control frame (a session is ~2 KB)
+MAX_ECHO_HOLD_S = 60.0                          # a hold longer than this is corrupt, not slow
+
+
+@dataclass(frozen=True, slots=True)
+class FrameHeader:
+    seq: int
+    send_time_s: float
+    echo_time_s: float
+    echo_hold_s: float
+
+
+def encode_packet_frame(seq: int, send_time_s: float, echo_time_s: float, echo_hold_s: float,
+                        packet: bytes) -> bytes:
+    """The binary frame for one peer packet (``packet`` is ``PeerPacket.to_bytes()``)."""
+    return _HEADER.pack(KIND_PACKET, FRAME_VERSION, 0, seq & 0xFFFFFFFF,
+                        send_time_s, echo_time_s, echo_hold_s) + packet
+
+
+def decode_packet_frame(data: bytes) -> tuple[FrameHeader, bytes]:
+    """Split and check a frame's header; the payload is validated by ``PeerPacket``."""
+    if len(data) != PACKET_FRAME_SIZE:
+        raise PacketError("size", f"expected a {PACKET_FRAME_SIZE}-byte frame, got {len(data)}")
+    kind, version, _reserved, seq, t, echo_t, hold = _HEADER.unpack_from(data)
+    if kind != KIND_PACKET:
+        raise PacketError("kind", f"unknown frame kind {kind}")
+    if version != FRAME_VERSION:
+        raise PacketError("version", f"frame version {version}, expected {FRAME_VERSION}")
+    if not (math.isfinite(t) and math.isfinite(echo_t) and math.isfinite(hold)):
+        raise PacketError("non_finite", "a frame timestamp is NaN or infinite")
+    if not 0.0 <= hold <= MAX_ECHO_HOLD_S:
+        raise PacketError("range", f"echo hold {hold!r} s is outside [0, {MAX_ECHO_HOLD_S:g}]")
+    return FrameHeader(seq, t, echo_t, hold), data[HEADER_SIZE:]

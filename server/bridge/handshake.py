@@ -1,0 +1,155 @@
+"""The peer handshake: who may join a site's mesh, and why a link is refused.
+
+The dialing site (the lower id) opens the websocket and sends ``hello``; the accepting
+site answers ``accept`` or ``refuse`` with a reason, then closes with 1008 (policy
+violation). A link carries packets only between sites that run the same protocol, hold
+the session token, are peers in the session's topology, and agree on the session
+fingerprint: masses, periods, scheme and gains (:meth:`Session.fingerprint`), because
+copies coupled with different gains do not converge to one VE (Ch 3.3).
+
+Messages are JSON text frames::
+
+    {"type": "hello",  "protocol": 1, "site": 1, "session": "<fingerprint>", "token": "…",
+     "name": "three-user"}
+    {"type": "accept", "protocol": 1, "site": 2, "session": "<fingerprint>"}
+    {"type": "refuse", "reason": "fingerprint", "detail": "…"}
+
+The token is compared with :func:`hmac.compare_digest` (constant time), and it is checked
+before anything about the session is revealed.
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+from ..engine.errors import CohapticError
+
+__all__ = [
+    "BRIDGE_PROTOCOL_VERSION", "CLOSE_POLICY_VIOLATION", "REFUSAL_REASONS", "Refusal",
+    "Hello", "encode_hello", "encode_accept", "encode_refuse", "parse_control",
+    "check_hello", "check_accept", "tokens_match",
+]
+
+BRIDGE_PROTOCOL_VERSION = 1
+CLOSE_POLICY_VIOLATION = 1008
+MAX_TOKEN_CHARS = 1024
+REFUSAL_REASONS = ("malformed", "protocol", "token", "site", "dialing_rule", "fingerprint")
+
+
+class Refusal(CohapticError):
+    """A handshake that must not go on; ``reason`` is one of :data:`REFUSAL_REASONS`."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason}: {detail}")
+
+
+@dataclass(frozen=True)
+class Hello:
+    protocol: int
+    site_id: int
+    fingerprint: str
+    session_name: str
+
+
+def tokens_match(given: str, expected: str) -> bool:
+    """Constant-time token comparison (no early exit on the first differing byte)."""
+    return hmac.compare_digest(given.encode("utf-8"), expected.encode("utf-8"))
+
+
+def encode_hello(site_id: int, fingerprint: str, token: str, session_name: str = "") -> str:
+    return json.dumps({"type": "hello", "protocol": BRIDGE_PROTOCOL_VERSION, "site": site_id,
+                       "session": fingerprint, "token": token, "name": session_name})
+
+
+def encode_accept(site_id: int, fingerprint: str) -> str:
+    return json.dumps({"type": "accept", "protocol": BRIDGE_PROTOCOL_VERSION, "site": site_id,
+                       "session": fingerprint})
+
+
+def encode_refuse(reason: str, detail: str) -> str:
+    return json.dumps({"type": "refuse", "reason": reason, "detail": detail})
+
+
+def parse_control(text: str | bytes, max_bytes: int) -> dict[str, Any]:
+    """A JSON object with a string ``type``; anything else is ``malformed``."""
+    if isinstance(text, bytes):
+        raise Refusal("malformed", "expected a JSON text frame, got binary")
+    if len(text) > max_bytes:
+        raise Refusal("malformed", f"control frame of {len(text)} chars exceeds {max_bytes}")
+    try:
+        msg = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise Refusal("malformed", f"not JSON: {exc}") from None
+    if not isinstance(msg, dict) or not isinstance(msg.get("type"), str):
+        raise Refusal("malformed", "expected a JSON object with a string 'type'")
+    return msg
+
+
+def _int_field(msg: dict[str, Any], key: str) -> int:
+    v = msg.get(key)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise Refusal("malformed", f"'{key}' must be an integer, got {v!r}")
+    return v
+
+
+def _str_field(msg: dict[str, Any], key: str, max_chars: int = MAX_TOKEN_CHARS) -> str:
+    v = msg.get(key)
+    if not isinstance(v, str) or len(v) > max_chars:
+        raise Refusal("malformed", f"'{key}' must be a string of at most {max_chars} chars")
+    return v
+
+
+def _check_protocol(msg: dict[str, Any]) -> int:
+    version = _int_field(msg, "protocol")
+    if version != BRIDGE_PROTOCOL_VERSION:
+        raise Refusal("protocol", f"peer protocol {version}, this site speaks "
+                                  f"{BRIDGE_PROTOCOL_VERSION}")
+    return version
+
+
+def _check_fingerprint(theirs: str, ours: str) -> None:
+    if theirs != ours:
+        raise Refusal("fingerprint", f"session fingerprint {theirs} differs from this site's "
+                                     f"{ours}: masses, periods, scheme and gains must agree")
+
+
+def check_hello(msg: dict[str, Any], *, my_site: int, peers: Iterable[int], fingerprint: str,
+                token: str) -> Hello:
+    """Validate a dialer's hello at the accepting site; raises :class:`Refusal`."""
+    if msg.get("type") != "hello":
+        raise Refusal("malformed", f"expected 'hello', got {msg.get('type')!r}")
+    version = _check_protocol(msg)
+    if not tokens_match(_str_field(msg, "token"), token):
+        raise Refusal("token", "wrong session token")
+    site = _int_field(msg, "site")
+    if site not in set(peers):
+        raise Refusal("site", f"site {site} is not a peer of site {my_site} in this session")
+    if site > my_site:
+        raise Refusal("dialing_rule", f"site {site} must accept site {my_site}'s connection, "
+                                      f"not dial it (lower ids dial higher ids)")
+    _check_fingerprint(_str_field(msg, "session"), fingerprint)
+    name = msg.get("name", "")
+    return Hello(version, site, fingerprint, name if isinstance(name, str) else "")
+
+
+def check_accept(msg: dict[str, Any], *, expected_site: int, fingerprint: str) -> None:
+    """Validate the acceptor's answer at the dialing site; raises :class:`Refusal`
+    (with the acceptor's own reason when it refused)."""
+    kind = msg.get("type")
+    if kind == "refuse":
+        reason = msg.get("reason")
+        detail = msg.get("detail")
+        raise Refusal(reason if reason in REFUSAL_REASONS else "malformed",
+                      f"refused by site {expected_site}: {detail}")
+    if kind != "accept":
+        raise Refusal("malformed", f"expected 'accept' or 'refuse', got {kind!r}")
+    _check_protocol(msg)
+    site = _int_field(msg, "site")
+    if site != expected_site:
+        raise Refusal("site", f"dialed site {expected_site} but site {site} answered")
+    _check_fingerprint(_str_field(msg, "session"), fingerprint)

@@ -1,0 +1,155 @@
+"""Per-link measurements from the bridge's frame headers (thesis 9.2: time-stamped packets,
+delay estimation), pure: every time is passed in, so the numbers can be checked by hand.
+
+- **RTT** by timestamp echo: ``rtt = now − echo_time − echo_hold`` (both stamps on this
+  site's clock); smoothed like TCP's SRTT (RFC 6298, α = 1/8).
+- **One-way delay** estimate ``RTT/2`` (a symmetric link), through a slower EWMA
+  (α = 1/32): it drives the predictor horizon (eq 5.5), which must not jump.
+- **Interarrival jitter** of RFC 3550 §6.4.1: for consecutive arrivals i−1, i (in arrival
+  order) ``D = (R_i − R_{i−1}) − (S_i − S_{i−1})`` and ``J += (|D| − J)/16``; S is the
+  sender's clock, R ours, so clock offsets cancel.
+- **Loss** from sequence gaps, cumulative as in RFC 3550: ``expected = highest − first + 1``,
+  ``lost = expected − received`` (duplicates not counted as received), as a fraction.
+- **Reordering**: frames that arrive after a higher sequence number did.
+- **Receive rate**: arrivals in the last ``window_s``, divided by ``window_s``.
+
+Sequence numbers are the bridge's per-connection u32 counters; a new connection starts a
+new :class:`LinkStats`, so a restarted peer is not counted as a huge gap.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+__all__ = ["LinkStats", "JITTER_GAIN", "SRTT_GAIN", "DELAY_GAIN", "MAX_SANE_RTT_S"]
+
+JITTER_GAIN = 1.0 / 16.0     # RFC 3550 §6.4.1
+SRTT_GAIN = 1.0 / 8.0        # RFC 6298 §2
+DELAY_GAIN = 1.0 / 32.0      # slower: the prediction horizon follows this
+MAX_SANE_RTT_S = 10.0        # an echo further back than this is corrupt or from another life
+_DUPLICATE_MEMORY = 1024     # sequence numbers remembered to tell duplicates from reordering
+
+
+class LinkStats:
+    """Receive-side statistics of one link direction, plus the RTT seen through it."""
+
+    __slots__ = (
+        "window_s", "received", "duplicates", "reordered", "first_seq", "highest_seq",
+        "jitter_s", "_last_arrival_s", "_last_send_s", "_arrivals", "_recent", "_recent_set",
+        "rtt_samples", "rtt_last_s", "rtt_min_s", "srtt_s", "one_way_delay_s",
+        "rejected_rtt", "last_arrival_s",
+    )
+
+    def __init__(self, *, window_s: float = 1.0) -> None:
+        if not window_s > 0.0:
+            raise ValueError(f"window_s must be > 0, got {window_s!r}")
+        self.window_s = window_s
+        self.received = self.duplicates = self.reordered = 0
+        self.first_seq: int | None = None
+        self.highest_seq: int | None = None
+        self.jitter_s = 0.0
+        self._last_arrival_s: float | None = None
+        self._last_send_s = 0.0
+        self._arrivals: deque[float] = deque()
+        self._recent: deque[int] = deque()
+        self._recent_set: set[int] = set()
+        self.rtt_samples = 0
+        self.rtt_last_s = math.nan
+        self.rtt_min_s = math.inf
+        self.srtt_s = math.nan
+        self.one_way_delay_s = math.nan
+        self.rejected_rtt = 0
+        self.last_arrival_s = math.nan
+
+    # ------------------------------------------------------------------ arrivals
+    def on_frame(self, seq: int, send_time_s: float, arrival_s: float) -> str:
+        """Account one arrival; returns ``"new"``, ``"reordered"`` or ``"duplicate"``."""
+        self.last_arrival_s = arrival_s
+        self._arrivals.append(arrival_s)
+        self._trim(arrival_s)
+        if seq in self._recent_set:
+            self.duplicates += 1
+            return "duplicate"
+        self._remember(seq)
+        self.received += 1
+        if self._last_arrival_s is not None:
+            d = (arrival_s - self._last_arrival_s) - (send_time_s - self._last_send_s)
+            self.jitter_s += (abs(d) - self.jitter_s) * JITTER_GAIN
+        self._last_arrival_s, self._last_send_s = arrival_s, send_time_s
+        if self.first_seq is None or self.highest_seq is None:
+            self.first_seq = self.highest_seq = seq
+            return "new"
+        if seq < self.first_seq:
+            self.first_seq = seq   # a frame older than the first one we saw: not a loss
+        if seq < self.highest_seq:
+            self.reordered += 1
+            return "reordered"
+        self.highest_seq = seq
+        return "new"
+
+    def _remember(self, seq: int) -> None:
+        self._recent.append(seq)
+        self._recent_set.add(seq)
+        if len(self._recent) > _DUPLICATE_MEMORY:
+            self._recent_set.discard(self._recent.popleft())
+
+    def _trim(self, now_s: float) -> None:
+        horizon = now_s - self.window_s
+        arrivals = self._arrivals
+        while arrivals and arrivals[0] <= horizon:
+            arrivals.popleft()
+
+    # ------------------------------------------------------------------ round trips
+    def on_rtt(self, rtt_s: float) -> bool:
+        """Offer one RTT sample; insane ones (negative, non-finite, huge) are dropped."""
+        if not (math.isfinite(rtt_s) and 0.0 <= rtt_s <= MAX_SANE_RTT_S):
+            self.rejected_rtt += 1
+            return False
+        self.rtt_samples += 1
+        self.rtt_last_s = rtt_s
+        self.rtt_min_s = min(self.rtt_min_s, rtt_s)
+        if self.rtt_samples == 1:
+            self.srtt_s = rtt_s
+            self.one_way_delay_s = rtt_s / 2.0
+        else:
+            self.srtt_s += (rtt_s - self.srtt_s) * SRTT_GAIN
+            self.one_way_delay_s += (rtt_s / 2.0 - self.one_way_delay_s) * DELAY_GAIN
+        return True
+
+    # ------------------------------------------------------------------ reads
+    @property
+    def expected(self) -> int:
+        if self.first_seq is None or self.highest_seq is None:
+            return 0
+        return self.highest_seq - self.first_seq + 1
+
+    @property
+    def lost(self) -> int:
+        return max(0, self.expected - self.received)
+
+    @property
+    def loss(self) -> float:
+        """Fraction of the expected frames that never arrived (0 before any arrival)."""
+        expected = self.expected
+        return self.lost / expected if expected else 0.0
+
+    def rx_hz(self, now_s: float) -> float:
+        """Frames received per second over the last ``window_s`` (duplicates included)."""
+        self._trim(now_s)
+        return len(self._arrivals) / self.window_s
+
+    def summary(self, now_s: float) -> dict[str, float | int | None]:
+        """SI values, ``None`` for what has not been measured yet."""
+
+        def known(x: float) -> float | None:
+            return x if math.isfinite(x) else None
+
+        return {
+            "rtt_s": known(self.srtt_s), "rtt_last_s": known(self.rtt_last_s),
+            "rtt_min_s": known(self.rtt_min_s), "one_way_delay_s": known(self.one_way_delay_s),
+            "jitter_s": self.jitter_s if self.received > 1 else None,
+            "loss": self.loss, "lost": self.lost, "received": self.received,
+            "duplicates": self.duplicates, "reordered": self.reordered,
+            "rx_hz": self.rx_hz(now_s), "rtt_samples": self.rtt_samples,
+        }
