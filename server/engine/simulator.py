@@ -139,12 +139,14 @@ class Simulator:
     def diverged(self) -> str:
         """Non-empty reason if the state is no longer physical (stop the run cleanly)."""
         for i, s in self.sites.items():
-            for v in (s.box_pos, s.box_vel, self.hands[i].position):
-                for c in v:
-                    if not math.isfinite(c):
-                        return f"site {i}: non-finite state"
-                    if abs(c) > 10 * WORKSPACE_LIMIT_M:
-                        return f"site {i}: state beyond {10 * WORKSPACE_LIMIT_M:g} m"
+            for c in (*s.box_pos, *s.box_vel, *self.hands[i].position, *self.hands[i].velocity):
+                if not math.isfinite(c):
+                    return f"site {i}: non-finite state"
+            # Only the box is bounded: a pure-mass (linear) hand that lets go of the box
+            # drifts freely forever, which is the model, not an instability.
+            for c in s.box_pos:
+                if abs(c) > 10 * WORKSPACE_LIMIT_M:
+                    return f"site {i}: box beyond {10 * WORKSPACE_LIMIT_M:g} m"
         return ""
 
     def run(self, duration_s: float, *, record: bool = True) -> TraceRecorder:
