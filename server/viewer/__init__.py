@@ -1,0 +1,15 @@
+"""The browser viewer of a site (viser): the shared session in 3-D, controls and live plots.
+
+Public surface::
+
+    from server.viewer import SiteViewer
+    viewer = SiteViewer(runtime, host="127.0.0.1", port=8081)
+    viewer.start(); ...; viewer.stop()
+
+``runtime`` is a :class:`server.site.runtime.SiteRuntime` (or the offline
+:class:`server.viewer.sim_runtime.SimulatedRuntime`). See ``docs/viewer.md``.
+"""
+
+from .viewer import SiteViewer
+
+__all__ = ["SiteViewer"]

@@ -1,0 +1,283 @@
+"""The viewer's control panel: scheme and gains, links, live plots, recording, cameras.
+
+* **Session**: the scheme selector and this site's gain sliders (k_ii, b_ii, and per peer
+  k_ij, b_ij, ko_ij, bo_ij: Ch 3.3, eq 5.6). A change goes through
+  :class:`~server.viewer.session_changes.SessionChanges`, the same validated path as
+  ``PUT /api/session/…``: an unstable set of gains is refused with its spectral radius,
+  and the refusal is shown here.
+* **Links**: per peer connected, RTT, jitter, loss, receive rate and the prediction
+  horizon in use (from the peer bridge when the runtime has one, else what the snapshot
+  knows: packet age, fade weight, extrapolation).
+* **Plots**: the live version of Fig 7.4/7.5: copy positions along y for every site as
+  seen here, copy discrepancy, and the force rendered to this user.
+* **Recording** start/stop (the simulator's trace format) and **camera presets**.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable
+
+import numpy as np
+import viser
+import viser.uplot as uplot
+
+from ..engine.session import SCHEMES, Session
+from ..engine.site import SiteSnapshot
+from .history import SnapshotHistory
+from .palette import site_css
+from .session_changes import GAIN_FIELDS, LOCAL_FIELDS, SessionChanges
+
+__all__ = ["ControlPanel", "links_markdown", "camera_pose"]
+
+PLOT_HEIGHT_PX = 170
+Vec3 = tuple[float, float, float]
+
+
+def _fmt(value: Any, spec: str, unit: str = "") -> str:
+    if value is None or (isinstance(value, float) and value != value):
+        return "–"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    try:
+        return f"{float(value):{spec}}{unit}"
+    except (TypeError, ValueError):
+        return str(value)
+
+
+def links_markdown(status: list[dict[str, Any]], snap: SiteSnapshot | None) -> str:
+    """The link table: the bridge's ``peers_status()`` rows, or the snapshot's view."""
+    if status:
+        rows = ["| site | up | RTT | jitter | loss | rx | horizon |",
+                "|---|---|---|---|---|---|---|"]
+        for s in status:
+            rows.append("| {} | {} | {} | {} | {} | {} | {} |".format(
+                s.get("site", "?"), _fmt(bool(s.get("connected")), ""),
+                _fmt(s.get("rtt_ms"), ".1f", " ms"), _fmt(s.get("jitter_ms"), ".2f", " ms"),
+                _fmt(100.0 * s["loss"] if s.get("loss") is not None else None, ".1f", " %"),
+                _fmt(s.get("rx_hz"), ".0f", " Hz"), _fmt(s.get("horizon_ms"), ".0f", " ms")))
+        return "\n".join(rows)
+    if snap is None or not snap.peers:
+        return "_no peers yet_"
+    rows = ["| site | weight | age | extrap. | horizon |", "|---|---|---|---|---|"]
+    for p in snap.peers:
+        rows.append("| {} | {} | {} | {} | {} |".format(
+            p.site_id, _fmt(p.weight, ".2f"),
+            _fmt(p.age_s * 1e3 if p.age_s >= 0 else None, ".0f", " ms"),
+            _fmt(p.extrapolating, ""), _fmt(p.prediction_horizon_s * 1e3, ".0f", " ms")))
+    return "\n".join(rows)
+
+
+def camera_pose(preset: str, snap: SiteSnapshot | None) -> tuple[Vec3, Vec3]:
+    """(camera position, look-at point) for ``top``, ``side`` or ``user``.
+
+    ``user`` stands behind this site's hand, looking at the box along the hand-to-box
+    direction (the way this user pushes).
+    """
+    box = snap.box_pos if snap is not None else (0.0, 0.0, 0.0)
+    if preset == "top":
+        return (box[0], box[1] - 1e-3, box[2] + 0.32), box
+    if preset == "side":
+        return (box[0] + 0.32, box[1], box[2] + 0.04), box
+    if preset == "user":
+        hip = snap.hip_pos if snap is not None else (0.0, -0.05, 0.0)
+        dx, dy = hip[0] - box[0], hip[1] - box[1]
+        norm = (dx * dx + dy * dy) ** 0.5 or 1.0
+        back = 0.22
+        return (box[0] + dx / norm * back, box[1] + dy / norm * back, box[2] + 0.09), box
+    raise ValueError(f"unknown camera preset {preset!r}; choose top, side or user")
+
+
+class ControlPanel:
+    """All GUI elements of one site's viewer (shared by every connected browser)."""
+
+    def __init__(self, server: viser.ViserServer, runtime: Any, changes: SessionChanges,
+                 *, status: Callable[[], list[dict[str, Any]]],
+                 on_show_predicted: Callable[[bool], None],
+                 on_release_hand: Callable[[], None], history_samples: int = 300) -> None:
+        self.server = server
+        self.gui = server.gui
+        self.runtime = runtime
+        self.changes = changes
+        self.status = status
+        self.site_id = runtime.site_id
+        session: Session = runtime.session
+        self.peer_ids = tuple(session.peers(self.site_id))
+        self.history = SnapshotHistory(self.peer_ids, history_samples)
+        self._latest: SiteSnapshot | None = None
+        self._recording_path: str | None = None
+        self._syncing = False
+        self._build_session(session, on_show_predicted)
+        self._build_links()
+        self._build_plots()
+        self._build_recording()
+        self._build_camera(on_release_hand)
+
+    # ------------------------------------------------------------------ session
+    def _build_session(self, session: Session, on_show_predicted: Callable[[bool], None]) -> None:
+        g = self.gui
+        with g.add_folder("Session"):
+            self.session_md = g.add_markdown(self._session_text(session))
+            self.scheme = g.add_dropdown("Scheme", SCHEMES, initial_value=session.scheme)
+            self.scheme.on_update(self._on_scheme)
+            self.show_predicted = g.add_checkbox("Show transmitted copy",
+                                                 initial_value=session.uses_prediction)
+            self.show_predicted.on_update(lambda e: on_show_predicted(e.target.value))
+            self.sliders: dict[tuple[int, str], viser.GuiSliderHandle] = {}
+            with g.add_folder("Gains", expand_by_default=False):
+                me = self.site_id
+                for fld, (label, _) in LOCAL_FIELDS.items():
+                    self._add_slider(me, fld, label.format(i=me), self.changes.value(session, me, fld))
+                for j in self.peer_ids:
+                    for fld, (label, _) in GAIN_FIELDS.items():
+                        self._add_slider(j, fld, label.format(i=self.site_id, j=j),
+                                         self.changes.value(session, j, fld))
+                self.force_gains = g.add_checkbox("Allow unstable (force)", initial_value=False)
+                self.apply_gains = g.add_button("Apply gains")
+                self.apply_gains.on_click(lambda _: self._on_apply_gains())
+            self.refusal = g.add_markdown("")
+
+    def _add_slider(self, peer: int, fld: str, label: str, value: float) -> None:
+        top = max(10.0, 3.0 * value)
+        step = 0.1 if top <= 100 else 1.0
+        self.sliders[(peer, fld)] = self.gui.add_slider(label, min=0.0, max=float(round(top)),
+                                                        step=step, initial_value=float(value))
+
+    def _session_text(self, s: Session) -> str:
+        sites = ", ".join(c.label + (" (here)" if c.site_id == self.site_id else "")
+                          for c in s.sites)
+        return (f"**{s.name}** · scheme **{s.scheme}**  \n"
+                f"sites: {sites}  \nfingerprint `{s.fingerprint()}`")
+
+    def _show(self, ok: bool, message: str) -> None:
+        self.refusal.content = ("" if ok else "**Refused:** ") + message
+        self.server.add_notification("Session" if ok else "Refused", message,
+                                     color="green" if ok else "red", auto_close_seconds=6.0)
+
+    def _on_scheme(self, event: viser.GuiEvent) -> None:
+        if self._syncing:
+            return
+        ok, message = self.changes.set_scheme(event.target.value)
+        self._show(ok, message)
+        self.sync_session(self.runtime.session)
+
+    def _on_apply_gains(self) -> None:
+        values = {key: float(h.value) for key, h in self.sliders.items()}
+        ok, message = self.changes.set_gains(values, force=bool(self.force_gains.value))
+        self._show(ok, message)
+        self.sync_session(self.runtime.session)
+
+    def sync_session(self, session: Session) -> None:
+        """Show ``session`` (after a change here, at a peer, or through the API)."""
+        self._syncing = True
+        try:
+            self.session_md.content = self._session_text(session)
+            if self.scheme.value != session.scheme:
+                self.scheme.value = session.scheme
+            for (peer, fld), h in self.sliders.items():
+                v = self.changes.value(session, peer, fld)
+                if v > h.max:
+                    h.max = float(round(3.0 * v))
+                h.value = float(v)
+        finally:
+            self._syncing = False
+
+    # ------------------------------------------------------------------ links
+    def _build_links(self) -> None:
+        with self.gui.add_folder("Links"):
+            self.links_md = self.gui.add_markdown("_waiting for the loop_")
+
+    def refresh_links(self) -> None:
+        try:
+            status = self.status()
+        except Exception as exc:   # the bridge is another engineer's thread: report, don't die
+            status = []
+            self.links_md.content = f"_link status unavailable: {exc}_"
+            return
+        self.links_md.content = links_markdown(status, self._latest)
+
+    # ------------------------------------------------------------------ plots
+    def _series(self, labels_colours: list[tuple[str, str]]) -> tuple[uplot.Series, ...]:
+        return (uplot.Series(label="t (s)"),) + tuple(
+            uplot.Series(label=lab, stroke=col, width=2) for lab, col in labels_colours)
+
+    def _build_plots(self) -> None:
+        g, me = self.gui, self.site_id
+        empty = np.zeros(0)
+        scales = {"x": uplot.Scale(time=False, auto=True)}
+        with g.add_folder("Plots"):
+            pos = [(f"copy {me} (local)", site_css(me))] + [
+                (f"copy {j} (received)", site_css(j)) for j in self.peer_ids]
+            self.plot_pos = g.add_uplot((empty,) * (1 + len(pos)), self._series(pos),
+                                        title="copy position y (mm)", scales=scales,
+                                        height=PLOT_HEIGHT_PX)
+            gap = [(f"|copy {me} − copy {j}|", site_css(j)) for j in self.peer_ids]
+            self.plot_gap = g.add_uplot((empty,) * (1 + max(1, len(gap))),
+                                        self._series(gap or [("none", "#888888")]),
+                                        title="copy discrepancy (mm)", scales=scales,
+                                        height=PLOT_HEIGHT_PX)
+            frc = [("user force y", site_css(me)), ("|user force|", "#555555")]
+            self.plot_force = g.add_uplot((empty,) * 3, self._series(frc),
+                                          title=f"force rendered to user {me} (N)",
+                                          scales=scales, height=PLOT_HEIGHT_PX)
+
+    def record(self, snap: SiteSnapshot) -> None:
+        """Add one snapshot to the plot window (cheap; call at the scene rate)."""
+        self._latest = snap
+        self.history.append(snap)
+
+    def refresh_plots(self) -> None:
+        h = self.history
+        if h.count < 2:
+            return
+        t = h.times_s()
+        self.plot_pos.data = (t, h.box_y_m() * 1e3, *(row * 1e3 for row in h.peer_y_m()))
+        gaps = h.discrepancy_m() * 1e3
+        self.plot_gap.data = (t, *gaps) if len(gaps) else (t, np.zeros_like(t))
+        self.plot_force.data = (t, h.user_force_y_n(), h.user_force_norm_n())
+
+    # ------------------------------------------------------------------ recording
+    def _build_recording(self) -> None:
+        g = self.gui
+        with g.add_folder("Recording", expand_by_default=False):
+            default = f"out/recording-site{self.site_id}-{time.strftime('%Y%m%d-%H%M%S')}.csv"
+            self.rec_path = g.add_text("File", initial_value=default)
+            self.rec_button = g.add_button("Start recording")
+            self.rec_button.on_click(lambda _: self._on_record())
+            self.rec_md = g.add_markdown("")
+
+    def _on_record(self) -> None:
+        try:
+            if self._recording_path is None:
+                path = self.rec_path.value.strip()
+                self.runtime.recording_start(path)
+                self._recording_path = path
+                self.rec_button.label = "Stop recording"
+                self.rec_md.content = f"recording to `{path}`"
+            else:
+                result = self.runtime.recording_stop()
+                self.rec_md.content = f"saved `{self._recording_path}`: " + ", ".join(
+                    f"{k} = {v}" for k, v in (result or {}).items())
+                self._recording_path = None
+                self.rec_button.label = "Start recording"
+        except Exception as exc:    # a bad path or a full disk: tell the user
+            self.rec_md.content = f"**recording failed:** {exc}"
+
+    # ------------------------------------------------------------------ camera
+    def _build_camera(self, on_release_hand: Callable[[], None]) -> None:
+        g = self.gui
+        with g.add_folder("View"):
+            buttons = g.add_button_group("Camera", ("top", "side", "user"))
+            buttons.on_click(self._on_camera)
+            release = g.add_button("Release browser hand")
+            release.on_click(lambda _: on_release_hand())
+
+    def _on_camera(self, event: viser.GuiEvent) -> None:
+        client = event.client
+        if client is None:
+            return
+        position, look_at = camera_pose(event.target.value, self._latest)
+        with client.atomic():
+            client.camera.up_direction = (0.0, 0.0, 1.0)
+            client.camera.position = position
+            client.camera.look_at = look_at

@@ -1,0 +1,189 @@
+"""The 3-D scene of one site: its box copy, the peers' copies as received, the avatars.
+
+What a person at site i sees is site i's own VE (Ch 3.3): the local copy of the box,
+solid, and beside it every peer's copy *as site i last received it* (translucent, in
+that peer's colour), so the discrepancy the copy couplers pull to zero (eq 5.6) and
+the delay that causes it are visible at a glance. Under the predictive schemes the
+copy state this site transmits (predicted one link delay ahead, eq 5.5) is drawn as an
+outline. The wall is the half-space y < surface (Fig 7.5), drawn as a slab with its
+stiffness kw in a label; the floor grid is the plane the planar box slides on.
+
+World frame = the engine's frame (metres), viewed with +z up: the box moves in the x–y
+plane, the push axis is y. Force arrows are drawn at :data:`FORCE_SCALE_M_PER_N`.
+
+This module only draws: it reads :class:`SiteSnapshot` values and mutates viser handles.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+import viser
+
+from ..engine.session import Session
+from ..engine.site import SiteSnapshot
+from .palette import NEUTRAL_RGB, WALL_RGB, site_rgb
+
+__all__ = ["SceneView", "Trail", "arrow_segment", "FORCE_SCALE_M_PER_N"]
+
+FORCE_SCALE_M_PER_N = 0.01      # 1 N of force is drawn 1 cm long
+MAX_ARROW_M = 0.1               # longer arrows are clipped (the force label keeps the value)
+MIN_ARROW_N = 0.02              # smaller forces hide their arrow
+AVATAR_RADIUS_M = 0.005
+TRAIL_SAMPLES = 45              # 1.5 s at 30 updates/s
+WALL_THICKNESS_M = 0.01
+Vec3 = tuple[float, float, float]
+
+
+def arrow_segment(origin: Sequence[float], force_n: Sequence[float],
+                  scale_m_per_n: float = FORCE_SCALE_M_PER_N) -> np.ndarray | None:
+    """The (1, 2, 3) start/end points of a force arrow at ``origin``, or None if too small.
+
+    Length is |f|·scale, clipped to :data:`MAX_ARROW_M` (direction kept).
+    """
+    mag = math.sqrt(sum(float(f) * float(f) for f in force_n))
+    if not math.isfinite(mag) or mag < MIN_ARROW_N:
+        return None
+    length = min(mag * scale_m_per_n, MAX_ARROW_M)
+    o = np.asarray(origin, dtype=np.float32)
+    d = np.asarray(force_n, dtype=np.float32) * np.float32(length / mag)
+    return np.stack([o, o + d])[None, :, :]
+
+
+class Trail:
+    """The last ``samples`` positions of a point, as line segments oldest to newest."""
+
+    def __init__(self, start: Sequence[float], samples: int = TRAIL_SAMPLES) -> None:
+        if samples < 2:
+            raise ValueError(f"a trail needs >= 2 samples, got {samples!r}")
+        self._pts = np.tile(np.asarray(start, dtype=np.float32), (samples, 1))
+        self._next = 0
+
+    def add(self, pos: Sequence[float]) -> None:
+        self._pts[self._next] = pos
+        self._next = (self._next + 1) % len(self._pts)
+
+    def points(self) -> np.ndarray:
+        """Shape (samples, 3), oldest first."""
+        return np.roll(self._pts, -self._next, axis=0)
+
+    def segments(self) -> np.ndarray:
+        """Shape (samples − 1, 2, 3) for ``add_line_segments``."""
+        p = self.points()
+        return np.stack([p[:-1], p[1:]], axis=1)
+
+
+class SceneView:
+    """Scene nodes for site ``site_id`` of ``session``; :meth:`update` moves them."""
+
+    def __init__(self, scene: viser.SceneApi, session: Session, site_id: int) -> None:
+        self.scene = scene
+        self.session = session
+        self.site_id = site_id
+        self.peer_ids = tuple(session.peers(site_id))
+        self.show_predicted = session.uses_prediction
+        self._build()
+
+    # ------------------------------------------------------------------ building
+    def _build(self) -> None:
+        s, sc = self.session, self.scene
+        me = self.site_id
+        hx, hy, hz = s.box.half_extents_m
+        dims = (2 * hx, 2 * hy, 2 * hz)
+        box0 = s.box.initial_position_m
+        floor_z = box0[2] - hz
+        self.floor = sc.add_grid("/floor", width=0.3, height=0.3, plane="xy",
+                                 cell_size=0.01, section_size=0.05,
+                                 cell_color=(210, 210, 215), section_color=(150, 150, 160),
+                                 position=(0.0, 0.0, floor_z))
+        wall = s.wall
+        self.wall = sc.add_box("/wall", color=WALL_RGB, dimensions=(0.3, WALL_THICKNESS_M, 0.06),
+                               opacity=0.55,
+                               position=(0.0, wall.surface_y_m - WALL_THICKNESS_M / 2,
+                                         floor_z + 0.03))
+        self.wall_label = sc.add_label(
+            "/wall/label",
+            f"wall  kw = {wall.stiffness_n_per_m:g} N/m, bw = {wall.damping_n_s_per_m:g} N·s/m",
+            position=(0.1, 0.0, 0.032), anchor="bottom-center")
+        colour = site_rgb(me)
+        self.local_box = sc.add_box("/copies/local", color=colour, dimensions=dims, position=box0)
+        self.sent_box = sc.add_box("/copies/transmitted", color=colour,
+                                   dimensions=tuple(1.04 * d for d in dims), wireframe=True,
+                                   position=box0, visible=self.show_predicted)
+        self.peer_boxes = {
+            j: sc.add_box(f"/copies/site{j}", color=site_rgb(j), dimensions=dims,
+                          opacity=0.4, position=box0, cast_shadow=False)
+            for j in self.peer_ids
+        }
+        self._peer_opacity = {j: 0.4 for j in self.peer_ids}
+        self.avatars: dict[int, viser.IcosphereHandle] = {}
+        for i in (me, *self.peer_ids):
+            name = s.site(i).label + (" (you)" if i == me else "")
+            self.avatars[i] = sc.add_icosphere(f"/avatars/site{i}", radius=AVATAR_RADIUS_M,
+                                               color=site_rgb(i), position=box0)
+            sc.add_label(f"/avatars/site{i}/label", name, position=(0.0, 0.0, 0.012),
+                         anchor="bottom-center")
+        self.trails = {i: Trail(box0) for i in self.avatars}
+        self.trail_lines = {
+            i: sc.add_line_segments(f"/trails/site{i}", self.trails[i].segments(),
+                                    colors=site_rgb(i), thickness=0.0012)
+            for i in self.avatars
+        }
+        self.box_trail = Trail(box0)
+        self.box_trail_line = sc.add_line_segments("/trails/box", self.box_trail.segments(),
+                                                   colors=NEUTRAL_RGB, thickness=0.0008)
+        none = np.zeros((1, 2, 3), dtype=np.float32)
+        none[0, 1, 0] = 1e-3
+        arrow_kw = dict(shaft_radius=0.0012, head_radius=0.003, head_length=0.006)
+        self.user_arrow = sc.add_arrows("/forces/user", none, colors=colour, visible=False,
+                                        **arrow_kw)
+        self.coupling_arrows = {
+            j: sc.add_arrows(f"/forces/coupling{j}", none, colors=site_rgb(j), visible=False,
+                             **arrow_kw)
+            for j in self.peer_ids
+        }
+
+    # ------------------------------------------------------------------ updating
+    @staticmethod
+    def _set_arrow(handle: viser.ArrowsHandle, origin: Sequence[float],
+                   force: Sequence[float]) -> None:
+        seg = arrow_segment(origin, force)
+        if seg is None:
+            if handle.visible:
+                handle.visible = False
+            return
+        handle.points = seg
+        if not handle.visible:
+            handle.visible = True
+
+    def set_show_predicted(self, show: bool) -> None:
+        self.show_predicted = bool(show)
+        self.sent_box.visible = self.show_predicted
+
+    def update(self, snap: SiteSnapshot) -> None:
+        """Move every node to ``snap`` (call from one thread; viser batches the messages)."""
+        me = self.site_id
+        self.local_box.position = snap.box_pos
+        if self.show_predicted:
+            self.sent_box.position = snap.predicted_pos
+        self.avatars[me].position = snap.hip_pos
+        self.trails[me].add(snap.hip_pos)
+        self._set_arrow(self.user_arrow, snap.hip_pos, snap.user_force)
+        for p in snap.peers:
+            j = p.site_id
+            if j not in self.peer_boxes:
+                continue
+            self.peer_boxes[j].position = p.copy_pos
+            opacity = round(0.1 + 0.3 * max(0.0, min(1.0, p.weight)), 2)
+            if opacity != self._peer_opacity[j]:
+                self._peer_opacity[j] = opacity
+                self.peer_boxes[j].opacity = opacity
+            self.avatars[j].position = p.hip_pos
+            self.trails[j].add(p.hip_pos)
+            self._set_arrow(self.coupling_arrows[j], snap.box_pos, p.coupling_force)
+        self.box_trail.add(snap.box_pos)
+        for i, line in self.trail_lines.items():
+            line.points = self.trails[i].segments()
+        self.box_trail_line.points = self.box_trail.segments()

@@ -1,0 +1,123 @@
+"""Live scheme and gain changes from the viewer, through the site's one validated path.
+
+The REST API (``PUT /api/session/…``) and the viewer must refuse the same things, so
+the viewer calls the site's :class:`server.site.session_control.SessionControl`
+(``change_scheme``, ``change_gains``): a bad value is refused naming its field, gains
+the linear model finds unstable (spectral radius ≥ δ of the slow-rate closed loop,
+digest §5) are refused with that radius unless forced, and an accepted session is
+applied to this site's loop and broadcast to every peer. Without a ``SessionControl``
+(the offline :class:`~server.viewer.sim_runtime.SimulatedRuntime`) the same module
+functions ``validate_scheme_change``/``validate_gain_change`` check the change and it is
+applied with ``runtime.apply_session_change``.
+
+The viewer only translates slider values into change requests (the ``PUT
+/api/session/gains`` body: ``{"site": i, "peer": j, <gain>: value}``) and the outcome
+into a one-line message; it never builds or checks a session itself.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+from ..engine.errors import CohapticError
+from ..engine.session import Session
+
+__all__ = ["SessionChanges", "GAIN_FIELDS", "LOCAL_FIELDS"]
+
+# field -> (slider label, unit); {i} is this site, {j} the peer
+LOCAL_FIELDS: dict[str, tuple[str, str]] = {
+    "local_stiffness_n_per_m": ("k_{i}{i} local (N/m)", "N/m"),
+    "local_damping_n_s_per_m": ("b_{i}{i} local (N·s/m)", "N·s/m"),
+}
+GAIN_FIELDS: dict[str, tuple[str, str]] = {
+    "user_stiffness_n_per_m": ("k_{i}{j} user {j} (N/m)", "N/m"),
+    "user_damping_n_s_per_m": ("b_{i}{j} user {j} (N·s/m)", "N·s/m"),
+    "copy_stiffness_n_per_m": ("ko_{i}{j} copy {j} (N/m)", "N/m"),
+    "copy_damping_n_s_per_m": ("bo_{i}{j} copy {j} (N·s/m)", "N·s/m"),
+}
+
+
+def _default_control() -> Any:
+    from ..site import session_control
+
+    return session_control
+
+
+class SessionChanges:
+    """Apply scheme/gain changes for ``runtime``; each call returns ``(ok, message)``."""
+
+    def __init__(self, runtime: Any, control: Any = None) -> None:
+        self.runtime = runtime
+        self.site_id = runtime.site_id
+        self._control = control
+
+    @property
+    def control(self) -> Any:
+        """The site's ``SessionControl``, else the ``server.site.session_control`` module."""
+        if self._control is None:
+            self._control = _default_control()
+        return self._control
+
+    # ------------------------------------------------------------------ reads
+    def value(self, session: Session, peer: int, fld: str) -> float:
+        """The current value of a slider: this site's local coupler or a pair gain."""
+        if peer == self.site_id:
+            return float(getattr(session.site(self.site_id), fld))
+        return float(getattr(session.gains(self.site_id, peer), fld))
+
+    def gain_changes(self, session: Session,
+                     values: Mapping[tuple[int, str], float]) -> list[dict[str, Any]]:
+        """The slider values that differ from ``session``, as change requests: one per
+        peer (this site's local coupler rides with the first)."""
+        local: dict[str, float] = {}
+        pairs: dict[int, dict[str, float]] = {}
+        for (peer, fld), v in values.items():
+            if abs(v - self.value(session, peer, fld)) <= 1e-9 * max(1.0, abs(v)):
+                continue
+            if peer == self.site_id:
+                local[fld] = float(v)
+            else:
+                pairs.setdefault(peer, {})[fld] = float(v)
+        out = [{"site": self.site_id, "peer": j, **g} for j, g in sorted(pairs.items())]
+        if local:
+            if out:
+                out[0].update(local)
+            else:
+                out.append({"site": self.site_id, **local})
+        return out
+
+    # ------------------------------------------------------------------ writes
+    def set_scheme(self, scheme: str) -> tuple[bool, str]:
+        old = self.runtime.session.scheme
+        if scheme == old:
+            return True, f"scheme is already {scheme}"
+        try:
+            if hasattr(self.control, "change_scheme"):
+                self.control.change_scheme(scheme)
+            else:
+                self._commit(self.control.validate_scheme_change(self.runtime.session, scheme))
+        except CohapticError as exc:
+            return False, str(exc)
+        return True, f"scheme {old} → {scheme}"
+
+    def set_gains(self, values: Mapping[tuple[int, str], float], *,
+                  force: bool = False) -> tuple[bool, str]:
+        requests = self.gain_changes(self.runtime.session, values)
+        if not requests:
+            return True, "no gain changed"
+        applied = 0
+        for req in requests:
+            try:
+                if hasattr(self.control, "change_gains"):
+                    self.control.change_gains(req, force)
+                else:
+                    self._commit(self.control.validate_gain_change(self.runtime.session, req,
+                                                                   force))
+            except CohapticError as exc:
+                done = f" ({applied} change(s) before it were applied)" if applied else ""
+                return False, f"{exc}{done}"
+            applied += len(req) - (2 if "peer" in req else 1)
+        return True, f"{applied} gain(s) applied" + (" (forced)" if force else "")
+
+    def _commit(self, new: Session) -> None:
+        self.runtime.apply_session_change(new)
