@@ -88,7 +88,8 @@ def _check_port(host: str, port: int, what: str) -> None:
             raise CohapticError(f"cannot listen on {host}:{port} ({what}): {exc.strerror}") from None
 
 
-def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool) -> Any:
+def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
+                 on_session_change: Any) -> Any:
     try:
         from ..bridge import PeerBridge
     except ImportError as exc:
@@ -97,7 +98,11 @@ def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool)
             print(f"warning: no peer bridge installed; ignoring --peer {', '.join(map(str, peers))}",
                   file=sys.stderr)
         return None
-    return PeerBridge(runtime, peers=peers, token=token, emulate_links=emulate)
+    try:
+        return PeerBridge(runtime, peers=peers, token=token, emulate_links=emulate,
+                          on_session_change=on_session_change)
+    except ValueError as exc:
+        raise CohapticError(str(exc)) from None
 
 
 def _make_viewer(runtime: Any, host: str, port: int, control: Any) -> Any:
@@ -135,9 +140,8 @@ def run(args: argparse.Namespace) -> int:
     runtime = SiteRuntime(session, args.site, device=device, realtime=args.realtime)
     ctx = SiteContext(runtime=runtime, token=token)
     ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
-    ctx.bridge = _make_bridge(runtime, peers, token, args.emulate_links)
-    if ctx.bridge is not None:
-        ctx.bridge.on_session_change = ctx.session_control.apply_remote
+    ctx.bridge = runtime.bridge = _make_bridge(runtime, peers, token, args.emulate_links,
+                                               ctx.session_control.apply_remote)
     if not args.no_viewer:
         ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control)
     app = create_app(ctx)

@@ -149,13 +149,14 @@ class Channel:
     """One end of the message socket: ``send`` never blocks (drops and counts when full),
     ``recv`` returns None when nothing is waiting."""
 
-    __slots__ = ("sock", "dropped", "sent")
+    __slots__ = ("sock", "dropped", "sent", "closed")
 
     def __init__(self, sock: socket.socket) -> None:
         sock.setblocking(False)
         self.sock = sock
         self.dropped = 0
         self.sent = 0
+        self.closed = False      # the other end has gone (EOF or reset)
 
     def send(self, msg: bytes) -> bool:
         try:
@@ -174,7 +175,13 @@ class Channel:
             msg = self.sock.recv(MAX_MESSAGE_BYTES)
         except (BlockingIOError, InterruptedError):
             return None
-        return msg if msg else None
+        except OSError:
+            self.closed = True
+            return None
+        if not msg:
+            self.closed = True
+            return None
+        return msg
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -259,15 +266,10 @@ class SeqlockBlock:
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
-    """Attach without handing the block to this process's resource tracker (the creator
-    owns it and unlinks it; a second tracker would warn or unlink it early)."""
-    shm = shared_memory.SharedMemory(name=name)
-    try:
-        from multiprocessing import resource_tracker
-        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
-    except Exception:
-        pass
-    return shm
+    """Attach to the creator's block. A spawned child shares its parent's resource
+    tracker, whose registry is a set: attaching registers the name again (a no-op), and
+    the creator's unlink unregisters it once."""
+    return shared_memory.SharedMemory(name=name)
 
 
 # ---------------------------------------------------------------- snapshot layout

@@ -214,6 +214,8 @@ class HapticLoop:
         for _ in range(_MAX_MESSAGES_PER_TICK):
             msg = ch.recv()
             if msg is None:
+                if ch.closed:                 # the main process is gone: stop with it
+                    self.running = False
                 return
             try:
                 self.handle(msg)

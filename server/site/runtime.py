@@ -58,6 +58,7 @@ class SiteRuntime:
         self.realtime = realtime
         self.spin_s = spin_s
         self.rejected: collections.Counter = collections.Counter()
+        self.bridge: Any = None          # set by the composer; the viewer reads it
         self.layout = ipc.SnapshotLayout(site_id, session.peers(site_id))
         self._trace_capacity = trace_capacity
         self._block: ipc.SeqlockBlock | None = None
@@ -140,6 +141,11 @@ class SiteRuntime:
                 res.close()
         self._channel = self._block = self._trace = None
         self._process = None
+
+    @property
+    def loop(self) -> asyncio.AbstractEventLoop | None:
+        """The asyncio loop the site serves on (for threads that schedule work on it)."""
+        return self._loop
 
     @property
     def loop_pid(self) -> int | None:
@@ -279,6 +285,10 @@ class SiteRuntime:
         for _ in range(1000):
             msg = ch.recv()
             if msg is None:
+                if ch.closed and self._loop is not None:
+                    self._loop.remove_reader(ch.fileno())
+                    if self._process is not None:
+                        log.warning("site %d: the loop process closed its channel", self.site_id)
                 return
             tag = msg[0]
             if tag == ipc.TAG_OUT:

@@ -97,15 +97,47 @@ def _site_id(session: Session, key: str, value: Any) -> int:
     return value
 
 
-def validate_gain_change(session: Session, changes: Mapping[str, Any], force: bool) -> Session:
-    """The session with ``changes`` applied, checked for stability unless ``force``.
+def _site_ref(session: Session, key: str, value: Any) -> int:
+    """A site id given as an integer, or as a string of digits (JSON object keys)."""
+    if isinstance(value, str) and value.strip().isdigit():
+        value = int(value)
+    return _site_id(session, key, value)
 
-    ``changes``: ``{"site": i, "peer": j, <any of PAIR_KEYS>}`` for the gains used at
-    site i for remote site j, and/or ``{"site": i, <any of LOCAL_KEYS>}`` for site i's
-    local coupler. Raises :class:`SessionError` (field, problem) or :class:`UnstableChange`.
+
+def _change_items(session: Session, changes: Mapping[str, Any]) -> list[tuple[int, int | None, dict[str, float]]]:
+    """Normalise a change request to ``[(site, peer or None, {key: value})]``.
+
+    Two spellings: the REST one, ``{"site": i, "peer": j, <PAIR_KEYS>, <LOCAL_KEYS>}``,
+    and the grouped one (several at once, as the viewer sends them),
+    ``{"sites": {"i": {<LOCAL_KEYS>}}, "pairs": {"i-j": {<PAIR_KEYS>}}}``.
     """
     if not isinstance(changes, Mapping):
         raise SessionError("body", "must be a JSON object")
+    if "sites" in changes or "pairs" in changes:
+        for key in changes:
+            if key not in ("sites", "pairs", "force"):
+                raise SessionError(str(key), "unknown field (grouped form: sites, pairs, force)")
+        items: list[tuple[int, int | None, dict[str, float]]] = []
+        for name, group, allowed in (("sites", changes.get("sites") or {}, LOCAL_KEYS),
+                                     ("pairs", changes.get("pairs") or {}, PAIR_KEYS)):
+            if not isinstance(group, Mapping):
+                raise SessionError(name, "must be an object")
+            for ref, values in group.items():
+                where = f"{name}.{ref}"
+                if not isinstance(values, Mapping):
+                    raise SessionError(where, "must be an object of gains")
+                for key in values:
+                    if key not in allowed:
+                        raise SessionError(f"{where}.{key}", "unknown field")
+                vals = {k: _gain_value(f"{where}.{k}", v) for k, v in values.items()}
+                if name == "sites":
+                    items.append((_site_ref(session, where, ref), None, vals))
+                else:
+                    a, sep, b = str(ref).partition("-")
+                    if not sep:
+                        raise SessionError(where, "a pair is written 'i-j' (gains at site i for peer j)")
+                    items.append((_site_ref(session, where, a), _site_ref(session, where, b), vals))
+        return items
     known = {"site", "peer", "force", *PAIR_KEYS, *LOCAL_KEYS}
     for key in changes:
         if key not in known:
@@ -115,26 +147,49 @@ def validate_gain_change(session: Session, changes: Mapping[str, Any], force: bo
     i = _site_id(session, "site", changes["site"])
     pair = {k: _gain_value(k, changes[k]) for k in PAIR_KEYS if k in changes}
     local = {k: _gain_value(k, changes[k]) for k in LOCAL_KEYS if k in changes}
-    if not pair and not local:
-        raise SessionError("body", f"no gain to change; give any of {', '.join(PAIR_KEYS + LOCAL_KEYS)}")
-    new = session
+    items = []
     if pair:
         if "peer" not in changes:
             raise SessionError("peer", f"missing: {', '.join(pair)} are gains for one remote site")
-        j = _site_id(session, "peer", changes["peer"])
-        if j == i or not session.has_link(i, j):
-            raise SessionError("peer", f"site {i} has no link to site {j}")
-        link = session.link(i, j)
-        attr = "gains_at_a" if i == link.a else "gains_at_b"
-        gains = dataclasses.replace(getattr(link, attr), **pair)
-        links = tuple(dataclasses.replace(ln, **{attr: gains}) if ln is link else ln
-                      for ln in session.links)
-        new = new.replace(links=links)
+        items.append((i, _site_id(session, "peer", changes["peer"]), pair))
     elif "peer" in changes:
         _site_id(session, "peer", changes["peer"])
     if local:
-        sites = tuple(dataclasses.replace(s, **local) if s.site_id == i else s for s in new.sites)
-        new = new.replace(sites=sites)
+        items.append((i, None, local))
+    return items
+
+
+def _with_pair_gains(session: Session, i: int, j: int, values: dict[str, float]) -> Session:
+    if j == i or not session.has_link(i, j):
+        raise SessionError("peer", f"site {i} has no link to site {j}")
+    link = session.link(i, j)
+    attr = "gains_at_a" if i == link.a else "gains_at_b"
+    gains = dataclasses.replace(getattr(link, attr), **values)
+    links = tuple(dataclasses.replace(ln, **{attr: gains}) if ln is link else ln
+                  for ln in session.links)
+    return session.replace(links=links)
+
+
+def validate_gain_change(session: Session, changes: Mapping[str, Any], force: bool) -> Session:
+    """The session with ``changes`` applied, checked for stability unless ``force``.
+
+    ``changes`` (see :func:`_change_items` for the grouped form): ``{"site": i,
+    "peer": j, <any of PAIR_KEYS>}`` for the gains used at site i for remote site j,
+    and/or ``{"site": i, <any of LOCAL_KEYS>}`` for site i's local coupler.
+    Raises :class:`SessionError` (field, problem) or :class:`UnstableChange`.
+    """
+    items = _change_items(session, changes)
+    if not any(values for _, _, values in items):
+        raise SessionError("body", f"no gain to change; give any of {', '.join(PAIR_KEYS + LOCAL_KEYS)}")
+    new = session
+    for i, j, values in items:
+        if not values:
+            continue
+        if j is None:
+            new = new.replace(sites=tuple(dataclasses.replace(s, **values) if s.site_id == i else s
+                                          for s in new.sites))
+        else:
+            new = _with_pair_gains(new, i, j, values)
     if not force:
         ok, radius = stability(new)
         if ok is False:
@@ -148,6 +203,10 @@ class SessionControl:
     Thread-safe entry points (the viewer calls from its own threads): the broadcast is
     scheduled on the asyncio loop the site runs in.
     """
+
+    # the module's validators, for callers handed this object (the viewer)
+    validate_scheme_change = staticmethod(validate_scheme_change)
+    validate_gain_change = staticmethod(validate_gain_change)
 
     def __init__(self, runtime: Any, bridge_getter: Callable[[], Any]) -> None:
         self.runtime = runtime
