@@ -40,7 +40,7 @@ services:
     <<: *site
     command: [cohaptic, site, --session, three-user, --site, "1",
               --api-host, 0.0.0.0, --api-port, "8000", --viewer-host, 0.0.0.0, --viewer-port, "8080",
-              --device, sim, --realtime, --token-file, /run/secrets/cohaptic_token,
+              --device, sim, --token-file, /run/secrets/cohaptic_token,
               --peer, "2=ws://10.101.12.12:8000", --peer, "3=ws://10.101.13.13:8000"]
     networks:
       link12: {ipv4_address: 10.101.12.11}
@@ -53,7 +53,7 @@ services:
     <<: *site
     command: [cohaptic, site, --session, three-user, --site, "2",
               --api-host, 0.0.0.0, --api-port, "8000", --viewer-host, 0.0.0.0, --viewer-port, "8080",
-              --device, sim, --realtime, --token-file, /run/secrets/cohaptic_token,
+              --device, sim, --token-file, /run/secrets/cohaptic_token,
               --peer, "1=ws://10.101.12.11:8000", --peer, "3=ws://10.101.23.13:8000"]
     networks:
       link12: {ipv4_address: 10.101.12.12}
@@ -66,7 +66,7 @@ services:
     <<: *site
     command: [cohaptic, site, --session, three-user, --site, "3",
               --api-host, 0.0.0.0, --api-port, "8000", --viewer-host, 0.0.0.0, --viewer-port, "8080",
-              --device, sim, --realtime, --token-file, /run/secrets/cohaptic_token,
+              --device, sim, --token-file, /run/secrets/cohaptic_token,
               --peer, "1=ws://10.101.13.11:8000", --peer, "2=ws://10.101.23.12:8000"]
     networks:
       link13: {ipv4_address: 10.101.13.13}

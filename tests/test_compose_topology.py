@@ -154,7 +154,22 @@ def test_sites_run_the_session_without_application_level_emulation(compose):
         assert option(command, "--api-host") == option(command, "--viewer-host") == "0.0.0.0"
         assert option(command, "--api-port") == str(API_PORT)
         assert option(command, "--viewer-port") == str(VIEWER_PORT)
-        assert "--realtime" in command
+
+
+@pytest.mark.skipif(importlib.util.find_spec("server.commands.demo") is None,
+                    reason="cohaptic demo is not built yet")
+def test_compose_runs_the_mesh_that_cohaptic_demo_runs(compose):
+    """Same session, sites, peers and device as `cohaptic demo`; only the emulation moves
+    from the application (the demo's --emulate-links) to the kernel (netem)."""
+    demo = importlib.import_module("server.commands.demo")
+    local = {c.site_id: list(c.argv) for c in demo.site_commands(Path("token"), 8001, 8081)}
+    assert sorted(local) == sorted(site_id(n) for n in compose["services"])
+    for name, svc in compose["services"].items():
+        ours, theirs = svc["command"], local[site_id(name)]
+        for opt in ("--session", "--site", "--device"):
+            assert option(ours, opt) == option(theirs, opt), (name, opt)
+        assert set(peers(ours)) == set(peers(theirs)), name
+        assert "--emulate-links" in theirs and "--emulate-links" not in ours
 
 
 @pytest.mark.skipif(importlib.util.find_spec("server.commands.site") is None,
