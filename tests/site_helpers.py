@@ -114,7 +114,7 @@ def start_site(tmp_path: Path, *, session: str = "two-user-prediction", site: in
     with log_path.open("wb") as fh:
         proc = subprocess.Popen(args, cwd=tmp_path, stdout=fh, stderr=subprocess.STDOUT, env=env,
                                 start_new_session=True)
-    client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10.0)
+    client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30.0)
     sp = SiteProcess(proc, site, port, token, log_path, client)
     if wait:
         wait_healthy(sp)

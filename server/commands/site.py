@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import socket
 import sys
 from typing import Any
@@ -158,6 +159,21 @@ def run(args: argparse.Namespace) -> int:
     sys.stdout.flush()
     config = uvicorn.Config(app, host=args.api_host, port=api_port, log_level="warning",
                             ws_max_size=64 * 1024, lifespan="on")
-    server = uvicorn.Server(config)
+    server = _server_class()(config)
     server.run()
     return 0
+
+
+def _server_class() -> Any:
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        """uvicorn, minus re-raising the caught signal after the graceful shutdown: a
+        site stopped by SIGINT/SIGTERM has shut down cleanly and exits with 0."""
+
+        def handle_exit(self, sig: int, frame: Any) -> None:
+            if self.should_exit and sig == signal.SIGINT:
+                self.force_exit = True
+            self.should_exit = True
+
+    return Server
