@@ -24,9 +24,12 @@ RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml
 # The project from the source tree (.dockerignore keeps out the venv, git and any secret).
 # Editable, so the code finds its static assets beside it as in a checkout.
 COPY . .
+# out/ is where a site writes (recordings), the one place the site's user may write here.
 RUN pip install --no-deps -e . \
  && chmod 755 docker/netem-entrypoint.sh \
- && useradd --create-home --uid 10001 --user-group cohaptic
+ && useradd --create-home --uid 10001 --user-group cohaptic \
+ && mkdir -p out \
+ && chown cohaptic:cohaptic out
 
 ENV COHAPTIC_RUN_AS=cohaptic
 EXPOSE 8000 8080

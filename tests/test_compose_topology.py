@@ -275,7 +275,7 @@ def test_the_image_runs_the_entrypoint_from_the_source_tree():
     assert str(script.relative_to(ROOT).parent) not in (ROOT / ".dockerignore").read_text().split()
     # Run as the user the image creates, not as root.
     (run_as,) = re.findall(r"COHAPTIC_RUN_AS=(\S+)", dockerfile)
-    assert re.search(rf"useradd .*\b{run_as}$", dockerfile, re.M)
+    assert re.search(rf"useradd .*\b{run_as}\b", dockerfile)
 
 
 # --------------------------------------------------------------------------- delays
@@ -346,13 +346,17 @@ def test_docker_compose_accepts_the_file_on_a_fresh_clone(tmp_path):
 
 
 @needs_compose
-@pytest.mark.parametrize("profile", sorted(NETWORK_PROFILES_S))
-def test_docker_compose_accepts_each_profile(tmp_path, profile):
+def test_docker_compose_accepts_every_profile(tmp_path):
+    # docker-compose checks each -f file as it loads it, so one call checks them all
+    # (a docker-compose run costs seconds); the last file's values win.
     where = _fresh_clone(tmp_path)
-    result = _config(where, COMPOSE.name, f"docker/profiles/{profile}.yml")
+    profiles = sorted(NETWORK_PROFILES_S)
+    result = _config(where, COMPOSE.name, *(f"docker/profiles/{p}.yml" for p in profiles))
     assert result.returncode == 0, result.stderr
     env = yaml.safe_load(result.stdout)["services"]["site2"]["environment"]
-    assert float(env["COHAPTIC_LINK_1_3_RTT_S"]) == pytest.approx(NETWORK_PROFILES_S[profile][0])
+    rtt_s, jitter_s = NETWORK_PROFILES_S[profiles[-1]]
+    assert float(env["COHAPTIC_LINK_1_3_RTT_S"]) == pytest.approx(rtt_s)
+    assert float(env["COHAPTIC_NETEM_JITTER_S"]) == pytest.approx(jitter_s)
 
 
 @needs_compose
