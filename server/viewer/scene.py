@@ -34,6 +34,7 @@ MIN_ARROW_N = 0.02              # smaller forces hide their arrow
 AVATAR_RADIUS_M = 0.005
 TRAIL_SAMPLES = 45              # 1.5 s at 30 updates/s
 WALL_THICKNESS_M = 0.01
+NO_SHADOW = {"cast_shadow": False, "receive_shadow": False}   # shadows double the render cost
 Vec3 = tuple[float, float, float]
 
 
@@ -97,10 +98,10 @@ class SceneView:
         self.floor = sc.add_grid("/floor", width=0.3, height=0.3, plane="xy",
                                  cell_size=0.01, section_size=0.05,
                                  cell_color=(210, 210, 215), section_color=(150, 150, 160),
-                                 position=(0.0, 0.0, floor_z))
+                                 shadow_opacity=0.0, position=(0.0, 0.0, floor_z))
         wall = s.wall
         self.wall = sc.add_box("/wall", color=WALL_RGB, dimensions=(0.3, WALL_THICKNESS_M, 0.06),
-                               opacity=0.55,
+                               opacity=0.55, **NO_SHADOW,
                                position=(0.0, wall.surface_y_m - WALL_THICKNESS_M / 2,
                                          floor_z + 0.03))
         self.wall_label = sc.add_label(
@@ -108,13 +109,14 @@ class SceneView:
             f"wall  kw = {wall.stiffness_n_per_m:g} N/m, bw = {wall.damping_n_s_per_m:g} N·s/m",
             position=(0.1, 0.0, 0.032), anchor="bottom-center")
         colour = site_rgb(me)
-        self.local_box = sc.add_box("/copies/local", color=colour, dimensions=dims, position=box0)
+        self.local_box = sc.add_box("/copies/local", color=colour, dimensions=dims, position=box0,
+                                    **NO_SHADOW)
         self.sent_box = sc.add_box("/copies/transmitted", color=colour,
                                    dimensions=tuple(1.04 * d for d in dims), wireframe=True,
-                                   position=box0, visible=self.show_predicted)
+                                   position=box0, visible=self.show_predicted, **NO_SHADOW)
         self.peer_boxes = {
             j: sc.add_box(f"/copies/site{j}", color=site_rgb(j), dimensions=dims,
-                          opacity=0.4, position=box0, cast_shadow=False)
+                          opacity=0.4, position=box0, **NO_SHADOW)
             for j in self.peer_ids
         }
         self._peer_opacity = {j: 0.4 for j in self.peer_ids}
@@ -122,7 +124,7 @@ class SceneView:
         for i in (me, *self.peer_ids):
             name = s.site(i).label + (" (you)" if i == me else "")
             self.avatars[i] = sc.add_icosphere(f"/avatars/site{i}", radius=AVATAR_RADIUS_M,
-                                               color=site_rgb(i), position=box0)
+                                               color=site_rgb(i), position=box0, **NO_SHADOW)
             sc.add_label(f"/avatars/site{i}/label", name, position=(0.0, 0.0, 0.012),
                          anchor="bottom-center")
         self.trails = {i: Trail(box0) for i in self.avatars}

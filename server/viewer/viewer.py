@@ -70,7 +70,7 @@ class SiteViewer:
         server.initial_camera.look_at = (0.0, -0.025, -0.01)
         server.initial_camera.up = (0.0, 0.0, 1.0)
         server.scene.set_up_direction("+z")
-        server.scene.add_light_directional("/light", intensity=1.5, position=(0.3, -0.3, 0.6))
+        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
         self.scene = SceneView(server.scene, session, rt.site_id)
         snap = rt.latest_snapshot()
         start = snap.hip_pos if snap is not None else session.box.initial_position_m
