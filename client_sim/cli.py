@@ -113,8 +113,10 @@ def run_client(args: argparse.Namespace) -> int:
     rtt_text = (f", round trip p50 {1e3 * statistics.median(rtt):.2f} ms p99 "
                 f"{1e3 * rtt[int(0.99 * (len(rtt) - 1))]:.2f} ms" if rtt else "")
     print(f"cohaptic-client: site {stats.site_id}, {stats.connects} connection(s), "
-          f"{stats.samples_sent} samples sent, {stats.forces_received} forces received, "
-          f"{stats.forces_rejected} rejected{rtt_text}", flush=True)
+          f"{stats.samples_sent} samples sent, {stats.samples_skipped} held back (site behind), "
+          f"{stats.forces_received} forces received, "
+          f"{stats.forces_rejected} rejected, max force rendered {stats.max_rendered_force_n:.3g} N"
+          f"{rtt_text}", flush=True)
     return 0
 
 

@@ -44,6 +44,13 @@ HANDSHAKE_TIMEOUT_S = 5.0
 MAX_CATCH_UP_STEPS = 50        # woke this many periods late: stop catching up, resync the clock
 FORCE_STALE_AFTER_S = 0.02     # the device-side watchdog, like the serial adapter's
 FORCE_RAMP_S = 0.02
+# Flow control: a haptic stream wants the newest sample, not a queue of old ones. Samples
+# the site has not answered yet (by echoing their seq in a force) are "in flight"; past
+# this much device time in flight, samples are skipped (the hand is still simulated) and
+# only a probe goes out every PROBE_INTERVAL_S, so an overloaded site sees fresh data
+# with bounded latency instead of an ever-growing socket queue.
+MAX_IN_FLIGHT_S = 0.025
+PROBE_INTERVAL_S = 0.02
 
 
 class ClientError(CohapticError):
@@ -82,6 +89,7 @@ class ClientOptions:
 class ClientStats:
     connects: int = 0
     samples_sent: int = 0
+    samples_skipped: int = 0             # held back by flow control (site behind)
     forces_received: int = 0
     forces_rejected: int = 0
     site_id: int | None = None
@@ -107,6 +115,9 @@ class HandClient:
         self._force_at_s = -math.inf
         self._sent_at: dict[int, float] = {}
         self._site_built: int | None = None
+        self._seq = 0                      # one per simulated device tick, across reconnects
+        self._echoed_seq = -1              # newest seq the site has answered
+        self._last_send_s = -math.inf
 
     @property
     def hand(self) -> SimulatedHand | None:
@@ -204,8 +215,9 @@ class HandClient:
         period = 1.0 / o.rate_hz
         hand, behaviour = self._hand, self._behaviour
         assert hand is not None and behaviour is not None
-        seq = self.stats.samples_sent
         next_s = self._clock()
+        self._echoed_seq = self._seq - 1   # a new connection: nothing in flight yet
+        max_in_flight = max(1, round(MAX_IN_FLIGHT_S * o.rate_hz))
         while not self._stop.is_set() and not self._done() and not receiver.done():
             now = self._clock()
             if next_s > now:
@@ -217,10 +229,15 @@ class HandClient:
                 # step by step: simulated time stays true and the sample rate stays the
                 # device rate, in bursts, as a USB device's would.
                 self._step(hand, behaviour, period, next_s)
-                await self._send_sample(ws, hand, seq)
+                if (self._seq - self._echoed_seq <= max_in_flight
+                        or now - self._last_send_s >= PROBE_INTERVAL_S):
+                    await self._send_sample(ws, hand, self._seq)
+                    self._last_send_s = now
+                else:
+                    self.stats.samples_skipped += 1
+                self._seq += 1
                 next_s += period
                 steps += 1
-                seq += 1
             if steps == MAX_CATCH_UP_STEPS:
                 next_s = now + period
 
@@ -262,6 +279,8 @@ class HandClient:
             now = self._clock()
             self._force_n, self._force_at_s = msg.force_n, now
             self.stats.forces_received += 1
+            if msg.seq > self._echoed_seq:
+                self._echoed_seq = msg.seq
             sent = self._sent_at.pop(msg.seq, None)
             if sent is not None and self.options.record_round_trips:
                 self.stats.round_trips_s.append(now - sent)

@@ -16,6 +16,7 @@ adapter's rejection paths through the real tty layer.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import random
 import struct
@@ -43,6 +44,7 @@ class EmulatorStats:
     dropped: int = 0                 # position frames the full pty buffer refused
     forces: int = 0
     watchdog_zeroed: int = 0
+    max_wire_force_n: float = 0.0    # largest force norm the host sent (before our own clamp)
     round_trips_s: list[float] = field(default_factory=list)   # position sent -> its force echo
 
 
@@ -166,7 +168,9 @@ class SerialEmulator:
             return False
         frames = self._decoder.feed(data)
         for f in frames:
-            self.force_n = clamp_force(self.config.force_to_ve(f.values), self.config.max_force_n)
+            wire = self.config.force_to_ve(f.values)
+            self.stats.max_wire_force_n = max(self.stats.max_wire_force_n, math.hypot(*wire))
+            self.force_n = clamp_force(wire, self.config.max_force_n)
             self.stats.forces += 1
             sent = self._sent_at.pop(f.seq, None) if self.record_round_trips else None
             if sent is not None:
