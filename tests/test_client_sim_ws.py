@@ -118,7 +118,9 @@ def test_streams_samples_and_renders_clamped_forces():
         h = site.hellos[0]
         assert (h.dof, h.max_force_n, h.rate_hz) == (2, 8.0, 500.0)
         seqs = [s.seq for s in site.samples[:200]]
-        assert seqs == list(range(seqs[0], seqs[0] + 200))
+        assert all(b > a for a, b in zip(seqs, seqs[1:]))
+        # Gaps only where flow control held samples back (the site was behind).
+        assert seqs[-1] - seqs[0] + 1 - len(seqs) <= c.client.stats.samples_skipped
         assert all(s.position_m[2] == 0.0 and s.velocity_m_per_s is not None for s in site.samples)
         # The 50 N along x is clamped to the site's 4 N: the hand settles where the arm
         # (100 N/m) balances the clamped force, far short of what 50 N would do.
@@ -141,6 +143,9 @@ def test_forces_fade_to_zero_when_the_site_stops_sending_them():
         assert wait_until(lambda: c.client.stats.rendered_force_n[0] > 3.0)
         assert wait_until(lambda: c.client.stats.rendered_force_n == (0.0, 0.0, 0.0))
         assert len(site.samples) > 300        # still streaming: only the forces stopped
+        # No echoes any more: flow control holds samples back and only probes go out.
+        assert wait_until(lambda: c.client.stats.samples_skipped > 200)
+        assert len(site.samples) - 300 < c.client.stats.samples_skipped
     finally:
         c.stop()
         site.stop()
