@@ -8,10 +8,10 @@ the host's 1 kHz loop picking up the newest sample.
 * ``pty``: emulated serial device <-> :class:`SerialDevice` <-> a 1 kHz loop thread that
   reads ``latest()`` and calls ``command_force()`` (what the site's haptic loop does),
   for both protocols.
-* ``ws``: ``cohaptic-client`` logic (:class:`HandClient`, 1 kHz) <-> a site's
-  ``/ws/device``. The real site server is used when ``server.commands.site`` exists
-  (``--device ws``); otherwise a stand-in that answers at a 1 kHz tick from the newest
-  sample, and the report says which.
+* ``pty_site``: the same emulated device on a real ``cohaptic site --device serial:PTY``.
+* ``ws``: ``cohaptic-client`` logic (:class:`HandClient`, 1 kHz) <-> a real
+  ``cohaptic site --device ws``; and ``ws_standin``: the same client against a minimal
+  in-process site that answers at a 1 kHz tick (the client's and websocket's share).
 
     .venv/bin/python -m bench.bench_devices [--seconds S]
 """
@@ -20,8 +20,19 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
+from typing import Iterator
+
+import httpx
 
 from bench.common import percentiles, write_report
 from client_sim.serial_emulator import SerialEmulator
@@ -31,6 +42,8 @@ from server.devices.ws_protocol import encode_force, encode_welcome, parse_devic
 from server.engine.users import SimulatedHand, hold
 
 RATE_HZ = 1000.0
+TOKEN = "bench-token-0123456789"
+WARM_UP_S = 1.0
 STIFFNESS_N_PER_M = 300.0    # the "VE": a spring toward the origin
 
 
@@ -49,29 +62,92 @@ def _site_loop(dev: SerialDevice, stop: threading.Event) -> None:
             dev.command_force((-STIFFNESS_N_PER_M * x[0], -STIFFNESS_N_PER_M * x[1], 0.0), s.seq)
 
 
+def _ms(samples_s: list[float]) -> dict[str, float]:
+    return {k: (v * 1e3 if k != "n" else v) for k, v in percentiles(samples_s).items()}
+
+
+def _measure(emu: SerialEmulator, seconds: float) -> list[float]:
+    time.sleep(WARM_UP_S)
+    emu.stats.round_trips_s.clear()
+    time.sleep(seconds)
+    return list(emu.stats.round_trips_s)
+
+
+def _emulator(cfg: DeviceConfig, **kw) -> SerialEmulator:
+    return SerialEmulator(config=cfg, hand=SimulatedHand(position_m=(0.0, -0.05, 0.0)),
+                          behaviour=hold((0.0, -0.05, 0.0)), record_round_trips=True, **kw).start()
+
+
 def bench_pty(protocol: str, seconds: float) -> dict[str, object]:
     cfg = DeviceConfig(protocol=protocol, rate_hz=RATE_HZ, max_force_n=5.0)
-    emu = SerialEmulator(config=cfg, hand=SimulatedHand(position_m=(0.01, 0.0, 0.0)),
-                         behaviour=hold((0.01, 0.0, 0.0)), record_round_trips=True).start()
+    emu = _emulator(cfg)
     dev = SerialDevice(emu.path, cfg).start()
     stop = threading.Event()
     loop = threading.Thread(target=_site_loop, args=(dev, stop), daemon=True)
     try:
         dev.wait_connected(5.0)
         loop.start()
-        time.sleep(0.5)                       # warm-up
-        emu.stats.round_trips_s.clear()
         frames0, t0 = dev.status()["frames"], time.monotonic()
-        time.sleep(seconds)
+        rtts = _measure(emu, seconds)
         rx_hz = (dev.status()["frames"] - frames0) / (time.monotonic() - t0)
-        rtts = list(emu.stats.round_trips_s)
     finally:
         stop.set()
         loop.join(2)
         dev.stop()
         emu.stop()
-    return {"round_trip_ms": {k: (v * 1e3 if k != "n" else v) for k, v in percentiles(rtts).items()},
-            "rx_hz": rx_hz, "rejected": dev.status()["rejected"]}
+    return {"round_trip_ms": _ms(rtts), "rx_hz": rx_hz, "rejected": dev.status()["rejected"]}
+
+
+# --------------------------------------------------------------------------- real site
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def real_site(device: str) -> Iterator[int]:
+    """A ``cohaptic site`` process (two-user-prediction, site 1) on a free loopback port."""
+    port = _free_port()
+    with tempfile.TemporaryDirectory() as tmp:
+        token = Path(tmp) / "token"
+        token.write_text(TOKEN + "\n")
+        log = open(Path(tmp) / "site.log", "wb")
+        proc = subprocess.Popen([sys.executable, "-m", "server.cli", "site", "--session",
+                                 "two-user-prediction", "--site", "1", "--api-port", str(port),
+                                 "--device", device, "--token-file", str(token), "--no-viewer"],
+                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            deadline = time.monotonic() + 60.0
+            while True:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError("site did not start:\n" + (Path(tmp) / "site.log").read_text())
+                with contextlib.suppress(httpx.HTTPError):
+                    if httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=1.0).status_code == 200:
+                        break
+                time.sleep(0.1)
+            yield port
+        finally:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+            log.close()
+
+
+def bench_pty_site(seconds: float) -> dict[str, object]:
+    link = os.path.join(tempfile.mkdtemp(), "ttyBENCH")
+    emu = _emulator(DeviceConfig(rate_hz=RATE_HZ), link=link)
+    try:
+        with real_site(f"serial:{link}"):
+            deadline = time.monotonic() + 30.0
+            while emu.stats.forces < 100 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            rtts = _measure(emu, seconds)
+    finally:
+        emu.stop()
+    return {"site": "cohaptic site --device serial:PTY", "round_trip_ms": _ms(rtts)}
 
 
 # --------------------------------------------------------------------------- websocket
@@ -110,44 +186,60 @@ async def _standin_site(port_box: list[int], stop: asyncio.Event) -> None:
         await stop.wait()
 
 
-async def _bench_ws_standin(seconds: float) -> dict[str, object]:
+async def _run_client(url: str, seconds: float) -> dict[str, object]:
     from client_sim.hand_client import ClientOptions, HandClient
 
+    client = HandClient(ClientOptions(site_url=url, token=TOKEN, behaviour="hold", rate_hz=RATE_HZ,
+                                      record_round_trips=True, duration_s=seconds + WARM_UP_S))
+    stats = await client.run()
+    skip = int(WARM_UP_S * RATE_HZ * len(stats.round_trips_s) / max(1, stats.samples_sent))
+    return {"round_trip_ms": _ms(stats.round_trips_s[skip:]),
+            "samples_per_s": stats.samples_sent / (seconds + WARM_UP_S),
+            "held_back_per_s": stats.samples_skipped / (seconds + WARM_UP_S),
+            "forces_per_s": stats.forces_received / (seconds + WARM_UP_S)}
+
+
+async def _bench_ws_standin(seconds: float) -> dict[str, object]:
     stop, port_box = asyncio.Event(), []
     site = asyncio.create_task(_standin_site(port_box, stop))
     while not port_box:
         await asyncio.sleep(0.01)
-    client = HandClient(ClientOptions(site_url=f"ws://127.0.0.1:{port_box[0]}/ws/device", token="x",
-                                      behaviour="hold", rate_hz=RATE_HZ, record_round_trips=True,
-                                      duration_s=seconds + 0.5))
-    stats = await client.run()
+    result = await _run_client(f"ws://127.0.0.1:{port_box[0]}/ws/device", seconds)
     stop.set()
     await site
-    rtts = stats.round_trips_s[int(0.5 * RATE_HZ):]
-    return {"site": "stand-in (no server.commands.site yet)",
-            "round_trip_ms": {k: (v * 1e3 if k != "n" else v) for k, v in percentiles(rtts).items()},
-            "samples_per_s": stats.samples_sent / (seconds + 0.5)}
+    return {"site": "in-process stand-in answering at 1 kHz", **result}
 
 
 def bench_ws(seconds: float) -> dict[str, object]:
-    return asyncio.run(_bench_ws_standin(seconds))
+    with real_site("ws") as port:
+        result = asyncio.run(_run_client(f"ws://127.0.0.1:{port}/ws/device", seconds))
+    return {"site": "cohaptic site --device ws", **result}
+
+
+def _load() -> dict[str, float]:
+    one, five, _ = os.getloadavg()
+    return {"loadavg_1min": one, "loadavg_5min": five, "cpus": os.cpu_count() or 0}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=5.0)
     args = ap.parse_args(argv)
-    results: dict[str, object] = {"rate_hz": RATE_HZ, "seconds": args.seconds}
-    for protocol in ("binary", "text"):
-        r = bench_pty(protocol, args.seconds)
-        results[f"pty_{protocol}"] = r
+    results: dict[str, object] = {"rate_hz": RATE_HZ, "seconds": args.seconds, "load_before": _load()}
+    runs = [(f"pty_{p}", lambda p=p: bench_pty(p, args.seconds)) for p in ("binary", "text")]
+    runs += [("pty_site", lambda: bench_pty_site(args.seconds)),
+             ("ws_standin", lambda: asyncio.run(_bench_ws_standin(args.seconds))),
+             ("ws", lambda: bench_ws(args.seconds))]
+    for name, run in runs:
+        r = run()
+        results[name] = r
         rt = r["round_trip_ms"]
-        print(f"pty {protocol:6s}: round trip p50 {rt['p50']:.3f} ms  p99 {rt['p99']:.3f} ms  "
-              f"(n={rt['n']}, rx {r['rx_hz']:.0f} Hz)")
-    r = bench_ws(args.seconds)
-    results["ws"] = r
-    rt = r["round_trip_ms"]
-    print(f"ws        : round trip p50 {rt['p50']:.3f} ms  p99 {rt['p99']:.3f} ms  (n={rt['n']}, {r['site']})")
+        extra = f", {r['site']}" if "site" in r else ""
+        print(f"{name:11s}: device-to-force round trip p50 {rt['p50']:7.3f} ms  p99 {rt['p99']:8.3f} ms"
+              f"  (n={rt['n']}{extra})", flush=True)
+    results["load_after"] = _load()
+    print(f"load average: {results['load_before']['loadavg_1min']:.1f} before, "
+          f"{results['load_after']['loadavg_1min']:.1f} after, on {os.cpu_count()} CPUs")
     write_report("devices", results)
     return 0
 
