@@ -112,29 +112,35 @@ class Simulator:
         self._prev_cmd: dict[int, HandCommand] = {i: HandCommand(start[i]) for i in ids}
         self._prev_force: dict[int, tuple[float, float, float]] = {i: ZERO3 for i in ids}
         self.aborted = ""
+        self._members = [
+            (i, self.sites[i], self.hands[i], self.behaviours[i],
+             {j: self.channels[(i, j)] for j in self.sites[i].peer_ids})
+            for i in ids
+        ]
 
     def step(self) -> None:
         k = self.tick
-        t = k * self.dt
         inflight = self._inflight
+        sites = self.sites
         while inflight and inflight[0][0] <= k:
             _, _, dest, pkt = heapq.heappop(inflight)
-            self.sites[dest].receive(pkt)
-        for i, site in self.sites.items():
-            hand = self.hands[i]
-            site.set_hip(hand.position, hand.velocity)
+            sites[dest].receive(pkt)
+        # Each site's HIP already holds its hand at tick k (set at the end of tick k-1,
+        # or by the constructor for k = 0).
+        for i, site, hand, behaviour, channels in self._members:
             for dest, pkt in site.step():
-                for arrival in self.channels[(i, dest)].transmit(k):
+                for arrival in channels[dest].transmit(k):
                     self._order += 1
                     heapq.heappush(inflight, (arrival, self._order, dest, pkt))
-        for i, hand in self.hands.items():
-            hand.step(self._prev_cmd[i], self._prev_force[i])
-            self._prev_cmd[i] = self.behaviours[i].command(t)
-            site = self.sites[i]
+        t = k * self.dt
+        prev_cmd, prev_force = self._prev_cmd, self._prev_force
+        for i, site, hand, behaviour, _ in self._members:
+            hand.step(prev_cmd[i], prev_force[i])
+            prev_cmd[i] = behaviour.command(t)
             uf = site.user_force
-            self._prev_force[i] = (uf[0], uf[1], uf[2])
+            prev_force[i] = (uf[0], uf[1], uf[2])
             site.set_hip(hand.position, hand.velocity)   # the site's state, all at k+1
-        self.tick += 1
+        self.tick = k + 1
 
     def diverged(self) -> str:
         """Non-empty reason if the state is no longer physical (stop the run cleanly)."""
