@@ -12,7 +12,8 @@ import struct
 
 import pytest
 
-from server.bridge.bridge import BridgeConfigError, GarbageMeter, backoff_delay_s, peer_url
+from server.bridge.bridge import BridgeConfigError, GarbageMeter, backoff_delay_s, \
+    next_horizon_s, peer_url
 from server.bridge.emulation import (NETWORK_PROFILES, LinkEmulator, LinkImpairment,
                                      impairment_for)
 from server.bridge.frames import HEADER_SIZE, PACKET_FRAME_SIZE, decode_packet_frame, \
@@ -269,3 +270,24 @@ def test_emulator_releases_in_due_order_and_drops_after_close():
     # in order of due time (the submission instants differ by well under a millisecond)
     assert all(expected[a] <= expected[b] + 1e-3 for a, b in zip(released, released[1:]))
     assert em.released == 30 and em.in_flight == 0
+
+
+def test_rtt_median_ignores_a_spike():
+    st = LinkStats()
+    for rtt in (0.080, 0.081, 0.500, 0.079, 0.080):
+        st.on_rtt(rtt)
+    assert st.rtt_median_s == 0.080
+    st.on_rtt(0.082)
+    assert st.rtt_median_s == pytest.approx(0.0805)   # even count: mean of the middle two
+
+
+def test_horizon_slews_toward_the_measured_delay_and_is_clamped():
+    # 10 ms/s: from 88 ms toward 95 ms in 0.1 s steps, 1 ms per step, then it stays
+    h, seen = 0.088, []
+    for _ in range(10):
+        h = next_horizon_s(h, 0.095, 0.1)
+        seen.append(round(h * 1e3, 9))
+    assert seen == [89.0, 90.0, 91.0, 92.0, 93.0, 94.0, 95.0, 95.0, 95.0, 95.0]
+    assert next_horizon_s(0.088, 20.0, 0.1) == pytest.approx(0.089)   # a stall's burst
+    assert next_horizon_s(0.999, 20.0, 1.0) == 1.0                    # never beyond 1 s
+    assert next_horizon_s(0.001, -5.0, 1.0) == 0.0                    # never negative

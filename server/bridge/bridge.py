@@ -14,10 +14,16 @@ lower ids, so each pair has exactly one websocket; a newer connection from the s
 replaces an older one (a peer that restarted before its old socket timed out). Dialing
 retries with capped exponential backoff (0.2 s doubling to 5 s, ±20 % jitter) forever.
 
-Delay-aware prediction (thesis 9.2): the smoothed one-way delay of each link (RTT/2) is
-fed to :meth:`SiteRuntime.set_prediction_horizon` so the predictor (eq 5.5) looks ahead by
-the delay the link actually has, not only the configured one. Only a sane estimate is
-used (finite, at least a few samples), clamped to [0, 1] s.
+Delay-aware prediction (thesis 9.2): the measured one-way delay of each link (half the
+median RTT of the last second) is fed to :meth:`SiteRuntime.set_prediction_horizon` so
+the predictor (eq 5.5) looks ahead by the delay the link actually has, not only the
+configured one. The horizon starts at the configured delay and moves toward the measured
+one at most :data:`HORIZON_SLEW_S_PER_S` (10 ms per second), clamped to [0, 1] s, and it
+is held for :data:`STALL_HOLD_S` after this process stalled (its own timers late): a
+predictor that looks too far ahead destabilises the coupled copies quickly (with the
+three-user gains, 40 ms too far diverges in simulation), and a stalled event loop inflates
+every RTT sample it was sitting on. Only sane estimates count (finite, ≥ 0, at least
+:data:`MIN_RTT_SAMPLES` samples).
 
 Live session changes (scheme, gains) are flooded as JSON ``session`` control frames; each
 announcement carries an id, so it is applied once and forwarded once per site whatever the
@@ -49,7 +55,8 @@ from .handshake import CLOSE_POLICY_VIOLATION, Refusal, check_accept, check_hell
     encode_accept, encode_hello, encode_refuse, parse_control
 from .link_stats import LinkStats
 
-__all__ = ["PeerBridge", "BridgeConfigError", "GarbageMeter", "backoff_delay_s", "peer_url"]
+__all__ = ["PeerBridge", "BridgeConfigError", "GarbageMeter", "backoff_delay_s", "peer_url",
+           "next_horizon_s"]
 
 log = logging.getLogger("cohaptic.bridge")
 
@@ -59,6 +66,9 @@ MAINTENANCE_PERIOD_S = 0.1      # horizon updates and idle checks
 MIN_RTT_SAMPLES = 8             # before the measured delay may drive the predictor
 MAX_HORIZON_S = 1.0
 HORIZON_DEADBAND_S = 0.25e-3    # don't post a new horizon for less than this change
+HORIZON_SLEW_S_PER_S = 0.010    # the horizon moves at most 10 ms per second
+STALL_S = 0.1                   # maintenance this late: the event loop stalled
+STALL_HOLD_S = 2.0              # then hold the horizons while the polluted samples age out
 SEND_QUEUE_FRAMES = 512         # per link; a full queue drops (and counts) the frame
 BACKOFF_INITIAL_S, BACKOFF_CAP_S, BACKOFF_JITTER = 0.2, 5.0, 0.2
 GARBAGE_LIMIT, GARBAGE_LEAK_PER_S = 10.0, 1.0
@@ -85,6 +95,16 @@ def peer_url(url: str) -> str:
         raise BridgeConfigError(f"peer URL {url!r} must start with ws:// or wss://")
     url = url.rstrip("/")
     return url if url.endswith("/ws/peer") else url + "/ws/peer"
+
+
+def next_horizon_s(current_s: float, target_s: float, dt_s: float, *,
+                   slew_s_per_s: float = HORIZON_SLEW_S_PER_S,
+                   max_s: float = MAX_HORIZON_S) -> float:
+    """One slew-limited step of the prediction horizon toward the measured delay, in
+    ``[0, max_s]``: the horizon changes by at most ``slew_s_per_s · dt_s``."""
+    step = slew_s_per_s * max(dt_s, 0.0)
+    h = current_s + min(step, max(-step, target_s - current_s))
+    return min(max_s, max(0.0, h))
 
 
 class GarbageMeter:
@@ -264,6 +284,7 @@ class PeerBridge:
         self._boot = secrets.token_hex(4)
         self._announcements = 0
         self._seen: deque[str] = deque(maxlen=_SEEN_ANNOUNCEMENTS)
+        self.stalls = 0
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -577,9 +598,17 @@ class PeerBridge:
 
     # ------------------------------------------------------------------ upkeep
     async def _maintain(self) -> None:
+        last = time.monotonic()
+        hold_until = 0.0
         while not self._stopping:
             await asyncio.sleep(MAINTENANCE_PERIOD_S)
             now = time.monotonic()
+            dt, last = now - last, now
+            if dt > MAINTENANCE_PERIOD_S + STALL_S:
+                hold_until = now + STALL_HOLD_S
+                self.stalls += 1
+                log.warning("site %d: event loop stalled %.0f ms; holding prediction horizons",
+                            self.site_id, (dt - MAINTENANCE_PERIOD_S) * 1e3)
             for link in self._links.values():
                 if link.sock is None:
                     continue
@@ -590,15 +619,19 @@ class PeerBridge:
                     link.last_error = "idle: no frame for %.1f s" % (now - since)
                     await link.sock.close(CLOSE_GOING_AWAY, "idle")
                     continue
-                self._update_horizon(link)
+                if now >= hold_until:
+                    self._update_horizon(link, min(dt, 2 * MAINTENANCE_PERIOD_S))
 
-    def _update_horizon(self, link: _Link) -> None:
+    def _update_horizon(self, link: _Link, dt_s: float) -> None:
         """Delay-aware prediction: the horizon follows the measured one-way delay."""
         st = link.stats
-        d = st.one_way_delay_s
-        if st.rtt_samples < MIN_RTT_SAMPLES or not math.isfinite(d) or d < 0.0:
+        target = st.rtt_median_s / 2.0
+        if st.rtt_samples < MIN_RTT_SAMPLES or not math.isfinite(target) or target < 0.0:
             return
-        h = min(d, MAX_HORIZON_S)
+        current = link.horizon_s
+        if current is None:
+            current = self.runtime.session.one_way_delay_s(self.site_id, link.peer_id)
+        h = next_horizon_s(current, target, dt_s)
         if link.horizon_s is None or abs(h - link.horizon_s) >= HORIZON_DEADBAND_S:
             self.runtime.set_prediction_horizon(link.peer_id, h)
             link.horizon_s = h
@@ -627,6 +660,7 @@ class PeerBridge:
                 "reordered": s["reordered"] if s else 0, "horizon_ms": horizon * 1e3,
                 "horizon_measured": link.horizon_s is not None,
                 "rtt_last_ms": ms("rtt_last_s"), "rtt_min_ms": ms("rtt_min_s"),
+                "rtt_median_ms": ms("rtt_median_s"),
                 "duplicates": s["duplicates"] if s else 0, "received": s["received"] if s else 0,
                 "role": "dial" if link.url else ("accept" if pid < self.site_id else "none"),
                 "url": link.url, "connects": link.connects, "last_error": link.last_error,
@@ -637,3 +671,16 @@ class PeerBridge:
                 "rejected": dict(link.rejected),
             })
         return out
+
+    def metrics(self) -> dict[str, Any]:
+        """Bridge counters for ``GET /api/metrics``: per peer, what was sent, dropped,
+        emulated and rejected; and how often this process's event loop stalled."""
+        return {"event_loop_stalls": self.stalls, "peers": {
+            str(pid): {
+                "connected": link.connected, "connects": link.connects,
+                "tx_frames": link.tx_frames, "tx_unconnected": link.tx_unconnected,
+                "tx_queue_full": link.tx_queue_full, "rejected": dict(link.rejected),
+                "emulation": link.emulator.stats() if link.emulator else None,
+            }
+            for pid, link in self._links.items()
+        }}

@@ -12,6 +12,8 @@ delay estimation), pure: every time is passed in, so the numbers can be checked 
   ``lost = expected − received`` (duplicates not counted as received), as a fraction.
 - **Reordering**: frames that arrive after a higher sequence number did.
 - **Receive rate**: arrivals in the last ``window_s``, divided by ``window_s``.
+- **Median RTT** of the last :data:`RTT_MEDIAN_SAMPLES` samples: robust to the scheduling
+  spikes of a loaded machine, which the EWMA follows for a while.
 
 Sequence numbers are the bridge's per-connection u32 counters; a new connection starts a
 new :class:`LinkStats`, so a restarted peer is not counted as a huge gap.
@@ -22,12 +24,14 @@ from __future__ import annotations
 import math
 from collections import deque
 
-__all__ = ["LinkStats", "JITTER_GAIN", "SRTT_GAIN", "DELAY_GAIN", "MAX_SANE_RTT_S"]
+__all__ = ["LinkStats", "JITTER_GAIN", "SRTT_GAIN", "DELAY_GAIN", "MAX_SANE_RTT_S",
+           "RTT_MEDIAN_SAMPLES"]
 
 JITTER_GAIN = 1.0 / 16.0     # RFC 3550 §6.4.1
 SRTT_GAIN = 1.0 / 8.0        # RFC 6298 §2
 DELAY_GAIN = 1.0 / 32.0      # slower: the prediction horizon follows this
 MAX_SANE_RTT_S = 10.0        # an echo further back than this is corrupt or from another life
+RTT_MEDIAN_SAMPLES = 125     # about a second of packets at 125 Hz
 _DUPLICATE_MEMORY = 1024     # sequence numbers remembered to tell duplicates from reordering
 
 
@@ -38,7 +42,7 @@ class LinkStats:
         "window_s", "received", "duplicates", "reordered", "first_seq", "highest_seq",
         "jitter_s", "_last_arrival_s", "_last_send_s", "_arrivals", "_recent", "_recent_set",
         "rtt_samples", "rtt_last_s", "rtt_min_s", "srtt_s", "one_way_delay_s",
-        "rejected_rtt", "last_arrival_s",
+        "rejected_rtt", "last_arrival_s", "_rtts",
     )
 
     def __init__(self, *, window_s: float = 1.0) -> None:
@@ -61,6 +65,7 @@ class LinkStats:
         self.one_way_delay_s = math.nan
         self.rejected_rtt = 0
         self.last_arrival_s = math.nan
+        self._rtts: deque[float] = deque(maxlen=RTT_MEDIAN_SAMPLES)
 
     # ------------------------------------------------------------------ arrivals
     def on_frame(self, seq: int, send_time_s: float, arrival_s: float) -> str:
@@ -109,6 +114,7 @@ class LinkStats:
         self.rtt_samples += 1
         self.rtt_last_s = rtt_s
         self.rtt_min_s = min(self.rtt_min_s, rtt_s)
+        self._rtts.append(rtt_s)
         if self.rtt_samples == 1:
             self.srtt_s = rtt_s
             self.one_way_delay_s = rtt_s / 2.0
@@ -118,6 +124,16 @@ class LinkStats:
         return True
 
     # ------------------------------------------------------------------ reads
+    @property
+    def rtt_median_s(self) -> float:
+        """Median of the recent RTT samples (NaN before the first)."""
+        if not self._rtts:
+            return math.nan
+        ordered = sorted(self._rtts)
+        n = len(ordered)
+        mid = n // 2
+        return ordered[mid] if n % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
+
     @property
     def expected(self) -> int:
         if self.first_seq is None or self.highest_seq is None:
@@ -147,7 +163,8 @@ class LinkStats:
 
         return {
             "rtt_s": known(self.srtt_s), "rtt_last_s": known(self.rtt_last_s),
-            "rtt_min_s": known(self.rtt_min_s), "one_way_delay_s": known(self.one_way_delay_s),
+            "rtt_min_s": known(self.rtt_min_s), "rtt_median_s": known(self.rtt_median_s),
+            "one_way_delay_s": known(self.one_way_delay_s),
             "jitter_s": self.jitter_s if self.received > 1 else None,
             "loss": self.loss, "lost": self.lost, "received": self.received,
             "duplicates": self.duplicates, "reordered": self.reordered,
