@@ -26,7 +26,8 @@ from typing import Any, Iterator, Sequence
 
 import httpx
 
-__all__ = ["free_port", "SiteProcess", "start_site", "site_process", "REPO", "TOKEN"]
+__all__ = ["free_port", "SiteProcess", "start_site", "site_process", "loop_clock", "pid_alive",
+           "REPO", "TOKEN"]
 
 REPO = Path(__file__).resolve().parents[1]
 TOKEN = "test-token-0123456789"
@@ -143,6 +144,13 @@ def site_process(tmp_path: Path, **kw: Any) -> Iterator[SiteProcess]:
         yield sp
     finally:
         sp.stop()
+
+
+def loop_clock(site: SiteProcess) -> tuple[int, float]:
+    """(tick, CLOCK_MONOTONIC time the loop published it): the loop's own counter and
+    timestamp, so a slow HTTP answer on a busy machine does not bias a measured rate."""
+    loop = site.get("/api/metrics")["loop"]
+    return loop["ticks"], loop["published_monotonic_s"]
 
 
 def pid_alive(pid: int) -> bool:

@@ -17,7 +17,7 @@ from server.devices.ws_protocol import encode_hello, encode_sample, parse_site_m
 from server.engine import load_session, parse_session
 from server.engine.trace import trace_columns
 from server.site.session_control import validate_gain_change
-from tests.site_helpers import TOKEN, site_process
+from tests.site_helpers import TOKEN, loop_clock, site_process
 
 SESSION = "two-user-prediction"
 DEVICE_MAX_N = 2.0
@@ -68,9 +68,9 @@ def test_state_has_box_avatars_forces_and_every_peer(site):
 
 def test_loop_runs_at_1khz(site):
     """The issue's requirement: loop rate >= 990 Hz, from the loop's own tick counter."""
-    a, ta = site.get("/api/state")["tick"], time.monotonic()
+    a, ta = loop_clock(site)
     time.sleep(2.0)
-    b, tb = site.get("/api/state")["tick"], time.monotonic()
+    b, tb = loop_clock(site)
     rate = (b - a) / (tb - ta)
     assert rate >= 990.0, rate
     assert rate <= 1010.0, rate          # fixed Tc on absolute deadlines: no fast-forward

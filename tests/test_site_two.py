@@ -10,15 +10,15 @@ import time
 import pytest
 
 from server.engine import load_session, parse_session
-from tests.site_helpers import free_port, pid_alive, site_process, start_site
+from tests.site_helpers import free_port, loop_clock, pid_alive, site_process, start_site
 
 SESSION = "two-user-prediction"
 
 
 def _tick_rate(sites, seconds: float = 2.0) -> list[float]:
-    a = [(s.get("/api/state")["tick"], time.monotonic()) for s in sites]
+    a = [loop_clock(s) for s in sites]
     time.sleep(seconds)
-    b = [(s.get("/api/state")["tick"], time.monotonic()) for s in sites]
+    b = [loop_clock(s) for s in sites]
     return [(kb - ka) / (tb - ta) for (ka, ta), (kb, tb) in zip(a, b)]
 
 

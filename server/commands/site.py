@@ -11,7 +11,9 @@ the bridge and the loop process, in that order.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
+import os
 import signal
 import socket
 import sys
@@ -89,6 +91,23 @@ def _check_port(host: str, port: int, what: str) -> None:
             raise CohapticError(f"cannot listen on {host}:{port} ({what}): {exc.strerror}") from None
 
 
+def _spin_s() -> float:
+    """The loop's busy-wait before each deadline: ``COHAPTIC_LOOP_SPIN_US`` (a tuning
+    knob for benchmarks; default 200 µs)."""
+    from ..site.loop import DEFAULT_SPIN_S
+
+    raw = os.environ.get("COHAPTIC_LOOP_SPIN_US")
+    if raw is None:
+        return DEFAULT_SPIN_S
+    try:
+        us = float(raw)
+    except ValueError:
+        raise CohapticError(f"COHAPTIC_LOOP_SPIN_US={raw!r} is not a number") from None
+    if not 0.0 <= us <= 1000.0:
+        raise CohapticError(f"COHAPTIC_LOOP_SPIN_US={raw!r}: must be in [0, 1000] µs")
+    return us * 1e-6
+
+
 def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
                  on_session_change: Any) -> Any:
     try:
@@ -117,6 +136,7 @@ def _make_viewer(runtime: Any, host: str, port: int, control: Any) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    faulthandler.register(signal.SIGUSR1, all_threads=True)   # kill -USR1 <pid>: dump stacks
     import uvicorn
 
     from ..engine import load_session
@@ -138,7 +158,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_viewer:
         _check_port(args.viewer_host, viewer_port, "--viewer-port")
 
-    runtime = SiteRuntime(session, args.site, device=device, realtime=args.realtime)
+    runtime = SiteRuntime(session, args.site, device=device, realtime=args.realtime,
+                          spin_s=_spin_s())
     ctx = SiteContext(runtime=runtime, token=token)
     ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
     ctx.bridge = runtime.bridge = _make_bridge(runtime, peers, token, args.emulate_links,

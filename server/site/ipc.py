@@ -277,8 +277,8 @@ def _attach(name: str) -> shared_memory.SharedMemory:
 STAT_NAMES = (
     "wall_s", "rate_hz", "late_ticks", "resyncs",
     "lateness_p50_ms", "lateness_p99_ms", "lateness_p999_ms", "lateness_max_ms",
-    "total_p50_ms", "total_p99_ms", "total_p999_ms", "total_max_ms", "total_late_ticks",
-    "step_p99_ms", "realtime",
+    "total_p50_ms", "total_p99_ms", "total_p999_ms", "total_max_ms", "total_late_ticks", "total_ticks",
+    "step_p99_ms", "realtime", "nice",
     "device_attached", "device_age_s", "device_scale", "device_max_force_n",
     "device_fx_n", "device_fy_n", "device_fz_n", "device_clamped", "device_samples",
     "peer_packets", "peer_not_newer", "ipc_dropped", "ipc_bad", "session_errors",

@@ -4,7 +4,9 @@ Why a process: a loop thread that shares the GIL with the web servers misses mos
 deadlines (measured for the issue), so the loop owns a process and talks to the main
 process only through :mod:`server.site.ipc`, which never blocks it.
 
-Each tick k (deadline ``t0 + k·Tc``; sleep until ~``spin_s`` before it, then spin):
+Each tick k (deadline ``t0 + k·Tc``; sleep until shortly before it, then spin; the spin
+adapts to the p95 of the sleep's recent overshoot, at most ``spin_s``, so a quiet
+machine does not burn a fifth of a core spinning):
 
 1. drain the inbound messages without waiting (peer packets, device samples, commands);
 2. set the HIP sample for tick k (websocket/serial device, viewer hand or simulated user)
@@ -16,8 +18,10 @@ Each tick k (deadline ``t0 + k·Tc``; sleep until ~``spin_s`` before it, then sp
 
 Lateness (wake time − deadline) is summarised per window of 1000 ticks and since the
 start; the statistics are computed in the slack after a tick, never before its work.
-If the loop falls more than :data:`RESYNC_S` behind (a suspended process), it re-bases
-its deadlines rather than stepping a burst of catch-up ticks, and counts a resync.
+A loop that was held up steps its missed ticks back to back (each counted late), so the
+site's clock ``tick × Tc`` keeps to the wall clock its peers measure delays against; only
+beyond :data:`RESYNC_S` behind (a suspended process) does it re-base its deadlines
+instead, and count a resync.
 """
 
 from __future__ import annotations
@@ -49,13 +53,16 @@ __all__ = ["LoopConfig", "run_loop", "HapticLoop", "LatenessStats", "STALE_AFTER
 
 STALE_AFTER_S = 0.020       # device data older than this: force ramps to zero ...
 RAMP_S = 0.020              # ... over this long (server.devices.force_safety)
-RESYNC_S = 0.100            # further behind than this: re-base the deadlines
-DEFAULT_SPIN_S = 0.0002     # busy-wait the last 200 µs before a deadline
+RESYNC_S = 1.0              # further behind than this: re-base the deadlines
+DEFAULT_SPIN_S = 0.0002     # busy-wait at most the last 200 µs before a deadline
 WINDOW_TICKS = 1000
 LATE_S = 0.001              # a tick this late counts as late
 _HIST_BIN_S = 1e-5          # since-start lateness histogram: 10 µs bins ...
 _HIST_BINS = 5000           # ... up to 50 ms (then one overflow bin)
 _MAX_MESSAGES_PER_TICK = 256
+_SPIN_STEP_S = 2e-6         # adaptive spin: quantile estimator step ...
+_SPIN_MIN_S = 2e-5          # ... floor ...
+_SPIN_MARGIN_S = 1e-5       # ... and margin over the p95 sleep overshoot
 _VELOCITY_CUTOFF_HZ = 40.0  # low-pass of a differentiated device velocity
 
 
@@ -83,9 +90,15 @@ def rest_position(session: Session, site_id: int) -> tuple[float, float, float]:
 
 # ---------------------------------------------------------------- timing statistics
 class LatenessStats:
-    """Per-window (sorted samples) and since-start (10 µs histogram) lateness summary."""
+    """Per-window (sorted samples) and since-start (10 µs histogram) lateness summary.
 
-    def __init__(self) -> None:
+    The since-start totals skip the first ``warmup_windows`` windows (process start-up:
+    imports, page faults), so they describe the loop in its steady state.
+    """
+
+    def __init__(self, warmup_windows: int = 1) -> None:
+        self.warmup_windows = warmup_windows
+        self.windows = 0
         self.window = [0.0] * WINDOW_TICKS
         self.work = [0.0] * WINDOW_TICKS
         self.n = 0
@@ -100,6 +113,8 @@ class LatenessStats:
         self.window[self.n] = lateness_s
         self.work[self.n] = work_s
         self.n += 1
+        if self.windows < self.warmup_windows:
+            return self.n == WINDOW_TICKS
         b = int(lateness_s / _HIST_BIN_S)
         self.hist[b if 0 <= b < _HIST_BINS else (_HIST_BINS if b >= 0 else 0)] += 1
         if lateness_s > self.total_max_s:
@@ -115,8 +130,11 @@ class LatenessStats:
         elapsed = now - self.window_started
         cum = np.cumsum(self.hist)
         total = int(cum[-1])
+        self.windows += 1
 
         def q(p: float) -> float:
+            if total == 0:
+                return 0.0
             k = int(np.searchsorted(cum, p * total, side="left"))
             return (k + 1) * _HIST_BIN_S * 1e3     # upper edge of the bin, ms
 
@@ -130,6 +148,7 @@ class LatenessStats:
             "total_p50_ms": q(0.5), "total_p99_ms": q(0.99), "total_p999_ms": q(0.999),
             "total_max_ms": self.total_max_s * 1e3,
             "total_late_ticks": float(self.total_late),
+            "total_ticks": float(total),
             "step_p99_ms": work[min(n - 1, int(0.99 * n))] * 1e3,
         }
         self.n = 0
@@ -157,6 +176,7 @@ class HapticLoop:
         self.counters = {"peer_packets": 0, "peer_not_newer": 0, "ipc_bad": 0, "session_errors": 0,
                          "resyncs": 0, "device_samples": 0, "device_clamped": 0}
         self.realtime = False
+        self.nice = os.getpriority(os.PRIO_PROCESS, 0)
         self.recording = False
         self.running = True
         # device state (websocket / serial)
@@ -379,23 +399,24 @@ class HapticLoop:
             self.channel.send(ipc.encode_force(self.sample_seq, self.sample_t_s, f))
 
     def stat_values(self, now_wall: float) -> list[float]:
-        s, c = self.stats.summary, self.counters
+        """The loop's statistics in :data:`ipc.STAT_NAMES` order."""
+        c = self.counters
         age = time.monotonic() - self.sample_rx_s
-        return [
-            now_wall, s.get("rate_hz", 0.0), s.get("late_ticks", 0.0), float(c["resyncs"]),
-            s.get("lateness_p50_ms", 0.0), s.get("lateness_p99_ms", 0.0),
-            s.get("lateness_p999_ms", 0.0), s.get("lateness_max_ms", 0.0),
-            s.get("total_p50_ms", 0.0), s.get("total_p99_ms", 0.0), s.get("total_p999_ms", 0.0),
-            s.get("total_max_ms", 0.0), s.get("total_late_ticks", 0.0), s.get("step_p99_ms", 0.0),
-            float(self.realtime),
-            float(self.device_attached), age if math.isfinite(age) else -1.0, self.device_scale,
-            self.device_max_force_n, *self.device_force, float(c["device_clamped"]),
-            float(c["device_samples"]),
-            float(c["peer_packets"]), float(c["peer_not_newer"]), float(self.channel.dropped),
-            float(c["ipc_bad"]), float(c["session_errors"]),
-            float(self.recording), float(self.browser_hand is not None),
-            float(self.sim.index) if self.sim is not None else -1.0,
-        ]
+        d = dict(self.stats.summary)
+        d.update(
+            wall_s=now_wall, resyncs=c["resyncs"], realtime=self.realtime,
+            device_attached=self.device_attached, device_age_s=age if math.isfinite(age) else -1.0,
+            device_scale=self.device_scale, device_max_force_n=self.device_max_force_n,
+            device_fx_n=self.device_force[0], device_fy_n=self.device_force[1],
+            device_fz_n=self.device_force[2], device_clamped=c["device_clamped"],
+            device_samples=c["device_samples"], peer_packets=c["peer_packets"],
+            peer_not_newer=c["peer_not_newer"], ipc_dropped=self.channel.dropped,
+            ipc_bad=c["ipc_bad"], session_errors=c["session_errors"], recording=self.recording,
+            nice=self.nice,
+            browser_hand=self.browser_hand is not None,
+            sim_scenario=self.sim.index if self.sim is not None else -1,
+        )
+        return [float(d.get(name, 0.0)) for name in ipc.STAT_NAMES]
 
     def publish(self, now_wall: float) -> None:
         values = self.layout.values(self.site, self.stat_values(now_wall))
@@ -403,7 +424,8 @@ class HapticLoop:
 
     def run(self) -> None:
         """Absolute deadlines at Tc: sleep, spin the last ``spin_s``, tick, publish."""
-        dt, spin = self.dt, self.config.spin_s
+        dt, spin_max = self.dt, self.config.spin_s
+        spin = q95 = spin_max
         clock, sleep = time.perf_counter, time.sleep
         self.publish(clock())
         t0 = clock() + dt
@@ -415,6 +437,13 @@ class HapticLoop:
             wait = deadline - clock()
             if wait > spin:
                 sleep(wait - spin)
+                # running p95 of the sleep's overshoot (a stochastic quantile estimate):
+                # spin just that long, so a quiet machine spins little and a busy one
+                # up to spin_s
+                over = clock() - (deadline - spin)
+                q95 += _SPIN_STEP_S * (0.95 if over > q95 else -0.05)
+                q95 = min(spin_max, max(_SPIN_MIN_S, q95))
+                spin = min(spin_max, q95 + _SPIN_MARGIN_S)
             while clock() < deadline:
                 pass
             woke = clock()
