@@ -1,0 +1,264 @@
+"""``cohaptic demo``: the three-user session as three site processes on this machine.
+
+Each site is a real ``cohaptic site`` (its own haptic loop process, REST API, peer bridge
+and, unless ``--headless``, its viewer) with a simulated user acting out the scenarios in
+a loop (``--device sim``) and the thesis's delays applied to its outgoing peer packets in
+the application (``--emulate-links``: 176/80/112 ms round trips, Ch 8). They share a
+random session token kept in a private temporary file.
+
+Supervision is what this command is about: every child runs in its own process group, so
+stopping it also stops its loop process; on Ctrl-C, SIGTERM, SIGHUP, a child's death or
+the end of ``--duration-s``, each group gets SIGTERM, then SIGKILL if it has not exited
+within the grace period, and every child is waited for: no orphans. On Linux each child
+also asks the kernel for SIGTERM should the demo itself be killed (PR_SET_PDEATHSIG).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import importlib.util
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+from ..engine.errors import CohapticError
+
+__all__ = ["register", "run", "SiteCommand", "ProcessGroupSupervisor", "site_commands"]
+
+SESSION = "three-user"
+SITE_IDS = (1, 2, 3)
+HEALTH_TIMEOUT_S = 90.0
+STOP_GRACE_S = 8.0
+_PR_SET_PDEATHSIG = 1
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "demo", help="run the three-user session as three local sites with emulated links",
+        description="Start three `cohaptic site` processes for the three-user session "
+                    "(simulated users, link emulation at the thesis's delays), print their "
+                    "URLs, and stop them all cleanly on Ctrl-C or SIGTERM.")
+    p.add_argument("--headless", action="store_true", help="no 3-D viewers (--no-viewer)")
+    p.add_argument("--duration-s", type=float, default=None, metavar="D",
+                   help="stop after D seconds of running (default: until Ctrl-C)")
+    p.add_argument("--api-port-base", type=int, default=8001, metavar="P",
+                   help="site i serves its API on P + i - 1 (default 8001)")
+    p.add_argument("--viewer-port-base", type=int, default=8081, metavar="P",
+                   help="site i serves its viewer on P + i - 1 (default 8081)")
+    p.set_defaults(func=run)
+
+
+@dataclass(frozen=True)
+class SiteCommand:
+    site_id: int
+    api_port: int
+    viewer_port: int | None
+    argv: tuple[str, ...]
+
+    @property
+    def api_url(self) -> str:
+        return f"http://127.0.0.1:{self.api_port}"
+
+
+def site_commands(token_file: Path, api_base: int, viewer_base: int | None) -> list[SiteCommand]:
+    """The ``cohaptic site`` command lines of the three sites (full mesh, loopback)."""
+    out = []
+    for i in SITE_IDS:
+        api = api_base + i - 1
+        argv = [sys.executable, "-m", "server.cli", "site", "--session", SESSION,
+                "--site", str(i), "--api-port", str(api), "--device", "sim",
+                "--token-file", str(token_file), "--emulate-links"]
+        for j in SITE_IDS:
+            if j != i:
+                argv += ["--peer", f"{j}=ws://127.0.0.1:{api_base + j - 1}"]
+        viewer = viewer_base + i - 1 if viewer_base is not None else None
+        argv += ["--no-viewer"] if viewer is None else ["--viewer-port", str(viewer)]
+        out.append(SiteCommand(i, api, viewer, tuple(argv)))
+    return out
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM if the demo dies (Linux; best effort)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
+class ProcessGroupSupervisor:
+    """Children in their own process groups, stopped group-wide: TERM, wait, KILL, wait."""
+
+    def __init__(self, grace_s: float = STOP_GRACE_S) -> None:
+        self.grace_s = grace_s
+        self.children: list[tuple[str, subprocess.Popen[bytes]]] = []
+
+    def spawn(self, name: str, argv: Sequence[str], log_path: Path) -> subprocess.Popen[bytes]:
+        with open(log_path, "wb") as log:
+            proc = subprocess.Popen(list(argv), stdout=log, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, start_new_session=True,
+                                    preexec_fn=_die_with_parent,
+                                    env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.children.append((name, proc))
+        return proc
+
+    def exited(self) -> list[tuple[str, int]]:
+        """Children that have already exited, with their exit codes."""
+        return [(n, p.returncode) for n, p in self.children if p.poll() is not None]
+
+    @staticmethod
+    def _signal_group(proc: subprocess.Popen[bytes], sig: int) -> None:
+        try:
+            os.killpg(proc.pid, sig)      # pgid == pid: start_new_session
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    def stop(self) -> dict[str, int]:
+        """Stop every child and its group; returns exit codes by name."""
+        for _, proc in self.children:
+            self._signal_group(proc, signal.SIGTERM)
+        deadline = time.monotonic() + self.grace_s
+        for _, proc in self.children:
+            try:
+                proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for _, proc in self.children:
+            # the leader may be gone while members of its group linger: kill the group
+            self._signal_group(proc, signal.SIGKILL)
+            proc.wait()
+        return {n: p.returncode for n, p in self.children}
+
+
+def _check_free(port: int, what: str) -> None:
+    if not 0 < port < 65536:
+        raise CohapticError(f"{what} {port} is not a valid port")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise CohapticError(f"port {port} ({what}) is not free: {exc.strerror}") from None
+
+
+def _healthy(url: str) -> bool:
+    try:
+        with urllib.request.urlopen(url + "/api/health", timeout=1.0) as r:
+            return r.status == 200
+    except (urllib.error.URLError, OSError, ValueError):
+        return False
+
+
+def _tail(path: Path, lines: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return "(no log)"
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.duration_s is not None and not args.duration_s > 0:
+        raise CohapticError(f"--duration-s must be > 0, got {args.duration_s:g}")
+    headless = args.headless or importlib.util.find_spec("server.viewer") is None
+    for i in SITE_IDS:
+        _check_free(args.api_port_base + i - 1, f"API of site {i}")
+        if not headless:
+            _check_free(args.viewer_port_base + i - 1, f"viewer of site {i}")
+
+    stop = threading.Event()
+    why: list[str] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        why.append(signal.Signals(signum).name)
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    workdir = Path(tempfile.mkdtemp(prefix="cohaptic-demo-"))
+    token = secrets.token_urlsafe(24)
+    token_file = workdir / "token"
+    token_file.touch(mode=0o600)
+    token_file.write_text(token + "\n")
+    sites = site_commands(token_file, args.api_port_base,
+                          None if headless else args.viewer_port_base)
+    sup = ProcessGroupSupervisor()
+    code = 0
+    try:
+        for s in sites:
+            proc = sup.spawn(f"site {s.site_id}", s.argv, workdir / f"site{s.site_id}.log")
+            print(f"started site {s.site_id} (pid {proc.pid}), log {workdir}/site{s.site_id}.log")
+        sys.stdout.flush()
+        code = _wait_ready(sites, sup, stop, workdir)
+        if code == 0 and not stop.is_set():
+            _print_urls(sites, token, args.duration_s)
+            code = _run_until_stopped(sup, stop, args.duration_s, workdir)
+    finally:
+        codes = sup.stop()
+        token_file.unlink(missing_ok=True)
+        for s, h in previous.items():
+            signal.signal(s, h)
+    reason = why[0] if why else ("duration" if code == 0 else "failure")
+    print(f"demo stopped ({reason}); sites exited with "
+          + ", ".join(f"{n}: {c}" for n, c in codes.items()))
+    return code
+
+
+def _wait_ready(sites: list[SiteCommand], sup: ProcessGroupSupervisor, stop: threading.Event,
+                workdir: Path) -> int:
+    deadline = time.monotonic() + HEALTH_TIMEOUT_S
+    pending = {s.site_id: s for s in sites}
+    while pending and not stop.is_set():
+        dead = sup.exited()
+        if dead:
+            for name, rc in dead:
+                n = name.split()[-1]
+                print(f"{name} exited with {rc} during start:\n{_tail(workdir / f'site{n}.log')}",
+                      file=sys.stderr)
+            return 1
+        for sid, s in list(pending.items()):
+            if _healthy(s.api_url):
+                del pending[sid]
+        if time.monotonic() > deadline:
+            print(f"sites {sorted(pending)} not healthy within {HEALTH_TIMEOUT_S:g} s",
+                  file=sys.stderr)
+            return 1
+        stop.wait(0.2)
+    return 0
+
+
+def _print_urls(sites: list[SiteCommand], token: str, duration_s: float | None) -> None:
+    print("\ncohaptic demo: three-user session, links emulated at 176/80/112 ms round trip")
+    for s in sites:
+        print(f"  site {s.site_id}: dashboard {s.api_url}/   api {s.api_url}/api/state   "
+              f"docs {s.api_url}/docs" + (f"   viewer http://127.0.0.1:{s.viewer_port}/"
+                                           if s.viewer_port is not None else ""))
+    print(f"  token (for PUT /api/session/...): {token}")
+    print("ready: " + (f"stopping in {duration_s:g} s" if duration_s else "Ctrl-C stops all sites"))
+    sys.stdout.flush()
+
+
+def _run_until_stopped(sup: ProcessGroupSupervisor, stop: threading.Event,
+                       duration_s: float | None, workdir: Path) -> int:
+    end = time.monotonic() + duration_s if duration_s else None
+    while not stop.is_set():
+        dead = sup.exited()
+        if dead:
+            for name, rc in dead:
+                n = name.split()[-1]
+                print(f"{name} exited unexpectedly with {rc}:\n{_tail(workdir / f'site{n}.log')}",
+                      file=sys.stderr)
+            return 1
+        if end is not None and time.monotonic() >= end:
+            return 0
+        stop.wait(0.2)
+    return 0
