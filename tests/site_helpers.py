@@ -27,6 +27,7 @@ from typing import Any, Iterator, Sequence
 import httpx
 
 __all__ = ["free_port", "SiteProcess", "start_site", "site_process", "loop_clock", "pid_alive",
+           "wait_until",
            "REPO", "TOKEN"]
 
 REPO = Path(__file__).resolve().parents[1]
@@ -144,6 +145,14 @@ def site_process(tmp_path: Path, **kw: Any) -> Iterator[SiteProcess]:
         yield sp
     finally:
         sp.stop()
+
+
+def wait_until(predicate: Any, timeout_s: float, what: str, poll_s: float = 0.05) -> None:
+    """Poll ``predicate()`` until true; fail with ``what`` after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, what
+        time.sleep(poll_s)
 
 
 def loop_clock(site: SiteProcess) -> tuple[int, float]:

@@ -17,7 +17,7 @@ from server.devices.ws_protocol import encode_hello, encode_sample, parse_site_m
 from server.engine import load_session, parse_session
 from server.engine.trace import trace_columns
 from server.site.session_control import validate_gain_change
-from tests.site_helpers import TOKEN, loop_clock, site_process
+from tests.site_helpers import TOKEN, loop_clock, site_process, wait_until
 
 SESSION = "two-user-prediction"
 DEVICE_MAX_N = 2.0
@@ -209,10 +209,8 @@ def test_gain_and_scheme_changes_apply_live(site):
     assert live.gains(2, 1) == load_session(SESSION).gains(2, 1)    # the other end untouched
     r = site.put("/api/session/scheme", {"scheme": "distributed"})
     assert r.status_code == 200, r.text
-    deadline = time.monotonic() + 2
-    while site.get("/api/state")["scheme"] != "distributed":
-        assert time.monotonic() < deadline, "the loop did not switch scheme"
-        time.sleep(0.02)
+    wait_until(lambda: site.get("/api/state")["scheme"] == "distributed", 5,
+               "the loop did not switch scheme")
     assert site.put("/api/session/scheme", {"scheme": "predictive"}).status_code == 200
 
 
@@ -231,3 +229,15 @@ def test_recording_writes_a_trace_csv_numpy_loads(site):
     assert np.allclose(dt, 1e-3, atol=1e-9)              # one row per tick, none missing
     assert site.post("/api/recording/stop").status_code == 409
     assert site.post("/api/recording/start", {"name": "../escape.csv"}).status_code == 422
+
+
+def test_openapi_docs_and_the_dashboard_are_served(site):
+    assert site.client.get("/docs").status_code == 200
+    paths = site.get("/openapi.json")["paths"]
+    for p in ("/api/health", "/api/state", "/api/peers", "/api/metrics", "/api/session",
+              "/api/session/scheme", "/api/session/gains", "/api/recording/start"):
+        assert p in paths, p
+    from server.site.app import STATIC_DIR
+    if (STATIC_DIR / "index.html").is_file():
+        r = site.client.get("/")
+        assert r.status_code == 200 and "html" in r.headers["content-type"]

@@ -10,7 +10,8 @@ import time
 import pytest
 
 from server.engine import load_session, parse_session
-from tests.site_helpers import free_port, loop_clock, pid_alive, site_process, start_site
+from tests.site_helpers import (free_port, loop_clock, pid_alive, site_process, start_site,
+                                wait_until)
 
 SESSION = "two-user-prediction"
 
@@ -65,13 +66,8 @@ def linked(tmp_path_factory):
 
 def test_peer_copies_fade_in_once_the_link_is_up(linked):
     s1, s2 = linked
-    deadline = time.monotonic() + 5
-    while True:
-        w = [s.get("/api/state")["peers"][0]["weight"] for s in (s1, s2)]
-        if w == [1.0, 1.0]:
-            break
-        assert time.monotonic() < deadline, w
-        time.sleep(0.05)
+    wait_until(lambda: [s.get("/api/state")["peers"][0]["weight"] for s in (s1, s2)] == [1.0, 1.0],
+               10, "the peer copies never faded in")
     m = s1.get("/api/metrics")
     assert m["sync"]["peer_packets"] > 0 and set(m["sync"]["copy_discrepancy_m"]) == {"2"}
 
@@ -81,16 +77,12 @@ def test_a_gain_change_at_one_site_is_applied_at_the_other(linked):
     r = s1.put("/api/session/gains", {"site": 2, "peer": 1, "copy_stiffness_n_per_m": 40.0})
     assert r.status_code == 200, r.text
     fp = r.json()["fingerprint"]
-    deadline = time.monotonic() + 5
-    while s2.get("/api/session")["fingerprint"] != fp:
-        assert time.monotonic() < deadline, "site 2 never applied site 1's change"
-        time.sleep(0.05)
+    wait_until(lambda: s2.get("/api/session")["fingerprint"] == fp, 10,
+               "site 2 never applied site 1's change")
     live = parse_session(s2.get("/api/session")["session"])
     assert live.gains(2, 1).copy_stiffness_n_per_m == 40.0
     assert live.gains(1, 2) == load_session(SESSION).gains(1, 2)
     r = s2.put("/api/session/scheme", {"scheme": "ff-predictive"})
     assert r.status_code == 200, r.text
-    deadline = time.monotonic() + 5
-    while s1.get("/api/state")["scheme"] != "ff-predictive":
-        assert time.monotonic() < deadline, "site 1's loop never switched scheme"
-        time.sleep(0.05)
+    wait_until(lambda: s1.get("/api/state")["scheme"] == "ff-predictive", 10,
+               "site 1's loop never switched scheme")

@@ -15,11 +15,9 @@ Two mechanisms, chosen for the two kinds of traffic:
 
 from __future__ import annotations
 
-import math
 import pickle
 import socket
 import struct
-from dataclasses import dataclass
 from multiprocessing import shared_memory
 from typing import Any, Sequence
 
@@ -215,13 +213,7 @@ class SeqlockBlock:
 
     def __init__(self, size: int, *, name: str | None = None) -> None:
         self.size = size
-        if name is None:
-            self.shm = shared_memory.SharedMemory(create=True, size=_SEQ.size + size)
-            self.shm.buf[:_SEQ.size] = _SEQ.pack(0)
-            self.owner = True
-        else:
-            self.shm = _attach(name)
-            self.owner = False
+        self.shm, self.owner = _open(_SEQ.size + size, name)
         self.buf = self.shm.buf
         self._seq = 0
 
@@ -254,22 +246,31 @@ class SeqlockBlock:
 
     def close(self) -> None:
         self.buf = None
+        _close(self.shm, self.owner)
+
+
+def _open(size: int, name: str | None) -> tuple[shared_memory.SharedMemory, bool]:
+    """(block, owner): a new zeroed-header block of ``size`` bytes, or the creator's
+    block ``name``. A spawned child shares its parent's resource tracker, whose
+    registry is a set: attaching registers the name again (a no-op), and the creator's
+    unlink unregisters it once."""
+    if name is not None:
+        return shared_memory.SharedMemory(name=name), False
+    shm = shared_memory.SharedMemory(create=True, size=size)
+    shm.buf[:_SEQ.size] = _SEQ.pack(0)
+    return shm, True
+
+
+def _close(shm: shared_memory.SharedMemory, owner: bool) -> None:
+    try:
+        shm.close()
+    except BufferError:          # a view is still alive somewhere; the OS frees it at exit
+        pass
+    if owner:
         try:
-            self.shm.close()
-        except BufferError:
+            shm.unlink()
+        except FileNotFoundError:
             pass
-        if self.owner:
-            try:
-                self.shm.unlink()
-            except FileNotFoundError:
-                pass
-
-
-def _attach(name: str) -> shared_memory.SharedMemory:
-    """Attach to the creator's block. A spawned child shares its parent's resource
-    tracker, whose registry is a set: attaching registers the name again (a no-op), and
-    the creator's unlink unregisters it once."""
-    return shared_memory.SharedMemory(name=name)
 
 
 # ---------------------------------------------------------------- snapshot layout
@@ -362,13 +363,7 @@ class TraceRing:
         self.capacity = capacity
         self.row = struct.Struct(f"<{self.width}d")
         size = _SEQ.size + capacity * self.row.size
-        if name is None:
-            self.shm = shared_memory.SharedMemory(create=True, size=size)
-            self.shm.buf[:_SEQ.size] = _SEQ.pack(0)
-            self.owner = True
-        else:
-            self.shm = _attach(name)
-            self.owner = False
+        self.shm, self.owner = _open(size, name)
         self.buf = self.shm.buf
         self.count = 0          # writer's count
 
@@ -400,16 +395,5 @@ class TraceRing:
 
     def close(self) -> None:
         self.buf = None
-        try:
-            self.shm.close()
-        except BufferError:
-            pass
-        if self.owner:
-            try:
-                self.shm.unlink()
-            except FileNotFoundError:
-                pass
+        _close(self.shm, self.owner)
 
-
-def finite(values: Sequence[float]) -> bool:
-    return all(math.isfinite(x) for x in values)
