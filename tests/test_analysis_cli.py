@@ -57,7 +57,7 @@ def test_analyze_bad_input_is_one_line_and_exit_2(argv, needle, capsys):
 def test_optimize_writes_a_session_the_others_load(tmp_path, capsys):
     out = tmp_path / "mine.toml"
     rc = main(["optimize", "--session", "two-user-ff-prediction", "--rtt-ms", "144",
-               "--out", str(out), "--json", "--no-progress"])
+               "--out", str(out), "--json", "--no-progress", "--maxiter", "4"])
     summary = json.loads(capsys.readouterr().out)
     assert rc == 0 and summary["feasible"]
     s = load_session(out)

@@ -8,6 +8,8 @@ with the model builder beyond reading the session.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 from scipy.linalg import expm
@@ -25,9 +27,8 @@ def _env(session, environment):
     return session.wall.stiffness_n_per_m, session.wall.damping_n_s_per_m
 
 
-def _predictor(session, n, bw):
-    """x̃[k+n] = Ad^n x + Σ_{m<n} Ad^m Bd f (eq 5.5), Ad, Bd from expm of the augmented system."""
-    tt, mo = session.links[0].packet_period_s, session.box.mass_kg
+@functools.lru_cache(maxsize=None)
+def _predictor_cached(tt, mo, n, bw):
     aug = np.zeros((3, 3))
     aug[0, 1], aug[1, 1], aug[1, 2] = 1.0, -bw / mo, 1.0 / mo
     e = expm(aug * tt)
@@ -35,6 +36,11 @@ def _predictor(session, n, bw):
     p = np.linalg.matrix_power(ad, n)
     q = sum(np.linalg.matrix_power(ad, m) @ bd for m in range(n))
     return p, q
+
+
+def _predictor(session, n, bw):
+    """x̃[k+n] = Ad^n x + Σ_{m<n} Ad^m Bd f (eq 5.5), Ad, Bd from expm of the augmented system."""
+    return _predictor_cached(session.links[0].packet_period_s, session.box.mass_kg, n, bw)
 
 
 def simulate_1khz(session, environment, forcing_site, hand_force, dist_force, n_packets):

@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from ..engine.session import Session
+from ._blas import one_blas_thread
 from .measures import DEFAULT_BAND, Band, responses, transparency
 from .model import ENVIRONMENTS
 from .stability import configuration_models, spectral_radius
@@ -17,6 +18,7 @@ from .stability import configuration_models, spectral_radius
 __all__ = ["evaluate"]
 
 
+@one_blas_thread
 def evaluate(session: Session, *, forcing_site: int | None = None,
              band: Band = DEFAULT_BAND) -> dict[str, Any]:
     """``{"free": {"f1", "f2", "f3", "spectral_radius": {"all_users", "forcing_user",

@@ -260,8 +260,9 @@ def _sent_map(session: Session, block: SiteBlock, peer: int, fx: np.ndarray, fu:
     """y = Cy·x + Dy·u for the packet from ``block.site`` to ``peer`` at a packet instant.
 
     Prediction (eq 5.5): the copy state is replaced by its prediction n_ij packets ahead
-    under a constant net force — the force at the send instant minus its −bw·v term,
-    which the predictor's mass-damper already contains (digest §3). Feedforward (§5.2.2):
+    under a constant net force — the force at the send instant minus its −b·v term,
+    which the predictor's mass-damper (damping b = :func:`predictor_damping`) already
+    contains (digest §3). Feedforward (§5.2.2):
     f_ff = k_ii(x_h − x_o) + b_ii(v_h − v_o), the local interaction force.
     """
     names = _signals(session, block.site, coupled)
@@ -279,9 +280,9 @@ def _sent_map(session: Session, block: SiteBlock, peer: int, fx: np.ndarray, fu:
     if session.uses_prediction:
         n = delay_packets(session, block.site, peer)
         p, q = _prediction_maps(session, n, environment)
-        _, bw = environment_impedance(session, environment)
         fx_net = fx.copy()
-        fx_net[sx("v_o")] += bw   # the predictor model already has -bw*v
+        # the predictor's own model already has the -b*v term
+        fx_net[sx("v_o")] += predictor_damping(session, environment)
         ro, rv = names.index("x_o"), names.index("v_o")
         xo, vo = sx("x_o"), sx("v_o")
         for r, row in ((ro, 0), (rv, 1)):

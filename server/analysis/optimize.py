@@ -22,20 +22,24 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 from scipy import optimize as sopt
+from scipy.stats import qmc
 
 from ..engine.errors import CohapticError, SessionError
 from ..engine.session import PairGains, Session
+from ._blas import one_blas_thread
 from .evaluate import evaluate
 from .measures import DEFAULT_BAND, Band
 from .stability import DEFAULT_DELTA
 
 __all__ = [
     "DEFAULT_BOUNDS",
+    "METHODS",
     "Goals",
     "Design",
     "symmetric_design",
@@ -271,7 +275,10 @@ def _bounds_array(design: Design, bounds: Mapping[str, tuple[float, float]] | No
     return np.array(rows)
 
 
-def _slsqp(problem: _Problem, x0: np.ndarray, maxiter: int, bar: Any) -> np.ndarray:
+METHODS = ("slsqp", "multistart", "de")
+
+
+def _slsqp(problem: _Problem, x0: np.ndarray, maxiter: int, bar: Any = None) -> np.ndarray:
     cons = [{"type": "ineq", "fun": problem.constraints}]
 
     def step(_x: np.ndarray) -> None:
@@ -284,84 +291,114 @@ def _slsqp(problem: _Problem, x0: np.ndarray, maxiter: int, bar: Any) -> np.ndar
     return np.clip(res.x, 0.0, 1.0)
 
 
-def _progress(total: int | None, desc: str, enabled: bool) -> Any:
+@contextmanager
+def _progress(total: int | None, desc: str, enabled: bool) -> Iterator[Any]:
+    """A tqdm bar on stderr when ``enabled``, else None."""
     if not enabled:
-        return None
+        yield None
+        return
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="it", leave=False)
+    bar = tqdm(total=total, desc=desc, unit="it", leave=False)
+    try:
+        yield bar
+    finally:
+        bar.close()
 
 
+@one_blas_thread
 def optimize_gains(session: Session, *, design: Design | None = None,
                    bounds: Mapping[str, tuple[float, float]] | None = None,
                    goals: Goals = Goals(), band: Band = DEFAULT_BAND,
                    method: str = "slsqp", forcing_site: int | None = None,
                    maxiter: int = 100, time_budget_s: float = 540.0, seed: int = 0,
-                   popsize: int = 8, progress: bool = False) -> OptimizationResult:
-    """Gains minimising eq 6.1 under the goals; ``method`` is ``slsqp`` or ``global``.
+                   starts: int = 8, samples: int = 64, popsize: int = 8,
+                   progress: bool = False) -> OptimizationResult:
+    """Gains minimising eq 6.1 under the goals.
 
-    ``slsqp`` starts from the session's own gains (clipped into the bounds). ``global``
-    runs differential evolution over the whole box (seeded with the start point, stopped
-    after ``time_budget_s``), then polishes the best point with SLSQP; the better of the
-    polished point and the plain SLSQP-from-start answer is kept, feasible first.
+    ``method``:
+
+    - ``slsqp``: local, from the session's own gains (clipped into the bounds), as the
+      thesis did;
+    - ``multistart`` (``global`` is an alias): ``samples`` Sobol points over the whole
+      box, SLSQP from the ``starts`` best of them (by objective plus a penalty on
+      violation) while ``time_budget_s`` lasts;
+    - ``de``: differential evolution on the penalised objective (seeded with the start
+      point), then SLSQP from its best point.
+
+    Every global run also includes the plain SLSQP-from-start answer; the best point,
+    feasible first, is kept, so a global run is never worse than the local one.
     """
-    if method not in ("slsqp", "global"):
-        raise CohapticError(f"unknown method {method!r}; choose slsqp or global")
+    method = "multistart" if method == "global" else method
+    if method not in METHODS:
+        raise CohapticError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     t0 = time.perf_counter()
     design = design or default_design(session)
     b = _bounds_array(design, bounds)
     problem = _Problem(session, design, b, goals, band, forcing_site)
     y0 = design.read(session)
     x_start = problem.scaled(y0)
-    start_ev = problem.evaluation(problem.scaled(y0))
-    start_obj, start_ok = objective_of(start_ev), problem.feasible(x_start)
-    candidates = []
-    bar = _progress(maxiter, "SLSQP", progress)
-    try:
+    start_obj, start_ok = problem.objective(x_start), problem.feasible(x_start)
+    candidates = [x_start]
+    with _progress(maxiter, "SLSQP", progress) as bar:
         candidates.append(_slsqp(problem, x_start, maxiter, bar))
-    finally:
-        if bar is not None:
-            bar.close()
     message = "SLSQP from the session's gains"
-    if method == "global":
-        candidates.append(_global(problem, x_start, t0, time_budget_s, seed, popsize,
-                                  maxiter, progress))
-        message = "differential evolution, polished by SLSQP; best of that and SLSQP from start"
-    candidates.append(x_start)
+    if method == "multistart":
+        candidates += _multistart(problem, t0, time_budget_s, seed, samples, starts, maxiter,
+                                  progress)
+        message = f"SLSQP from the session's gains and from {starts} of {samples} Sobol points"
+    elif method == "de":
+        candidates.append(_differential_evolution(problem, x_start, t0, time_budget_s, seed,
+                                                  popsize, maxiter, progress))
+        message = "differential evolution polished by SLSQP, and SLSQP from the session's gains"
     best = min(candidates, key=lambda x: (not problem.feasible(x), problem.merit(x)))
     y = problem.gains(best)
     ev = problem.evaluation(best)
-    out_session = design.apply(session, y)
     return OptimizationResult(
-        session=out_session, names=design.names, gains=y, objective=objective_of(ev),
-        feasible=problem.feasible(best), evaluation=ev, start_gains=y0,
-        start_objective=start_obj, start_feasible=start_ok, method=method,
+        session=design.apply(session, y), names=design.names, gains=y,
+        objective=objective_of(ev), feasible=problem.feasible(best), evaluation=ev,
+        start_gains=y0, start_objective=start_obj, start_feasible=start_ok, method=method,
         evaluations=problem.evaluations, wall_s=time.perf_counter() - t0, message=message,
     )
 
 
-def _global(problem: _Problem, x_start: np.ndarray, t0: float, budget_s: float, seed: int,
-            popsize: int, maxiter: int, progress: bool) -> np.ndarray:
+def _multistart(problem: _Problem, t0: float, budget_s: float, seed: int, samples: int,
+                starts: int, maxiter: int, progress: bool) -> list[np.ndarray]:
+    """SLSQP from the best ``starts`` of ``samples`` scrambled-Sobol points."""
+    d = len(problem.lo)
+    pts = qmc.Sobol(d, scramble=True, seed=seed).random(samples) if samples else np.empty((0, d))
+    with _progress(samples, "sampling", progress) as bar:
+        merits = []
+        for x in pts:
+            merits.append(problem.merit(x))
+            if bar is not None:
+                bar.update(1)
+    order = np.argsort(merits)[:starts]
+    found = []
+    with _progress(len(order), "multi-start SLSQP", progress) as bar:
+        for k in order:
+            if time.perf_counter() - t0 > budget_s:
+                break
+            found.append(_slsqp(problem, pts[k], maxiter))
+            if bar is not None:
+                bar.update(1)
+    return found
+
+
+def _differential_evolution(problem: _Problem, x_start: np.ndarray, t0: float,
+                            budget_s: float, seed: int, popsize: int, maxiter: int,
+                            progress: bool) -> np.ndarray:
     """Differential evolution on the penalised merit, then SLSQP from its best point."""
     generations = 200
-    bar = _progress(generations, "global search", progress)
+    with _progress(generations, "differential evolution", progress) as bar:
+        def stop(*_args: Any, **_kw: Any) -> bool:
+            if bar is not None:
+                bar.update(1)
+            return time.perf_counter() - t0 > 0.8 * budget_s
 
-    def stop(*_args: Any, **_kw: Any) -> bool:
-        if bar is not None:
-            bar.update(1)
-        return time.perf_counter() - t0 > 0.8 * budget_s
-
-    try:
         res = sopt.differential_evolution(
             problem.merit, [(0.0, 1.0)] * len(x_start), maxiter=generations, popsize=popsize,
             seed=seed, x0=x_start, polish=False, callback=stop, tol=1e-4, init="sobol",
         )
-    finally:
-        if bar is not None:
-            bar.close()
-    bar = _progress(maxiter, "SLSQP polish", progress)
-    try:
+    with _progress(maxiter, "SLSQP polish", progress) as bar:
         return _slsqp(problem, np.clip(res.x, 0.0, 1.0), maxiter, bar)
-    finally:
-        if bar is not None:
-            bar.close()

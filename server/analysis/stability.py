@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..engine.session import Session
+from ._blas import one_blas_thread
 from .model import ENVIRONMENTS, LinearModel, build_model, environment_impedance
 
 __all__ = ["CONFIGURATIONS", "DEFAULT_DELTA", "spectral_radius", "spectral_radii",
@@ -51,6 +52,7 @@ def configuration_models(session: Session, environment: str,
     }
 
 
+@one_blas_thread
 def spectral_radii(session: Session, *, forcing_site: int | None = None) -> dict[str, dict[str, float]]:
     """``{"free": {"all_users": ρ, "forcing_user": ρ, "no_user": ρ}, "contact": {…}}``."""
     return {
@@ -59,6 +61,7 @@ def spectral_radii(session: Session, *, forcing_site: int | None = None) -> dict
     }
 
 
+@one_blas_thread
 def is_stable(session: Session, delta: float = DEFAULT_DELTA, *,
               forcing_site: int | None = None,
               include_all_users: bool = False) -> tuple[bool, float]:

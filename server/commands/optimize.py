@@ -45,6 +45,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--time-budget-s", type=float, default=540.0,
                    help="stop the global search after about this long")
     p.add_argument("--seed", type=int, default=0, help="seed of the global search")
+    p.add_argument("--maxiter", type=int, default=100, help="SLSQP iterations per run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.add_argument("--out", required=True, metavar="FILE.toml", help="where to write the session")
@@ -75,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
         raise CohapticError(f"--out must name a .toml file, got {args.out!r}")
     if not 0 < args.delta <= 1:
         raise CohapticError(f"--delta must be in (0, 1], got {args.delta}")
+    if args.maxiter < 1:
+        raise CohapticError(f"--maxiter must be >= 1, got {args.maxiter}")
     if args.rtt_ms is not None and not (math.isfinite(args.rtt_ms) and args.rtt_ms > 0):
         raise CohapticError(f"--rtt-ms must be > 0, got {args.rtt_ms}")
     session = build_session(args, scheme_alone=True)
@@ -87,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
     result = optimize_gains(session, design=design, bounds=bounds, goals=goals,
                             method="global" if args.global_search else "slsqp",
                             time_budget_s=args.time_budget_s, seed=args.seed,
+                            maxiter=args.maxiter,
                             progress=not args.no_progress and sys.stderr.isatty())
     best = result.session.replace(
         description=(f"{session.description} Gains by cohaptic optimize ({result.method}): "
