@@ -24,8 +24,6 @@ import argparse
 import asyncio
 import importlib.util
 import os
-import random
-import socket
 import statistics
 import tempfile
 import time
@@ -36,29 +34,10 @@ import httpx
 import psutil
 
 from bench.common import percentiles, write_report
-from server.commands.demo import ProcessGroupSupervisor, site_commands
+from server.commands.demo import ProcessGroupSupervisor, free_port_block, site_commands
 
 IDS = (1, 2, 3)
 API_RATE_HZ = 100.0
-
-
-def _free_block(n: int = 3) -> int:
-    rng = random.Random()
-    for _ in range(500):
-        base = rng.randrange(20000, 60000)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + k))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no block of free ports")
 
 
 async def _wait_ready(client: httpx.AsyncClient, urls: list[str], timeout_s: float = 120.0) -> None:
@@ -154,8 +133,8 @@ def _cpu_seconds(pid: int) -> float:
 
 async def _run(seconds: float) -> dict[str, Any]:
     viewer = importlib.util.find_spec("server.viewer") is not None
-    api_base = _free_block()
-    viewer_base = _free_block() if viewer else None
+    api_base = free_port_block()
+    viewer_base = free_port_block() if viewer else None
     workdir = Path(tempfile.mkdtemp(prefix="cohaptic-bench-mesh-"))
     token_file = workdir / "token"
     token_file.write_text("bench-mesh-token-0123456789\n")

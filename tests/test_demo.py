@@ -6,7 +6,6 @@ SIGTERM. Everything on free loopback ports."""
 from __future__ import annotations
 
 import os
-import random
 import re
 import signal
 import socket
@@ -18,7 +17,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from server.commands.demo import ProcessGroupSupervisor, site_commands
+from server.commands.demo import ProcessGroupSupervisor, free_port_block, site_commands
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -31,26 +30,6 @@ def _pid_alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
-
-
-def _free_block(n: int = 3) -> int:
-    """A base port with ``n`` consecutive free loopback ports."""
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 60000)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + k))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no block of free ports")
 
 
 def _demo(*args: str) -> subprocess.Popen[str]:
@@ -74,7 +53,7 @@ def _read_until_ready(proc: subprocess.Popen[str], timeout_s: float = 120.0) -> 
 
 
 def test_demo_serves_three_sites_and_sigterm_leaves_no_process(tmp_path):
-    base = _free_block()
+    base = free_port_block()
     proc = _demo("--headless", "--api-port-base", str(base))
     try:
         lines = _read_until_ready(proc)
@@ -101,7 +80,7 @@ def test_demo_serves_three_sites_and_sigterm_leaves_no_process(tmp_path):
 
 
 def test_demo_stops_by_itself_after_duration():
-    base = _free_block()
+    base = free_port_block()
     proc = _demo("--headless", "--duration-s", "1", "--api-port-base", str(base))
     out, _ = proc.communicate(timeout=150)
     assert proc.returncode == 0, out

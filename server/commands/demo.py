@@ -19,6 +19,7 @@ import argparse
 import ctypes
 import importlib.util
 import os
+import random
 import secrets
 import signal
 import socket
@@ -35,7 +36,8 @@ from typing import Any, Sequence
 
 from ..engine.errors import CohapticError
 
-__all__ = ["register", "run", "SiteCommand", "ProcessGroupSupervisor", "site_commands"]
+__all__ = ["register", "run", "SiteCommand", "ProcessGroupSupervisor", "site_commands",
+           "free_port_block"]
 
 SESSION = "three-user"
 SITE_IDS = (1, 2, 3)
@@ -152,6 +154,27 @@ def _check_free(port: int, what: str) -> None:
             raise CohapticError(f"port {port} ({what}) is not free: {exc.strerror}") from None
 
 
+def free_port_block(n: int = 3, *, rng: random.Random | None = None) -> int:
+    """A base port ``P`` with ``P … P + n − 1`` free on 127.0.0.1 (for ``--api-port-base``
+    in tests and benchmarks)."""
+    rng = rng or random.Random()
+    for _ in range(500):
+        base = rng.randrange(20000, 60000)
+        socks: list[socket.socket] = []
+        try:
+            for k in range(n):
+                s = socket.socket()
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise CohapticError(f"found no {n} consecutive free ports on 127.0.0.1")
+
+
 def _healthy(url: str) -> bool:
     try:
         with urllib.request.urlopen(url + "/api/health", timeout=1.0) as r:
@@ -213,17 +236,21 @@ def run(args: argparse.Namespace) -> int:
     return code
 
 
+def _report_dead(sup: ProcessGroupSupervisor, workdir: Path, when: str) -> bool:
+    """Say which sites have exited (with the end of their logs); True if any has."""
+    dead = sup.exited()
+    for name, rc in dead:
+        log = workdir / f"site{name.split()[-1]}.log"
+        print(f"{name} exited {when} with {rc}:\n{_tail(log)}", file=sys.stderr)
+    return bool(dead)
+
+
 def _wait_ready(sites: list[SiteCommand], sup: ProcessGroupSupervisor, stop: threading.Event,
                 workdir: Path) -> int:
     deadline = time.monotonic() + HEALTH_TIMEOUT_S
     pending = {s.site_id: s for s in sites}
     while pending and not stop.is_set():
-        dead = sup.exited()
-        if dead:
-            for name, rc in dead:
-                n = name.split()[-1]
-                print(f"{name} exited with {rc} during start:\n{_tail(workdir / f'site{n}.log')}",
-                      file=sys.stderr)
+        if _report_dead(sup, workdir, "during start"):
             return 1
         for sid, s in list(pending.items()):
             if _healthy(s.api_url):
@@ -251,12 +278,7 @@ def _run_until_stopped(sup: ProcessGroupSupervisor, stop: threading.Event,
                        duration_s: float | None, workdir: Path) -> int:
     end = time.monotonic() + duration_s if duration_s else None
     while not stop.is_set():
-        dead = sup.exited()
-        if dead:
-            for name, rc in dead:
-                n = name.split()[-1]
-                print(f"{name} exited unexpectedly with {rc}:\n{_tail(workdir / f'site{n}.log')}",
-                      file=sys.stderr)
+        if _report_dead(sup, workdir, "unexpectedly"):
             return 1
         if end is not None and time.monotonic() >= end:
             return 0
