@@ -13,12 +13,9 @@ from typing import Iterator, Sequence
 import numpy as np
 from PIL import Image
 
-__all__ = ["CHROMIUM", "CHROMIUM_ARGS", "browser_page", "project", "image", "TOP_CAMERA"]
+from server.viewer.headless import launch_options
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--no-first-run", "--disable-sync",
-                 "--use-gl=swiftshader", "--enable-unsafe-swiftshader", "--mute-audio"]
+__all__ = ["browser_page", "project", "image", "camera_query", "TOP_CAMERA"]
 
 # A camera straight above the origin (a hair toward −y so "up" on screen is +y).
 TOP_CAMERA = {"position": (0.0, -0.001, 0.4), "look_at": (0.0, 0.0, 0.0),
@@ -38,7 +35,7 @@ def browser_page(width: int = 960, height: int = 640) -> Iterator:
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        browser = p.chromium.launch(**launch_options())
         try:
             page = browser.new_page(viewport={"width": width, "height": height})
             page.set_default_timeout(45_000)

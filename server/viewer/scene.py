@@ -107,7 +107,7 @@ class SceneView:
         self.wall_label = sc.add_label(
             "/wall/label",
             f"wall  kw = {wall.stiffness_n_per_m:g} N/m, bw = {wall.damping_n_s_per_m:g} N·s/m",
-            position=(0.1, 0.0, 0.032), anchor="bottom-center")
+            position=(-0.09, 0.0, 0.032), anchor="bottom-center")
         colour = site_rgb(me)
         self.local_box = sc.add_box("/copies/local", color=colour, dimensions=dims, position=box0,
                                     **NO_SHADOW)

@@ -1,0 +1,147 @@
+"""Does the browser viewer slow the haptic loop? Loop lateness with 0, 1 and 5 viewers.
+
+One site (``SiteRuntime``, its loop in its own process, a simulated user) and its
+``SiteViewer`` run in this process. Conditions: no viewer; the viewer with 0 clients;
+1 and 5 raw websocket clients on the viser port (they announce a camera, so viser counts
+them as viewers, and receive every update without rendering: the server side of a
+viewer, as when the browsers run on the users' own machines); and 1 headless Chromium
+page (Debian's chromium, SwiftShader WebGL) rendering the scene on this machine's CPU
+(five software-rendering browsers do not fit on a 2-core machine). In each, the loop's
+lateness p99 over its last 1000 ticks is sampled once a second, and the viewer's
+achieved scene update rate is read from :meth:`SiteViewer.stats`. The thesis ran graphics at 32 frames/s (Ch 7.1.4); the viewer
+aims at 50 updates/s and must reach at least 30 with clients connected.
+
+    .venv/bin/python -m bench.bench_viewer [--seconds 8]
+
+On a shared 2-core machine the absolute lateness mostly reflects the other load; what
+matters is the difference between conditions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import socket
+import statistics
+import time
+from typing import Any
+
+from bench.common import write_report
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def _sample(runtime: Any, viewer: Any, seconds: float) -> dict[str, Any]:
+    """Once a second: the loop's lateness p99 (last 1000 ticks) and the viewer's rate."""
+    p99, p50, rates, clients = [], [], [], []
+    end = time.monotonic() + seconds
+    await asyncio.sleep(1.0)                       # let the previous condition's window pass
+    while time.monotonic() < end:
+        await asyncio.sleep(1.0)
+        st = runtime.loop_stats()
+        p99.append(st["lateness_p99_ms"])
+        p50.append(st["lateness_p50_ms"])
+        if viewer is not None:
+            vs = viewer.stats()
+            rates.append(vs["update_hz"])
+            clients.append(vs["clients"])
+    out: dict[str, Any] = {
+        "lateness_p99_ms_median": statistics.median(p99),
+        "lateness_p99_ms_worst": max(p99),
+        "lateness_p50_ms_median": statistics.median(p50),
+        "samples": len(p99),
+    }
+    if viewer is not None:
+        out["viewer_update_hz_median"] = statistics.median(rates)
+        out["viewer_update_hz_min"] = min(rates)
+        out["clients"] = max(clients)
+    return out
+
+
+async def _raw_client(port: int, stop: asyncio.Event) -> int:
+    """A viewer client without a browser: says where its camera is, then reads everything."""
+    import msgspec
+    import websockets
+    import viser
+    from viser import _messages
+
+    camera = _messages.ViewerCameraMessage(
+        wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.2, 0.2, 0.2), fov=0.87, near=0.01, far=100.0,
+        image_height=520, image_width=800, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0))
+    received = 0
+    async with websockets.connect(f"ws://127.0.0.1:{port}", max_size=None,
+                                  subprotocols=[f"viser-v{viser.__version__}"]) as ws:
+        await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+        while not stop.is_set():
+            try:
+                await asyncio.wait_for(ws.recv(), timeout=0.5)
+                received += 1
+            except asyncio.TimeoutError:
+                pass
+    return received
+
+
+async def _run(seconds: float) -> dict[str, Any]:
+    from playwright.async_api import async_playwright
+
+    from server.engine import load_session
+    from server.site.runtime import SiteRuntime
+    from server.viewer import SiteViewer
+    from server.viewer.headless import launch_options
+
+    session = load_session("two-user-prediction")
+    runtime = SiteRuntime(session, 1, device="sim")
+    await runtime.start()
+    results: dict[str, Any] = {"session": session.name, "seconds_per_condition": seconds}
+    viewer = None
+    try:
+        results["no_viewer"] = await _sample(runtime, None, seconds)
+        print("no viewer:", results["no_viewer"], flush=True)
+        viewer = SiteViewer(runtime, port=_free_port())
+        viewer.start()
+        results["viewer_0_clients"] = await _sample(runtime, viewer, seconds)
+        print("viewer, 0 clients:", results["viewer_0_clients"], flush=True)
+        for n in (1, 5):
+            stop = asyncio.Event()
+            raw = [asyncio.create_task(_raw_client(viewer.port, stop)) for _ in range(n)]
+            key = f"viewer_{n}_raw_client" + ("s" if n > 1 else "")
+            results[key] = await _sample(runtime, viewer, seconds)
+            stop.set()
+            results[key]["raw_messages_received"] = await asyncio.gather(*raw)
+            print(f"viewer, {n} raw websocket client(s):", results[key], flush=True)
+        async with async_playwright() as p:
+            browser = await p.chromium.launch(**launch_options())
+            page = await browser.new_page(viewport={"width": 800, "height": 520})
+            await page.goto(viewer.url)
+            await page.get_by_text("Links", exact=True).first.wait_for(timeout=120_000)
+            results["viewer_1_chromium"] = await _sample(runtime, viewer, seconds)
+            print("viewer, 1 chromium page:", results["viewer_1_chromium"], flush=True)
+            await browser.close()
+    finally:
+        if viewer is not None:
+            viewer.stop()
+        await runtime.stop()
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=8.0, help="measurement time per condition")
+    args = ap.parse_args(argv)
+    results = asyncio.run(_run(args.seconds))
+    for key in ("no_viewer", "viewer_0_clients", "viewer_1_raw_client", "viewer_5_raw_clients",
+                "viewer_1_chromium"):
+        r = results.get(key, {})
+        rate = r.get("viewer_update_hz_median")
+        print(f"{key:>20}: loop lateness p99 {r.get('lateness_p99_ms_median', float('nan')):7.3f} ms "
+              f"(worst {r.get('lateness_p99_ms_worst', float('nan')):7.3f})"
+              + (f", viewer {rate:5.1f} updates/s" if rate is not None else ""))
+    write_report("viewer", results)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
