@@ -175,3 +175,22 @@ def pid_alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
+
+
+SEQLOCK_FLOATS = 512
+
+
+def seqlock_writer(name: str, stop: Any) -> None:
+    """For the seqlock test: another process writes ever-new uniform payloads into the
+    block ``name`` as fast as it can, until ``stop`` is set."""
+    import struct
+
+    from server.site.ipc import SeqlockBlock
+
+    st = struct.Struct(f"<{SEQLOCK_FLOATS}d")
+    block = SeqlockBlock(st.size, name=name)
+    k = 0.0
+    while not stop.is_set():
+        k += 1.0
+        block.write(st.pack_into, *([k] * SEQLOCK_FLOATS))
+    block.close()

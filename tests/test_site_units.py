@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import threading
 
 import numpy as np
 import pytest
@@ -26,35 +25,32 @@ from server.site.tokens import TokenError, bearer_token, load_token, token_match
 
 
 # ------------------------------------------------------------------ IPC
-def test_seqlock_round_trip_and_never_torn_under_a_concurrent_writer():
-    block = ipc.SeqlockBlock(8 * 64)
-    reader = ipc.SeqlockBlock(8 * 64, name=block.name)
+def test_seqlock_never_returns_a_torn_copy_of_a_concurrent_writer_in_another_process():
+    import multiprocessing
     import struct
-    st = struct.Struct("<64d")
-    assert reader.read() is None                      # nothing published yet
-    stop = threading.Event()
-
-    def write() -> None:
-        k = 0.0
-        while not stop.is_set():
-            k += 1.0
-            block.write(st.pack_into, *([k] * 64))
-
-    t = threading.Thread(target=write)
-    t.start()
+    import time
+    from tests.site_helpers import SEQLOCK_FLOATS, seqlock_writer
+    st = struct.Struct(f"<{SEQLOCK_FLOATS}d")
+    block = ipc.SeqlockBlock(st.size)
+    assert block.read() is None                       # nothing published yet
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    writer = ctx.Process(target=seqlock_writer, args=(block.name, stop))
+    writer.start()
     try:
-        good = 0
-        for _ in range(2000):
-            data = reader.read()
+        good, seen = 0, set()
+        deadline = time.monotonic() + 20
+        while (good < 500 or len(seen) < 20) and time.monotonic() < deadline:
+            data = block.read()
             if data is not None:
                 values = st.unpack(data)
-                assert len(set(values)) == 1              # one write, never a mix of two
+                assert len(set(values)) == 1          # one write, never a mix of two
                 good += 1
-        assert good > 0
+                seen.add(values[0])
+        assert good >= 500 and len(seen) >= 20       # read often, while it kept writing
     finally:
         stop.set()
-        t.join()
-        reader.close()
+        writer.join(10)
         block.close()
 
 
@@ -104,7 +100,7 @@ def test_trace_ring_reports_overrun_and_returns_rows_in_order():
 # ------------------------------------------------------------------ timing statistics
 def test_lateness_percentiles_match_numpy():
     rng = np.random.default_rng(1)
-    stats = LatenessStats()
+    stats = LatenessStats(warmup_windows=0)
     samples = rng.exponential(1e-4, 1000)
     samples[::100] = 2e-3                               # ten late ticks
     for x in samples:

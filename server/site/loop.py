@@ -60,6 +60,7 @@ LATE_S = 0.001              # a tick this late counts as late
 _HIST_BIN_S = 1e-5          # since-start lateness histogram: 10 µs bins ...
 _HIST_BINS = 5000           # ... up to 50 ms (then one overflow bin)
 _MAX_MESSAGES_PER_TICK = 256
+_STAT_INDEX = {name: k for k, name in enumerate(ipc.STAT_NAMES)}
 _SPIN_STEP_S = 2e-6         # adaptive spin: quantile estimator step ...
 _SPIN_MIN_S = 2e-5          # ... floor ...
 _SPIN_MARGIN_S = 1e-5       # ... and margin over the p95 sleep overshoot
@@ -177,6 +178,7 @@ class HapticLoop:
                          "resyncs": 0, "device_samples": 0, "device_clamped": 0}
         self.realtime = False
         self.nice = os.getpriority(os.PRIO_PROCESS, 0)
+        self._stats = [0.0] * len(ipc.STAT_NAMES)
         self.recording = False
         self.running = True
         # device state (websocket / serial)
@@ -399,24 +401,39 @@ class HapticLoop:
             self.channel.send(ipc.encode_force(self.sample_seq, self.sample_t_s, f))
 
     def stat_values(self, now_wall: float) -> list[float]:
-        """The loop's statistics in :data:`ipc.STAT_NAMES` order."""
-        c = self.counters
+        """The loop's statistics in :data:`ipc.STAT_NAMES` order: the window summary is
+        copied in once per window (:meth:`_summary_to_stats`), the rest every tick, by
+        index into one preallocated list."""
+        v, c, i = self._stats, self.counters, _STAT_INDEX
         age = time.monotonic() - self.sample_rx_s
-        d = dict(self.stats.summary)
-        d.update(
-            wall_s=now_wall, resyncs=c["resyncs"], realtime=self.realtime,
-            device_attached=self.device_attached, device_age_s=age if math.isfinite(age) else -1.0,
-            device_scale=self.device_scale, device_max_force_n=self.device_max_force_n,
-            device_fx_n=self.device_force[0], device_fy_n=self.device_force[1],
-            device_fz_n=self.device_force[2], device_clamped=c["device_clamped"],
-            device_samples=c["device_samples"], peer_packets=c["peer_packets"],
-            peer_not_newer=c["peer_not_newer"], ipc_dropped=self.channel.dropped,
-            ipc_bad=c["ipc_bad"], session_errors=c["session_errors"], recording=self.recording,
-            nice=self.nice,
-            browser_hand=self.browser_hand is not None,
-            sim_scenario=self.sim.index if self.sim is not None else -1,
-        )
-        return [float(d.get(name, 0.0)) for name in ipc.STAT_NAMES]
+        v[i["wall_s"]] = now_wall
+        v[i["resyncs"]] = c["resyncs"]
+        v[i["device_attached"]] = float(self.device_attached)
+        v[i["device_age_s"]] = age if age < math.inf else -1.0
+        v[i["device_scale"]] = self.device_scale
+        v[i["device_max_force_n"]] = self.device_max_force_n
+        f = self.device_force
+        v[i["device_fx_n"]], v[i["device_fy_n"]], v[i["device_fz_n"]] = f[0], f[1], f[2]
+        v[i["device_clamped"]] = c["device_clamped"]
+        v[i["device_samples"]] = c["device_samples"]
+        v[i["peer_packets"]] = c["peer_packets"]
+        v[i["peer_not_newer"]] = c["peer_not_newer"]
+        v[i["ipc_dropped"]] = self.channel.dropped
+        v[i["ipc_bad"]] = c["ipc_bad"]
+        v[i["session_errors"]] = c["session_errors"]
+        v[i["recording"]] = float(self.recording)
+        v[i["browser_hand"]] = float(self.browser_hand is not None)
+        v[i["sim_scenario"]] = self.sim.index if self.sim is not None else -1.0
+        return v
+
+    def _summary_to_stats(self) -> None:
+        v = self._stats
+        for name, value in self.stats.summary.items():
+            k = _STAT_INDEX.get(name)
+            if k is not None:
+                v[k] = float(value)
+        v[_STAT_INDEX["realtime"]] = float(self.realtime)
+        v[_STAT_INDEX["nice"]] = float(self.nice)
 
     def publish(self, now_wall: float) -> None:
         values = self.layout.values(self.site, self.stat_values(now_wall))
@@ -427,6 +444,7 @@ class HapticLoop:
         dt, spin_max = self.dt, self.config.spin_s
         spin = q95 = spin_max
         clock, sleep = time.perf_counter, time.sleep
+        self._summary_to_stats()
         self.publish(clock())
         t0 = clock() + dt
         k = 0
@@ -458,6 +476,7 @@ class HapticLoop:
             k += 1
             if self.stats.add(late, work):
                 self.stats.summarise(clock())
+                self._summary_to_stats()
                 gc.collect(0)
                 if os.getppid() != parent:
                     self.running = False
