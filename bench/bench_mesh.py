@@ -9,9 +9,9 @@ metrics, round robin over the sites) for ``--seconds`` (20 s). It reports:
   window and the worst), and the share of ticks more than 1 ms late over the run (from
   the loop's own counters); targets p99 ≤ 0.5 ms, ≤ 1 % of ticks > 1 ms late;
 - CPU per site (site process + its loop process, psutil); target ≤ 30 % of a core;
-- bridge latency added over the emulated delay, per link: measured RTT − emulated RTT
-  (sampled ``rtt_last_ms`` at 10 Hz), and half of it as the per-direction figure; targets
-  p50 ≤ 0.5 ms, p99 ≤ 3 ms;
+- bridge latency added over the emulated delay, per link: every RTT sample of the run
+  (the bridge keeps the last ~20 s) minus the emulated RTT, and half of it as the
+  per-direction figure; targets p50 ≤ 0.5 ms, p99 ≤ 3 ms;
 - API latency of the 100 req/s load.
 
 ``.venv/bin/python -m bench.bench_mesh [--seconds 20]``; the JSON goes to
@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import importlib.util
+import multiprocessing
 import os
 import statistics
 import tempfile
@@ -98,21 +99,32 @@ async def _api_load(client: httpx.AsyncClient, urls: list[str], stop: asyncio.Ev
     await asyncio.gather(*pending, return_exceptions=True)
 
 
-async def _sample(client: httpx.AsyncClient, urls: list[str], stop: asyncio.Event,
-                  added_ms: dict[str, list[float]], windows: dict[int, list[dict]]) -> None:
-    k = 0
+async def _sample_loops(client: httpx.AsyncClient, urls: list[str], stop: asyncio.Event,
+                        windows: dict[int, list[dict]]) -> None:
+    """Each loop's last-1000-tick statistics, once a second (back-to-back windows)."""
     while not stop.is_set():
         for i, u in zip(IDS, urls):
             try:
-                for p in (await client.get(u + "/api/peers", timeout=2.0)).json():
-                    if p["rtt_last_ms"] is not None and p["emulated_rtt_ms"] is not None:
-                        added_ms[f"{i}->{p['site']}"].append(p["rtt_last_ms"] - p["emulated_rtt_ms"])
-                if k % 10 == 0:
-                    windows[i].append((await client.get(u + "/api/metrics", timeout=2.0)).json()["loop"])
+                windows[i].append((await client.get(u + "/api/metrics", timeout=2.0)).json()["loop"])
             except (httpx.HTTPError, ValueError, KeyError):
                 pass
-        k += 1
-        await asyncio.sleep(0.1)
+        await asyncio.sleep(1.0)
+
+
+def _api_load_process(urls: list[str], seconds: float, out: Any) -> None:
+    """The 100 req/s API load, in its own process so it competes as a client would."""
+    async def go() -> None:
+        stop = asyncio.Event()
+        ms: list[float] = []
+        errors: list[str] = []
+        async with httpx.AsyncClient(limits=httpx.Limits(max_connections=64)) as client:
+            task = asyncio.create_task(_api_load(client, urls, stop, ms, errors))
+            await asyncio.sleep(seconds)
+            stop.set()
+            await task
+        out.put((ms, errors))
+
+    asyncio.run(go())
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -150,13 +162,13 @@ async def _run(seconds: float) -> dict[str, Any]:
             cpu0 = [_cpu_seconds(p.pid) for p in procs]
             t0 = time.monotonic()
             stop = asyncio.Event()
-            api_ms: list[float] = []
-            api_errors: list[str] = []
-            added: dict[str, list[float]] = {f"{i}->{j}": [] for i in IDS for j in IDS if i != j}
             windows: dict[int, list[dict]] = {i: [] for i in IDS}
             viewer_msgs: dict[int, int] = {}
-            tasks = [asyncio.create_task(_api_load(client, urls, stop, api_ms, api_errors)),
-                     asyncio.create_task(_sample(client, urls, stop, added, windows))]
+            ctx = multiprocessing.get_context("spawn")
+            results_q = ctx.Queue()
+            loader = ctx.Process(target=_api_load_process, args=(urls, seconds, results_q))
+            loader.start()
+            tasks = [asyncio.create_task(_sample_loops(client, urls, stop, windows))]
             if viewer:
                 tasks += [asyncio.create_task(_viewer_client(s.viewer_port, stop, viewer_msgs))
                           for s in sites if s.viewer_port is not None]
@@ -165,16 +177,21 @@ async def _run(seconds: float) -> dict[str, Any]:
             await asyncio.gather(*tasks, return_exceptions=True)
             wall = time.monotonic() - t0
             cpu1 = [_cpu_seconds(p.pid) for p in procs]
-            end_loop = [(await client.get(u + "/api/metrics")).json()["loop"] for u in urls]
+            end = [(await client.get(u + "/api/metrics")).json() for u in urls]
+            end_loop = [m["loop"] for m in end]
+            bridges = [m.get("bridge", {}) for m in end]
             peers_end = [(await client.get(u + "/api/peers")).json() for u in urls]
+            api_ms, api_errors = await asyncio.get_running_loop().run_in_executor(
+                None, results_q.get, True, 60.0)
+            loader.join(10)
     finally:
         sup.stop()
     return _summarise(seconds, wall, viewer, viewer_msgs, start_loop, end_loop, windows,
-                      cpu0, cpu1, added, api_ms, api_errors, peers_end)
+                      cpu0, cpu1, bridges, api_ms, api_errors, peers_end)
 
 
 def _summarise(seconds, wall, viewer, viewer_msgs, start_loop, end_loop, windows, cpu0, cpu1,
-               added, api_ms, api_errors, peers_end) -> dict[str, Any]:
+               bridges, api_ms, api_errors, peers_end) -> dict[str, Any]:
     sites: dict[str, Any] = {}
     for k, i in enumerate(IDS):
         t0, t1 = start_loop[k]["total"], end_loop[k]["total"]
@@ -196,18 +213,28 @@ def _summarise(seconds, wall, viewer, viewer_msgs, start_loop, end_loop, windows
             "realtime": end_loop[k].get("realtime"),
             "resyncs": end_loop[k].get("resyncs", 0) - start_loop[k].get("resyncs", 0),
         }
+    # every RTT sample of the last ~20 s (RTT_HISTORY_SAMPLES), per link, from the bridge
     links = {}
-    for name, xs in added.items():
-        if xs:
-            links[name] = {"added_rtt_ms": percentiles(xs),
-                           "added_one_way_ms": percentiles([x / 2 for x in xs])}
-    all_added = [x for xs in added.values() for x in xs]
+    for i, b in zip(IDS, bridges):
+        for j, st in (b.get("peers") or {}).items():
+            r, emu = st.get("rtt_recent_ms") or {}, st.get("emulated_rtt_ms")
+            if r and emu is not None:
+                links[f"{i}->{j}"] = {
+                    "rtt_ms": r, "emulated_rtt_ms": emu,
+                    "added_rtt_ms": {k: (v - emu if k != "n" else v) for k, v in r.items()},
+                    "added_one_way_ms": {k: ((v - emu) / 2 if k != "n" else v)
+                                         for k, v in r.items()},
+                    "timer_lateness_mean_ms": 1e3 * (st.get("emulation") or {}).get(
+                        "mean_timer_lateness_s", float("nan")),
+                }
+    one_way = [l["added_one_way_ms"] for l in links.values()]
     return {
         "seconds": seconds, "wall_s": wall, "load_average": os.getloadavg(),
         "cpus": os.cpu_count(), "viewer_clients": viewer, "viewer_messages": viewer_msgs,
         "sites": sites, "links": links,
-        "bridge_added_rtt_ms": percentiles(all_added) if all_added else None,
-        "bridge_added_one_way_ms": percentiles([x / 2 for x in all_added]) if all_added else None,
+        "bridge_added_one_way_ms": {
+            "p50_median_link": statistics.median(x["p50"] for x in one_way),
+            "p99_worst_link": max(x["p99"] for x in one_way)} if one_way else None,
         "api": {"requests": len(api_ms) + len(api_errors), "errors": len(api_errors),
                 "rate_hz": (len(api_ms) + len(api_errors)) / wall,
                 "latency_ms": percentiles(api_ms) if api_ms else None},
@@ -229,12 +256,14 @@ def _print(r: dict[str, Any]) -> None:
               f"CPU {s['cpu_percent_of_a_core']:.1f} % of a core")
     for name, l in r["links"].items():
         a = l["added_rtt_ms"]
-        print(f"link {name}: RTT over emulated p50 {a['p50']:.2f} ms, p99 {a['p99']:.2f} ms "
-              f"(n={a['n']})")
+        print(f"link {name}: RTT over the emulated {l['emulated_rtt_ms']:.0f} ms: p50 "
+              f"{a['p50']:.2f} ms, p99 {a['p99']:.2f} ms (n={a['n']}); emulator timers late "
+              f"{l['timer_lateness_mean_ms']:.2f} ms on average")
     if r["bridge_added_one_way_ms"]:
         a = r["bridge_added_one_way_ms"]
-        print(f"bridge added latency per direction: p50 {a['p50']:.2f} ms, p99 {a['p99']:.2f} ms "
-              "(targets 0.5 / 3 ms)")
+        print(f"bridge added latency per direction (half the RTT excess): p50 "
+              f"{a['p50_median_link']:.2f} ms (median link), p99 {a['p99_worst_link']:.2f} ms "
+              "(worst link); targets 0.5 / 3 ms")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -291,3 +291,12 @@ def test_horizon_slews_toward_the_measured_delay_and_is_clamped():
     assert next_horizon_s(0.088, 20.0, 0.1) == pytest.approx(0.089)   # a stall's burst
     assert next_horizon_s(0.999, 20.0, 1.0) == 1.0                    # never beyond 1 s
     assert next_horizon_s(0.001, -5.0, 1.0) == 0.0                    # never negative
+
+
+def test_rtt_percentiles_nearest_rank():
+    st = LinkStats()
+    assert st.rtt_percentiles_s() == {}
+    for k in range(1, 101):            # 1..100 ms
+        st.on_rtt(k / 1000)
+    p = st.rtt_percentiles_s((50.0, 99.0))
+    assert p == {"p50": 0.050, "p99": 0.099, "max": 0.100, "n": 100}

@@ -681,6 +681,10 @@ class PeerBridge:
                 "tx_frames": link.tx_frames, "tx_unconnected": link.tx_unconnected,
                 "tx_queue_full": link.tx_queue_full, "rejected": dict(link.rejected),
                 "emulation": link.emulator.stats() if link.emulator else None,
+                "emulated_rtt_ms": (link.emulated_rtt_s * 1e3
+                                    if link.emulated_rtt_s is not None else None),
+                "rtt_recent_ms": {k: (v * 1e3 if k != "n" else v) for k, v in
+                                  link.stats.rtt_percentiles_s((50.0, 99.0, 99.9)).items()},
             }
             for pid, link in self._links.items()
         }}

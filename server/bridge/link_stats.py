@@ -25,13 +25,14 @@ import math
 from collections import deque
 
 __all__ = ["LinkStats", "JITTER_GAIN", "SRTT_GAIN", "DELAY_GAIN", "MAX_SANE_RTT_S",
-           "RTT_MEDIAN_SAMPLES"]
+           "RTT_MEDIAN_SAMPLES", "RTT_HISTORY_SAMPLES"]
 
 JITTER_GAIN = 1.0 / 16.0     # RFC 3550 §6.4.1
 SRTT_GAIN = 1.0 / 8.0        # RFC 6298 §2
 DELAY_GAIN = 1.0 / 32.0      # slower: the prediction horizon follows this
 MAX_SANE_RTT_S = 10.0        # an echo further back than this is corrupt or from another life
 RTT_MEDIAN_SAMPLES = 125     # about a second of packets at 125 Hz
+RTT_HISTORY_SAMPLES = 2500   # about 20 s at 125 Hz, for percentiles on demand
 _DUPLICATE_MEMORY = 1024     # sequence numbers remembered to tell duplicates from reordering
 
 
@@ -42,7 +43,7 @@ class LinkStats:
         "window_s", "received", "duplicates", "reordered", "first_seq", "highest_seq",
         "jitter_s", "_last_arrival_s", "_last_send_s", "_arrivals", "_recent", "_recent_set",
         "rtt_samples", "rtt_last_s", "rtt_min_s", "srtt_s", "one_way_delay_s",
-        "rejected_rtt", "last_arrival_s", "_rtts",
+        "rejected_rtt", "last_arrival_s", "_rtts", "_history",
     )
 
     def __init__(self, *, window_s: float = 1.0) -> None:
@@ -66,6 +67,7 @@ class LinkStats:
         self.rejected_rtt = 0
         self.last_arrival_s = math.nan
         self._rtts: deque[float] = deque(maxlen=RTT_MEDIAN_SAMPLES)
+        self._history: deque[float] = deque(maxlen=RTT_HISTORY_SAMPLES)
 
     # ------------------------------------------------------------------ arrivals
     def on_frame(self, seq: int, send_time_s: float, arrival_s: float) -> str:
@@ -115,6 +117,7 @@ class LinkStats:
         self.rtt_last_s = rtt_s
         self.rtt_min_s = min(self.rtt_min_s, rtt_s)
         self._rtts.append(rtt_s)
+        self._history.append(rtt_s)
         if self.rtt_samples == 1:
             self.srtt_s = rtt_s
             self.one_way_delay_s = rtt_s / 2.0
@@ -133,6 +136,17 @@ class LinkStats:
         n = len(ordered)
         mid = n // 2
         return ordered[mid] if n % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
+
+    def rtt_percentiles_s(self, qs: tuple[float, ...] = (50.0, 99.0)) -> dict[str, float]:
+        """Nearest-rank percentiles of the last :data:`RTT_HISTORY_SAMPLES` RTT samples
+        (``{"p50": …, "p99": …, "max": …, "n": …}``; empty before the first)."""
+        ordered = sorted(self._history)
+        n = len(ordered)
+        if not n:
+            return {}
+        out = {f"p{q:g}": ordered[min(n - 1, max(0, math.ceil(q / 100.0 * n) - 1))] for q in qs}
+        out["max"], out["n"] = ordered[-1], n
+        return out
 
     @property
     def expected(self) -> int:
