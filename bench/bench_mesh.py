@@ -266,11 +266,48 @@ def _print(r: dict[str, Any]) -> None:
               "(worst link); targets 0.5 / 3 ms")
 
 
+def frame_costs_us(n: int = 20000) -> dict[str, float]:
+    """CPU per frame of the bridge's own work, in process (no network): wrapping a packet
+    in its header, and checking + measuring a received frame (header, packet validation,
+    link statistics and RTT sample). Best of three runs, microseconds."""
+    from server.bridge.frames import decode_packet_frame, encode_packet_frame
+    from server.bridge.link_stats import LinkStats
+    from server.engine.packet import PeerPacket
+
+    pkt = PeerPacket(site_id=1, seq=1, send_time_s=0.0, hip_pos=(0.0, 0.1, 0.0),
+                     hip_vel=(0.0, 0.0, 0.0), copy_pos=(0.0, 0.0, 0.0),
+                     copy_vel=(0.0, 0.0, 0.0)).to_bytes()
+
+    def tx() -> float:
+        t = time.perf_counter()
+        for k in range(n):
+            encode_packet_frame(k, 1.0, 0.5, 0.001, pkt)
+        return (time.perf_counter() - t) / n * 1e6
+
+    frames = [encode_packet_frame(k + 1, 0.008 * k, 0.5, 0.001, pkt) for k in range(n)]
+
+    def rx() -> float:
+        st = LinkStats()
+        t = time.perf_counter()
+        for k, f in enumerate(frames):
+            h, payload = decode_packet_frame(f)
+            PeerPacket.from_bytes(payload)
+            st.on_frame(h.seq, h.send_time_s, 0.008 * k + 0.05)
+            st.on_rtt(0.1)
+        return (time.perf_counter() - t) / n * 1e6
+
+    return {"encode_us": min(tx() for _ in range(3)), "receive_us": min(rx() for _ in range(3))}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     args = ap.parse_args(argv)
+    costs = frame_costs_us()
+    print(f"bridge CPU per frame: wrap {costs['encode_us']:.1f} us, check + measure "
+          f"{costs['receive_us']:.1f} us")
     results = asyncio.run(_run(args.seconds))
+    results["frame_costs_us"] = costs
     _print(results)
     write_report("mesh", results)
     return 0
