@@ -61,36 +61,13 @@ async def _sample(runtime: Any, viewer: Any, seconds: float) -> dict[str, Any]:
     return out
 
 
-async def _raw_client(port: int, stop: asyncio.Event) -> int:
-    """A viewer client without a browser: says where its camera is, then reads everything."""
-    import msgspec
-    import websockets
-    import viser
-    from viser import _messages
-
-    camera = _messages.ViewerCameraMessage(
-        wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.2, 0.2, 0.2), fov=0.87, near=0.01, far=100.0,
-        image_height=520, image_width=800, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0))
-    received = 0
-    async with websockets.connect(f"ws://127.0.0.1:{port}", max_size=None,
-                                  subprotocols=[f"viser-v{viser.__version__}"]) as ws:
-        await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
-        while not stop.is_set():
-            try:
-                await asyncio.wait_for(ws.recv(), timeout=0.5)
-                received += 1
-            except asyncio.TimeoutError:
-                pass
-    return received
-
-
 async def _run(seconds: float) -> dict[str, Any]:
     from playwright.async_api import async_playwright
 
     from server.engine import load_session
     from server.site.runtime import SiteRuntime
     from server.viewer import SiteViewer
-    from server.viewer.headless import launch_options
+    from server.viewer.headless import launch_options, raw_viewer_client
 
     session = load_session("two-user-prediction")
     runtime = SiteRuntime(session, 1, device="sim")
@@ -106,7 +83,7 @@ async def _run(seconds: float) -> dict[str, Any]:
         print("viewer, 0 clients:", results["viewer_0_clients"], flush=True)
         for n in (1, 5):
             stop = asyncio.Event()
-            raw = [asyncio.create_task(_raw_client(viewer.port, stop)) for _ in range(n)]
+            raw = [asyncio.create_task(raw_viewer_client(viewer.port, stop)) for _ in range(n)]
             key = f"viewer_{n}_raw_client" + ("s" if n > 1 else "")
             results[key] = await _sample(runtime, viewer, seconds)
             stop.set()

@@ -133,8 +133,8 @@ class ControlPanel:
                         self._add_slider(j, fld, label.format(i=self.site_id, j=j),
                                          self.changes.value(session, j, fld))
                 self.force_gains = g.add_checkbox("Allow unstable (force)", initial_value=False)
-                self.apply_gains = g.add_button("Apply gains")
-                self.apply_gains.on_click(lambda _: self._on_apply_gains())
+                self.apply_button = g.add_button("Apply gains")
+                self.apply_button.on_click(lambda e: self.apply_gains(e.client))
             self.refusal = g.add_markdown("")
 
     def _add_slider(self, peer: int, fld: str, label: str, value: float) -> None:
@@ -149,23 +149,32 @@ class ControlPanel:
         return (f"**{s.name}** · scheme **{s.scheme}**  \n"
                 f"sites: {sites}  \nfingerprint `{s.fingerprint()}`")
 
-    def _show(self, ok: bool, message: str) -> None:
+    def _show(self, ok: bool, message: str, client: viser.ClientHandle | None) -> None:
+        """The outcome under the sliders (for everyone) and as a toast (for who asked)."""
         self.refusal.content = ("" if ok else "**Refused:** ") + message
-        self.server.add_notification("Session" if ok else "Refused", message,
-                                     color="green" if ok else "red", auto_close_seconds=6.0)
+        if client is not None:
+            client.add_notification("Session" if ok else "Refused", message,
+                                    color="green" if ok else "red", auto_close_seconds=6.0)
 
     def _on_scheme(self, event: viser.GuiEvent) -> None:
-        if self._syncing:
-            return
-        ok, message = self.changes.set_scheme(event.target.value)
-        self._show(ok, message)
-        self.sync_session(self.runtime.session)
+        if not self._syncing:
+            self.choose_scheme(event.target.value, event.client)
 
-    def _on_apply_gains(self) -> None:
+    def choose_scheme(self, scheme: str, client: viser.ClientHandle | None = None) -> bool:
+        """Ask for ``scheme`` through the validated path; the panel shows the outcome."""
+        ok, message = self.changes.set_scheme(scheme)
+        self._show(ok, message, client)
+        self.sync_session(self.runtime.session)
+        return ok
+
+    def apply_gains(self, client: viser.ClientHandle | None = None) -> bool:
+        """Send the sliders' values through the validated path (the "Apply gains" button)."""
         values = {key: float(h.value) for key, h in self.sliders.items()}
         ok, message = self.changes.set_gains(values, force=bool(self.force_gains.value))
-        self._show(ok, message)
-        self.sync_session(self.runtime.session)
+        self._show(ok, message, client)
+        if ok:
+            self.sync_session(self.runtime.session)
+        return ok
 
     def sync_session(self, session: Session) -> None:
         """Show ``session`` (after a change here, at a peer, or through the API)."""
