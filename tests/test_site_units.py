@@ -299,3 +299,33 @@ def test_sim_user_hand_moves_continuously_across_a_scenario_switch():
         biggest = max(biggest, math.dist(prev, user.position))
         prev = list(user.position)
     assert biggest < 2e-4                                  # < 0.2 m/s: no teleport
+
+
+def test_recording_from_another_thread_while_the_loop_thread_drains(tmp_path):
+    """The viewer starts and stops recordings from its own threads."""
+    import asyncio
+    import threading
+
+    from server.site.runtime import SiteRuntime
+
+    async def scenario() -> dict:
+        rt = SiteRuntime(load_session("two-user-prediction"), 1, device="sim")
+        await rt.start()
+        try:
+            out: dict = {}
+            t = threading.Thread(target=lambda: rt.recording_start(str(tmp_path / "t.csv")))
+            t.start()
+            t.join()
+            await asyncio.sleep(0.4)
+            t = threading.Thread(target=lambda: out.update(rt.recording_stop()))
+            t.start()
+            while t.is_alive():
+                await asyncio.sleep(0.01)
+            return out
+        finally:
+            await rt.stop()
+
+    info = asyncio.run(scenario())
+    data = np.genfromtxt(info["path"], delimiter=",", names=True)
+    assert data.shape[0] == info["rows"] >= 200
+    assert np.allclose(np.diff(data["t_s"]), 1e-3)

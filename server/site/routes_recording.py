@@ -24,7 +24,7 @@ _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,100}\.csv$")
 
 
 @router.post("/api/recording/start", dependencies=[Depends(require_token)])
-async def start(request: Request, body: dict | None = Body(default=None)) -> dict:
+def start(request: Request, body: dict | None = Body(default=None)) -> dict:
     ctx = request.app.state.ctx
     rt = ctx.runtime
     body = body or {}
@@ -42,7 +42,7 @@ async def start(request: Request, body: dict | None = Body(default=None)) -> dic
 
 
 @router.post("/api/recording/stop", dependencies=[Depends(require_token)])
-async def stop(request: Request) -> dict:
+def stop(request: Request) -> dict:
     try:
         return request.app.state.ctx.runtime.recording_stop()
     except RuntimeError_ as exc:

@@ -14,6 +14,7 @@ import collections
 import logging
 import math
 import multiprocessing
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -76,8 +77,7 @@ class SiteRuntime:
         self._rec_rows: list[tuple[float, ...]] = []
         self._rec_pos = 0
         self._rec_lost = 0
-        self._rec_task: asyncio.Task | None = None
-        self._rec_started = 0.0
+        self._rec_lock = threading.Lock()
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -314,26 +314,31 @@ class SiteRuntime:
         return str(self._rec_path) if self._rec_path is not None else None
 
     def recording_start(self, path: str) -> None:
-        """Record this site's trace (``server.engine.trace`` format) until stopped."""
-        if self._rec_path is not None:
-            raise RuntimeError_(f"already recording to {self._rec_path}")
-        if self._trace is None:
-            raise RuntimeError_("the site is not running")
-        target = Path(path)
-        if not target.parent.is_dir():
-            raise RuntimeError_(f"directory {target.parent} does not exist")
-        self._rec_path = target
-        self._rec_rows = []
-        self._rec_lost = 0
-        self._rec_pos = self._trace.written()
-        self._rec_started = time.monotonic()
-        self._send(bytes((ipc.TAG_REC_START,)), "command")
-        self._rec_task = asyncio.get_running_loop().create_task(self._drain_trace_forever())
+        """Record this site's trace (``server.engine.trace`` format) until stopped.
+        Thread-safe (the viewer calls it from its own threads)."""
+        with self._rec_lock:
+            if self._rec_path is not None:
+                raise RuntimeError_(f"already recording to {self._rec_path}")
+            if self._trace is None or self._loop is None:
+                raise RuntimeError_("the site is not running")
+            target = Path(path)
+            if not target.parent.is_dir():
+                raise RuntimeError_(f"directory {target.parent} does not exist")
+            self._rec_path = target
+            self._rec_rows = []
+            self._rec_lost = 0
+            self._rec_pos = self._trace.written()
+            self._send(bytes((ipc.TAG_REC_START,)), "command")
+        self._loop.call_soon_threadsafe(self._loop.call_later, TRACE_DRAIN_S, self._drain_tick)
 
-    async def _drain_trace_forever(self) -> None:
-        while True:
-            await asyncio.sleep(TRACE_DRAIN_S)
+    def _drain_tick(self) -> None:
+        """Every TRACE_DRAIN_S on the asyncio loop while recording: copy new rows out."""
+        with self._rec_lock:
+            if self._rec_path is None:
+                return
             self._drain_trace()
+        if self._loop is not None:
+            self._loop.call_later(TRACE_DRAIN_S, self._drain_tick)
 
     def _drain_trace(self) -> None:
         if self._trace is None:
@@ -345,21 +350,18 @@ class SiteRuntime:
             self._rec_rows.extend(rows[:room])
 
     def recording_stop(self) -> dict[str, Any]:
-        """Stop, write the CSV, and say what was written."""
-        if self._rec_path is None:
-            raise RuntimeError_("not recording")
-        self._send(bytes((ipc.TAG_REC_STOP,)), "command")
-        if self._rec_task is not None:
-            self._rec_task.cancel()
-            self._rec_task = None
-        time.sleep(0.003)                   # the loop sees the stop on its next tick
-        self._drain_trace()
-        path, rows = self._rec_path, self._rec_rows
-        self._rec_path, self._rec_rows = None, []
-        assert self._trace is not None or rows is not None
+        """Stop, write the CSV, and say what was written (thread-safe)."""
+        with self._rec_lock:
+            if self._rec_path is None:
+                raise RuntimeError_("not recording")
+            self._send(bytes((ipc.TAG_REC_STOP,)), "command")
+            time.sleep(0.003)                   # the loop sees the stop on its next tick
+            self._drain_trace()
+            path, rows, lost = self._rec_path, self._rec_rows, self._rec_lost
+            self._rec_path, self._rec_rows = None, []
         columns = ipc.TraceRing.columns_for(self.site_id)
         table = np.asarray(rows, dtype=float).reshape(-1, len(columns))
         write_csv(path, columns, table)
-        return {"path": str(path), "rows": int(table.shape[0]), "lost_rows": self._rec_lost,
+        return {"path": str(path), "rows": int(table.shape[0]), "lost_rows": lost,
                 "duration_s": table.shape[0] * self.session.control_period_s,
                 "columns": columns}
