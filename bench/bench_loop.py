@@ -47,12 +47,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start_site(tmp: Path, session: str, realtime: bool, spin_us: float | None) -> tuple[subprocess.Popen, int]:
+def _start_site(tmp: Path, session: str, realtime: bool, spin_us: float | None,
+                device: str = "ws") -> tuple[subprocess.Popen, int]:
     port = _free_port()
     tok = tmp / "token"
     tok.write_text(TOKEN + "\n")
     args = [sys.executable, "-m", "server.cli", "site", "--session", session, "--site", "1",
-            "--api-port", str(port), "--device", "ws", "--token-file", str(tok), "--no-viewer"]
+            "--api-port", str(port), "--device", device, "--token-file", str(tok), "--no-viewer"]
     if realtime:
         args.append("--realtime")
     env = dict(os.environ)
@@ -126,9 +127,12 @@ async def _api_load(port: int, rps: float, seconds: float) -> dict[str, Any]:
 
 
 def run_config(session: str, realtime: bool, seconds: float, api_rps: float,
-               spin_us: float | None) -> dict[str, Any]:
+               spin_us: float | None, loaded: bool = True) -> dict[str, Any]:
+    """One site; ``loaded``: a 1 kHz websocket device and ``api_rps`` API GETs/s, else
+    the simulated user and no clients (the loop alone)."""
     with tempfile.TemporaryDirectory() as tmp:
-        proc, port = _start_site(Path(tmp), session, realtime, spin_us)
+        proc, port = _start_site(Path(tmp), session, realtime, spin_us,
+                                 device="ws" if loaded else "sim")
         try:
             m0 = httpx.get(f"http://127.0.0.1:{port}/api/metrics").json()
             procs = [psutil.Process(proc.pid), psutil.Process(m0["loop"]["loop_pid"])]
@@ -142,7 +146,11 @@ def run_config(session: str, realtime: bool, seconds: float, api_rps: float,
                 return await asyncio.gather(_device(port, seconds), _api_load(port, api_rps, seconds))
 
             w0 = time.monotonic()
-            lat, api = asyncio.run(both())
+            if loaded:
+                lat, api = asyncio.run(both())
+            else:
+                time.sleep(seconds)
+                lat, api = [], {"requests": 0}
             cpu = [p.cpu_percent(None) for p in procs]
             m = httpx.get(f"http://127.0.0.1:{port}/api/metrics").json()
             tick1, w1 = m["loop"]["ticks"], time.monotonic()
@@ -163,7 +171,9 @@ def run_config(session: str, realtime: bool, seconds: float, api_rps: float,
         "resyncs": m["loop"]["resyncs"],
         "cpu_core_share": {"main": cpu[0] / 100.0, "loop": cpu[1] / 100.0,
                            "site": (cpu[0] + cpu[1]) / 100.0},
-        "device_to_force_ms": {k: (v * 1e3 if k != "n" else v) for k, v in percentiles(lat).items()},
+        "device_to_force_ms": ({k: (v * 1e3 if k != "n" else v) for k, v in percentiles(lat).items()}
+                               if lat else None),
+        "clients": "ws device 1 kHz + API" if loaded else "none (sim user)",
         "api": api,
         "rejected": m["rejected"],
         "load_average": os.getloadavg(),
@@ -179,11 +189,13 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     results: dict[str, Any] = {"session": args.session, "seconds": args.seconds,
                                "api_rps": args.api_rps, "cpus": os.cpu_count()}
-    for name, rt in (("normal", False), ("realtime", True)):
-        r = run_config(args.session, rt, args.seconds, args.api_rps, args.spin_us)
+    for name, rt, loaded in (("normal", False, True), ("realtime", True, True),
+                             ("alone", False, False), ("alone_realtime", True, False)):
+        r = run_config(args.session, rt, args.seconds, args.api_rps, args.spin_us, loaded)
         results[name] = r
-        lat, d2f = r["lateness_ms"], r["device_to_force_ms"]
-        print(f"{name:9s} rate {r['tick_rate_hz']:7.1f} Hz  lateness p50 {lat['p50']:.3f} "
+        lat = r["lateness_ms"]
+        d2f = r["device_to_force_ms"] or {"p50": float("nan"), "p99": float("nan")}
+        print(f"{name:14s} rate {r['tick_rate_hz']:7.1f} Hz  lateness p50 {lat['p50']:.3f} "
               f"p99 {lat['p99']:.3f} p99.9 {lat['p99.9']:.3f} max {lat['max']:.3f} ms  "
               f"late>1ms {100 * r['late_share']:.2f} %  cpu {100 * r['cpu_core_share']['site']:.0f} % "
               f"(loop {100 * r['cpu_core_share']['loop']:.0f} %)  device->force p50 "
