@@ -224,8 +224,8 @@ def _summarise(seconds, wall, viewer, viewer_msgs, start_loop, end_loop, windows
                     "added_rtt_ms": {k: (v - emu if k != "n" else v) for k, v in r.items()},
                     "added_one_way_ms": {k: ((v - emu) / 2 if k != "n" else v)
                                          for k, v in r.items()},
-                    "timer_lateness_mean_ms": 1e3 * (st.get("emulation") or {}).get(
-                        "mean_timer_lateness_s", float("nan")),
+                    "release_lateness_mean_ms": 1e3 * (st.get("emulation") or {}).get(
+                        "mean_release_lateness_s", float("nan")),
                 }
     one_way = [l["added_one_way_ms"] for l in links.values()]
     return {
@@ -257,8 +257,8 @@ def _print(r: dict[str, Any]) -> None:
     for name, l in r["links"].items():
         a = l["added_rtt_ms"]
         print(f"link {name}: RTT over the emulated {l['emulated_rtt_ms']:.0f} ms: p50 "
-              f"{a['p50']:.2f} ms, p99 {a['p99']:.2f} ms (n={a['n']}); emulator timers late "
-              f"{l['timer_lateness_mean_ms']:.2f} ms on average")
+              f"{a['p50']:.2f} ms, p99 {a['p99']:.2f} ms (n={a['n']}); emulator releases late "
+              f"{l['release_lateness_mean_ms']:.2f} ms on average")
     if r["bridge_added_one_way_ms"]:
         a = r["bridge_added_one_way_ms"]
         print(f"bridge added latency per direction (half the RTT excess): p50 "

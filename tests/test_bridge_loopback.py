@@ -22,6 +22,7 @@ import websockets
 from fastapi import FastAPI, WebSocket
 
 from server.bridge import PeerBridge
+from server.bridge.emulation import MAX_TIMER_LEAD_S
 from server.bridge.frames import encode_packet_frame
 from server.bridge.handshake import encode_hello
 from server.engine import load_session
@@ -181,8 +182,9 @@ def test_full_mesh_comes_up_measures_and_predicts():
                     st = s.status(j)
                     emulated = SESSION.link(i, j).rtt_s * 1e3
                     assert st["emulated_rtt_ms"] == pytest.approx(emulated)
-                    # causality: no echo can come back faster than the emulated delays
-                    assert st["rtt_min_ms"] >= emulated - 0.05
+                    # causality: no echo comes back faster than the emulated delays, less
+                    # the emulators' timer lead (at most MAX_TIMER_LEAD_S each way)
+                    assert st["rtt_min_ms"] >= emulated - 2e3 * MAX_TIMER_LEAD_S - 0.05
                     assert st["rtt_ms"] < emulated + 1000.0
                     assert st["loss"] == 0.0 and st["rx_hz"] > 0.0
                     # the predictor horizon is the measured one-way delay (eq 5.5, 9.2)

@@ -17,7 +17,11 @@ netem profiles do).
 
 :class:`LinkEmulator` never blocks: :meth:`LinkEmulator.submit` draws the frame's fate and
 schedules its release with ``loop.call_at`` (asyncio's timer heap); the release callback
-hands the frame to the link's send queue.
+hands the frame to the link's send queue. Event-loop timers fire late (uvloop's timers
+have millisecond resolution, and a busy loop adds more), so the emulator learns its own
+mean lateness (EWMA) and schedules that much earlier, at most
+:data:`MAX_TIMER_LEAD_S`: the *mean* release time is then the due time, which is what a
+delay emulator must get right; single frames may leave up to about a millisecond early.
 """
 
 from __future__ import annotations
@@ -32,10 +36,12 @@ from ..engine.session import ChannelConfig, Session
 
 __all__ = [
     "NetworkProfile", "NETWORK_PROFILES", "LinkImpairment", "impairment_for", "LossProcess",
-    "LinkEmulator", "DUPLICATE_LAG_S",
+    "LinkEmulator", "DUPLICATE_LAG_S", "MAX_TIMER_LEAD_S",
 ]
 
 DUPLICATE_LAG_S = 1e-3     # a duplicate follows its original one control period later
+MAX_TIMER_LEAD_S = 2e-3    # never schedule more than this ahead of the due time
+LATENESS_GAIN = 1.0 / 64.0
 
 
 @dataclass(frozen=True)
@@ -144,6 +150,7 @@ class LinkEmulator:
         self.submitted = self.dropped = self.duplicated = self.released = 0
         self.max_lateness_s = 0.0
         self.sum_lateness_s = 0.0
+        self.timer_lateness_s = 0.0      # EWMA of (fire time − scheduled time)
 
     def plan(self) -> list[float]:
         """The fate of one frame: the delays after which its copies leave (none: lost)."""
@@ -170,15 +177,20 @@ class LinkEmulator:
             self.duplicated += 1
         loop = self._loop or asyncio.get_running_loop()
         now = loop.time()
+        lead = min(MAX_TIMER_LEAD_S, max(0.0, self.timer_lateness_s))
         for d in delays:
             self.in_flight += 1
-            loop.call_at(now + d, self._fire, frame, now + d, loop)
+            at = max(now, now + d - lead)
+            loop.call_at(at, self._fire, frame, now + d, at, loop)
 
-    def _fire(self, frame: bytes, due: float, loop: asyncio.AbstractEventLoop) -> None:
+    def _fire(self, frame: bytes, due: float, scheduled: float,
+              loop: asyncio.AbstractEventLoop) -> None:
         self.in_flight -= 1
         if self._closed:
             return
-        late = loop.time() - due
+        t = loop.time()
+        self.timer_lateness_s += (t - scheduled - self.timer_lateness_s) * LATENESS_GAIN
+        late = t - due
         self.max_lateness_s = max(self.max_lateness_s, late)
         self.sum_lateness_s += late
         self.released += 1
@@ -192,6 +204,8 @@ class LinkEmulator:
         return {
             "submitted": self.submitted, "dropped": self.dropped, "duplicated": self.duplicated,
             "released": self.released,
-            "mean_timer_lateness_s": self.sum_lateness_s / self.released if self.released else 0.0,
-            "max_timer_lateness_s": self.max_lateness_s,
+            "mean_release_lateness_s": (self.sum_lateness_s / self.released
+                                        if self.released else 0.0),
+            "max_release_lateness_s": self.max_lateness_s,
+            "timer_lead_s": min(MAX_TIMER_LEAD_S, max(0.0, self.timer_lateness_s)),
         }
