@@ -329,3 +329,11 @@ def test_recording_from_another_thread_while_the_loop_thread_drains(tmp_path):
     data = np.genfromtxt(info["path"], delimiter=",", names=True)
     assert data.shape[0] == info["rows"] >= 200
     assert np.allclose(np.diff(data["t_s"]), 1e-3)
+
+
+def test_json_out_writes_non_finite_numbers_as_null():
+    import json
+
+    from server.site.json_out import json_response
+    r = json_response({"box_pos": [1.0, float("nan"), float("inf")], "peers": [{"w": -float("inf")}]})
+    assert json.loads(r.body) == {"box_pos": [1.0, None, None], "peers": [{"w": None}]}

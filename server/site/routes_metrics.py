@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import math
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Request, Response
+
+from .json_out import json_response
 
 __all__ = ["router", "copy_discrepancy"]
 
@@ -28,7 +30,7 @@ def copy_discrepancy(snap) -> dict[str, float]:
 
 
 @router.get("/api/metrics")
-def metrics(request: Request) -> dict:
+def metrics(request: Request) -> Response:
     ctx = request.app.state.ctx
     rt = ctx.runtime
     snap = rt.latest_snapshot()
@@ -54,4 +56,4 @@ def metrics(request: Request) -> dict:
             doc["bridge"] = bridge.metrics()
         except Exception as exc:          # the metrics page must not fail for a bridge bug
             doc["bridge"] = {"error": str(exc)}
-    return doc
+    return json_response(doc)

@@ -7,7 +7,9 @@ everything comes from :meth:`SiteRuntime.latest_snapshot`; no physics here.
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, HTTPException, Request, Response
+
+from .json_out import json_response
 
 __all__ = ["router", "state_document"]
 
@@ -30,8 +32,8 @@ def state_document(ctx) -> dict:
 
 
 @router.get("/api/state")
-def state(request: Request) -> dict:
-    return state_document(request.app.state.ctx)
+def state(request: Request) -> Response:
+    return json_response(state_document(request.app.state.ctx))
 
 
 @router.get("/api/peers")
