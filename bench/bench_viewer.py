@@ -11,7 +11,7 @@ lateness p99 over its last 1000 ticks is sampled once a second, and the viewer's
 achieved scene update rate is read from :meth:`SiteViewer.stats`. The thesis ran graphics at 32 frames/s (Ch 7.1.4); the viewer
 aims at 50 updates/s and must reach at least 30 with clients connected.
 
-    .venv/bin/python -m bench.bench_viewer [--seconds 8]
+    .venv/bin/python -m bench.bench_viewer [--seconds 8] [--realtime]
 
 On a shared 2-core machine the absolute lateness mostly reflects the other load; what
 matters is the difference between conditions.
@@ -61,7 +61,7 @@ async def _sample(runtime: Any, viewer: Any, seconds: float) -> dict[str, Any]:
     return out
 
 
-async def _run(seconds: float) -> dict[str, Any]:
+async def _run(seconds: float, realtime: bool) -> dict[str, Any]:
     from playwright.async_api import async_playwright
 
     from server.engine import load_session
@@ -70,11 +70,13 @@ async def _run(seconds: float) -> dict[str, Any]:
     from server.viewer.headless import launch_options, raw_viewer_client
 
     session = load_session("two-user-prediction")
-    runtime = SiteRuntime(session, 1, device="sim")
+    runtime = SiteRuntime(session, 1, device="sim", realtime=realtime)
     await runtime.start()
-    results: dict[str, Any] = {"session": session.name, "seconds_per_condition": seconds}
+    results: dict[str, Any] = {"session": session.name, "seconds_per_condition": seconds,
+                               "realtime_requested": realtime}
     viewer = None
     try:
+        results["realtime_granted"] = bool(runtime.loop_stats().get("realtime"))
         results["no_viewer"] = await _sample(runtime, None, seconds)
         print("no viewer:", results["no_viewer"], flush=True)
         viewer = SiteViewer(runtime, port=_free_port())
@@ -107,8 +109,10 @@ async def _run(seconds: float) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=8.0, help="measurement time per condition")
+    ap.add_argument("--realtime", action="store_true",
+                    help="run the loop under SCHED_FIFO (as cohaptic site --realtime)")
     args = ap.parse_args(argv)
-    results = asyncio.run(_run(args.seconds))
+    results = asyncio.run(_run(args.seconds, args.realtime))
     for key in ("no_viewer", "viewer_0_clients", "viewer_1_raw_client", "viewer_5_raw_clients",
                 "viewer_1_chromium"):
         r = results.get(key, {})
@@ -116,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{key:>20}: loop lateness p99 {r.get('lateness_p99_ms_median', float('nan')):7.3f} ms "
               f"(worst {r.get('lateness_p99_ms_worst', float('nan')):7.3f})"
               + (f", viewer {rate:5.1f} updates/s" if rate is not None else ""))
-    write_report("viewer", results)
+    write_report("viewer-realtime" if args.realtime else "viewer", results)
     return 0
 
 
