@@ -12,6 +12,8 @@ port; nothing is fetched from the Internet and no share URL is ever requested.
 from __future__ import annotations
 
 import collections
+import contextlib
+import io
 import threading
 import time
 from typing import Any
@@ -29,6 +31,10 @@ UPDATE_HZ = 50.0          # scene updates per second (>= 30 required, the thesis
 PLOT_HZ = 10.0            # uPlot data pushes per second
 LINKS_HZ = 2.0            # link table and session refresh
 RATE_WINDOW_S = 2.0       # window of the achieved-rate estimate
+
+
+def _quiet() -> contextlib.AbstractContextManager:
+    return contextlib.redirect_stdout(io.StringIO())
 
 
 class SiteViewer:
@@ -62,9 +68,10 @@ class SiteViewer:
             return
         rt = self.runtime
         session = rt.session
-        self.server = server = viser.ViserServer(host=self.host, port=self.port,
-                                                 label=f"cohaptic · site {rt.site_id}",
-                                                 verbose=False)
+        with _quiet():   # viser prints a banner; the site prints its own viewer line
+            self.server = server = viser.ViserServer(host=self.host, port=self.port,
+                                                     label=f"cohaptic · site {rt.site_id}",
+                                                     verbose=False)
         self.port = server.get_port()
         server.initial_camera.position = (0.13, 0.17, 0.12)
         server.initial_camera.look_at = (0.0, -0.025, -0.01)
@@ -93,7 +100,8 @@ class SiteViewer:
             self._thread.join(timeout=2.0)
             self._thread = None
         if self.server is not None:
-            self.server.stop()
+            with _quiet():
+                self.server.stop()
             self.server = None
 
     @property
