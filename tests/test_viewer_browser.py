@@ -43,10 +43,15 @@ def test_viewer_draws_moves_and_takes_the_browser_hand(tmp_path):
                       viewer=True, extra_args=["--viewer-port", str(viewer_port)]) as site, \
             browser_page(WIDTH, HEIGHT) as page:
         mark("site and browser up")
-        page.goto(f"http://127.0.0.1:{viewer_port}/" + camera_query(TOP_CAMERA))
-        # the GUI arrives over the websocket
-        page.get_by_text("copy position y (mm)").first.wait_for()
-        page.get_by_text("Links", exact=True).first.wait_for()
+        url = f"http://127.0.0.1:{viewer_port}/" + camera_query(TOP_CAMERA)
+
+        def open_viewer() -> None:
+            page.goto(url)
+            # the GUI arrives over the websocket
+            page.get_by_text("copy position y (mm)").first.wait_for()
+            page.get_by_text("Links", exact=True).first.wait_for()
+
+        open_viewer()
 
         mark("GUI arrived")
         # the canvas is drawn: the floor grid, wall and box give a screenshot real contrast
@@ -73,9 +78,12 @@ def test_viewer_draws_moves_and_takes_the_browser_hand(tmp_path):
 
         mark("avatar moved")
         # drag the browser hand's y arrow toward −y (down on the screen in the top view)
-        canvas = page.locator("canvas").first.bounding_box()
         engaged = False
-        for _attempt in range(3):
+        for attempt in range(3):
+            if attempt:                  # a missed grab orbits the camera: start afresh
+                open_viewer()
+                time.sleep(1.0)
+            canvas = page.locator("canvas").first.bounding_box()
             hip = _hip(site)
             grab = hip + np.array([0.0, 0.035, 0.0])           # on the y arrow (scale 0.05 m)
             gx, gy = project(grab, TOP_CAMERA, canvas["width"], canvas["height"])
