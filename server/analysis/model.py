@@ -354,6 +354,7 @@ def build_model(session: Session, *, environment: str = "free",
         exo = (["f_hand"] if i == hand_force_at else []) + (["f_dist"] if i == disturbance_at else [])
         blocks[i] = site_block(session, i, environment=environment, coupled=cset, exogenous=exo)
     links = [(i, j, delay_packets(session, i, j)) for i in ids for j in session.peers(i)]
+    delays = {(i, j): n for i, j, n in links}
     site_offset, off = {}, 0
     for i in ids:
         site_offset[i] = off
@@ -378,8 +379,7 @@ def build_model(session: Session, *, environment: str = "free",
             A[s0:s0 + m, rows] += cy
             A[s0:s0 + m, :] += dy @ u_map[0]
             B[s0:s0 + m, :] += dy @ u_map[1]
-            n = dict(((a, b), k) for a, b, k in links)[(i, j)]
-            for s in range(1, n):   # shift register: slot s+1 <- slot s
+            for s in range(1, delays[(i, j)]):   # shift register: slot s+1 <- slot s
                 A[s0 + s * m:s0 + (s + 1) * m, s0 + (s - 1) * m:s0 + s * m] = np.eye(m)
     outputs = [(name, i) for i in ids for name in ("x_h", "v_h", "x_o", "v_o")
                if name in blocks[i].states]
