@@ -55,3 +55,17 @@ def test_prediction_gains_need_prediction_beyond_eleven_packets():
     no_pred = load_session("two-user-prediction").with_scheme("distributed")
     assert 0.999 < spectral_radii(no_pred)["free"]["all_users"] < 1.0
     assert spectral_radii(no_pred.with_rtt(0.192))["free"]["all_users"] > 1.0
+
+
+def test_band_weighting_is_a_weighted_mean_over_the_grid():
+    """l(Ω) = 1 for Ω ≤ 1 rad/s, else 0, on the default grid (Ω_k = k/20) equals the plain
+    mean over the 20-point band (0, 1]: the same frequencies, the same average."""
+    from server.analysis import Band, responses, transparency
+
+    s = load_session("two-user-prediction")
+    weighted = Band(weight=lambda om: (om <= 1.0 + 1e-12).astype(float))
+    narrow = Band(hi_rad_s=1.0, points=20)
+    a = transparency(responses(s, "free", band=weighted), weighted)
+    b = transparency(responses(s, "free", band=narrow), narrow)
+    assert a == pytest.approx(b, rel=1e-12)
+    assert a["f2"] != pytest.approx(transparency(responses(s, "free"))["f2"], rel=1e-3)
