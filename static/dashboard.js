@@ -47,9 +47,12 @@ function viewerUrl(doc) {
     || `${location.protocol}//${location.hostname}:${8080 + doc.site}/`;
 }
 
+// Peers this site dials report their address in /api/peers; their dashboards live there.
+const peerDashboards = {};
+
 function dashboardUrl(doc, j) {
-  const given = (doc.peer_dashboards || {})[String(j)];
-  return given || `${location.protocol}//${location.hostname}:${8000 + j}/`;
+  return (doc.peer_dashboards || {})[String(j)] || peerDashboards[String(j)]
+    || `${location.protocol}//${location.hostname}:${8000 + j}/`;
 }
 
 // ------------------------------------------------------------------ session
@@ -114,10 +117,10 @@ function renderLinks(peers, metrics) {
   });
   setRows(document.getElementById("links-body"), rows, 11, "this site has no peers");
   for (const p of peers) {            // a peer we dial: its dashboard is at its API address
+    if (typeof p.url !== "string" || !/^wss?:\/\//.test(p.url)) continue;
+    peerDashboards[String(p.site)] = p.url.replace(/^ws/, "http").replace(/\/ws\/peer$/, "/");
     const link = document.querySelector(`#peer-links a[data-site="${p.site}"]`);
-    if (link && typeof p.url === "string" && /^wss?:\/\//.test(p.url)) {
-      link.href = p.url.replace(/^ws/, "http").replace(/\/ws\/peer$/, "/");
-    }
+    if (link) link.href = peerDashboards[String(p.site)];
   }
 }
 
