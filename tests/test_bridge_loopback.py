@@ -98,8 +98,10 @@ class Site:
     """A fake runtime, its bridge, and a uvicorn server mounting ``/ws/peer``."""
 
     def __init__(self, site_id: int, ports: dict[int, int], *, session=SESSION,
-                 emulate: bool = True, profile: str | None = None, token: str = TOKEN) -> None:
+                 emulate: bool = True, profile: str | None = None, token: str = TOKEN,
+                 silent: bool = False) -> None:
         self.site_id = site_id
+        self.silent = silent          # connected, but its loop sends nothing
         self.port = ports[site_id]
         self.runtime = FakeRuntime(session, site_id)
         peers = {j: f"ws://127.0.0.1:{p}" for j, p in ports.items() if j != site_id}
@@ -118,7 +120,8 @@ class Site:
         sock = _listening_socket(self.port)
         self._serve = asyncio.create_task(self.server.serve(sockets=[sock]))
         await until(lambda: self.server.started, 10.0)
-        self.runtime.start()
+        if not self.silent:
+            self.runtime.start()
         await self.bridge.start()
 
     async def stop(self) -> None:
@@ -343,5 +346,41 @@ def test_a_restarted_peer_is_redialed():
         finally:
             await site1.stop()
             await site2.stop()
+
+    run(body)
+
+
+def test_horizon_slews_from_the_configured_delay_to_the_measured_one():
+    """With the ``bristol`` profile (7.15 ms each way) the session still says 88 ms for the
+    1-2 link: the horizon starts there and walks down, never by more than the slew limit
+    per step, to the measured one-way delay, and never to zero on the way, even with a
+    third peer connected that has sent nothing yet."""
+    async def body() -> None:
+        ports = dict(zip((1, 2, 3), free_ports(3)))
+        sites = {i: Site(i, ports, profile="bristol", silent=(i == 3)) for i in (1, 2, 3)}
+        for s in sites.values():
+            await s.start()
+        try:
+            await until(lambda: sites[1].status(2)["connected"] and sites[1].status(3)["connected"],
+                        10.0, "the links")
+            seen: list[float] = []
+
+            def converged() -> bool:
+                st = sites[1].status(2)
+                h = sites[1].runtime.horizons.get(2)
+                if h is not None and (not seen or seen[-1] != h):
+                    seen.append(h)
+                med = st["rtt_median_ms"]
+                return h is not None and med is not None and abs(h * 1e3 - med / 2) < 1.0
+
+            await until(converged, 30.0, "the horizon to reach the measured delay")
+            assert seen[0] <= 0.088 + 1e-9 and seen[0] > 0.08      # it starts at the session's
+            assert min(seen) > 0.006                               # never collapses
+            steps = [a - b for a, b in zip(seen, seen[1:])]
+            assert max(steps) <= 0.010 * 0.2 + 1e-9                # slew: 10 ms/s, dt <= 0.2 s
+            assert sites[1].runtime.ve.horizon_s[2] == seen[-1]
+        finally:
+            for s in sites.values():
+                await s.stop()
 
     run(body)

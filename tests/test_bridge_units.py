@@ -291,6 +291,9 @@ def test_horizon_slews_toward_the_measured_delay_and_is_clamped():
     assert next_horizon_s(0.088, 20.0, 0.1) == pytest.approx(0.089)   # a stall's burst
     assert next_horizon_s(0.999, 20.0, 1.0) == 1.0                    # never beyond 1 s
     assert next_horizon_s(0.001, -5.0, 1.0) == 0.0                    # never negative
+    for bad in ((math.nan, 0.05, 0.1), (0.05, math.nan, 0.1), (0.05, 0.06, math.nan)):
+        with pytest.raises(ValueError):                                # never a NaN step
+            next_horizon_s(*bad)
 
 
 def test_rtt_percentiles_nearest_rank():

@@ -118,8 +118,10 @@ def test_links_measure_the_emulated_round_trips(mesh):
     for (i, j), row in ok.items():
         # the predictor's horizon follows the measured one-way delay (slew-limited)
         measured = row["rtt_median_ms"] / 2.0
-        assert row["horizon_measured"], row
-        assert abs(row["horizon_ms"] - measured) <= 0.10 * measured + 3.0, row
+        brief = {k: row[k] for k in ("i", "j", "horizon_ms", "horizon_measured", "rtt_median_ms",
+                                     "rtt_ms", "rtt_min_ms", "received", "connects")}
+        assert row["horizon_measured"], brief
+        assert abs(row["horizon_ms"] - measured) <= 0.10 * measured + 3.0, brief
         assert row["loss"] == 0.0 and row["rx_hz"] > 60.0
 
 

@@ -102,6 +102,9 @@ def next_horizon_s(current_s: float, target_s: float, dt_s: float, *,
                    max_s: float = MAX_HORIZON_S) -> float:
     """One slew-limited step of the prediction horizon toward the measured delay, in
     ``[0, max_s]``: the horizon changes by at most ``slew_s_per_s · dt_s``."""
+    if not (math.isfinite(current_s) and math.isfinite(target_s) and math.isfinite(dt_s)):
+        raise ValueError(f"horizon step needs finite values, got {current_s!r}, {target_s!r}, "
+                         f"{dt_s!r}")
     step = slew_s_per_s * max(dt_s, 0.0)
     h = current_s + min(step, max(-step, target_s - current_s))
     return min(max_s, max(0.0, h))
@@ -598,12 +601,12 @@ class PeerBridge:
 
     # ------------------------------------------------------------------ upkeep
     async def _maintain(self) -> None:
-        last = time.monotonic()
+        woke = time.monotonic()
         hold_until = 0.0
         while not self._stopping:
             await asyncio.sleep(MAINTENANCE_PERIOD_S)
             now = time.monotonic()
-            dt, last = now - last, now
+            dt, woke = now - woke, now
             if dt > MAINTENANCE_PERIOD_S + STALL_S:
                 hold_until = now + STALL_HOLD_S
                 self.stalls += 1
@@ -612,8 +615,8 @@ class PeerBridge:
             for link in self._links.values():
                 if link.sock is None:
                     continue
-                last = link.stats.last_arrival_s
-                since = last if math.isfinite(last) else link.connected_since_s
+                arrival = link.stats.last_arrival_s
+                since = arrival if math.isfinite(arrival) else link.connected_since_s
                 if now - since > IDLE_TIMEOUT_S and link.close_request is None:
                     link.close_request = (CLOSE_GOING_AWAY, "idle")
                     link.last_error = "idle: no frame for %.1f s" % (now - since)
