@@ -286,19 +286,34 @@ def test_sim_user_cycles_through_the_scenarios_by_wall_clock():
     assert user.scenario == SCENARIOS[0]
 
 
-def test_sim_user_hand_moves_continuously_across_a_scenario_switch():
+@pytest.mark.parametrize("k", range(len(SCENARIOS)))
+def test_sim_user_goes_round_the_box_between_scenarios_without_jumps(k):
+    """Across each switch (e.g. the −y face of push-together to the top of push-to-wall)
+    the hand moves continuously and, between backing off and coming in, stays out of the
+    box, which moves under the hand's own pushes (one site's VE, the engine's physics)."""
     session = load_session("two-user-prediction")
-    switch = DEFAULT_DURATION_S[SCENARIOS[0]]
-    clock = [switch - 0.5]
+    switch = sum(DEFAULT_DURATION_S[n] for n in SCENARIOS[:k + 1])
+    clock = [switch - 4.0]
     user = SimUser(session, 1, clock=lambda: clock[0])
-    prev = list(user.position)
-    biggest = 0.0
-    for _ in range(2000):                                  # 2 s at 1 kHz across the switch
+    site = SiteVE(session, 1, hip_pos=user.position)
+    half = session.box.half_extents_m
+    prev, force = list(user.position), (0.0, 0.0, 0.0)
+    biggest, depths = 0.0, []
+    for _ in range(6000):                                  # 6 s at 1 kHz across the switch
         clock[0] += 1e-3
-        user.step((0.0, 0.0, 0.0))
+        site.set_hip(user.position, user.velocity)
+        site.step()
+        user.step(force, site.box_pos)
+        force = tuple(site.user_force)
         biggest = max(biggest, math.dist(prev, user.position))
         prev = list(user.position)
-    assert biggest < 2e-4                                  # < 0.2 m/s: no teleport
+        if user.moving_between:                            # depth of the intent in the box
+            p, b = user._cmd.intent_position_m, site.box_pos
+            depths.append(min(half[a] - abs(p[a] - b[a]) for a in range(2)))
+    assert biggest < 3e-3                                  # < 3 m/s: no teleport
+    assert depths, "no transition planned"
+    n = len(depths)
+    assert max(depths[n // 4: 3 * n // 4]) < 0.0           # never through the box
 
 
 def test_recording_from_another_thread_while_the_loop_thread_drains(tmp_path):

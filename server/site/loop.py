@@ -363,7 +363,7 @@ class HapticLoop:
             ch.send(ipc.encode_outgoing(dest, pkt.to_bytes()))
         f = site.user_force
         if self.sim is not None:
-            self.sim.step(self._prev_force if src == "sim" else (0.0, 0.0, 0.0))
+            self.sim.step(self._prev_force if src == "sim" else (0.0, 0.0, 0.0), self._shared_box())
         if self.browser_hand is not None and self.browser_target is not None:
             self.browser_hand.step(HandCommand(self.browser_target),
                                    self._prev_force if src == "browser" else (0.0, 0.0, 0.0))
@@ -376,6 +376,21 @@ class HapticLoop:
             row += site.user_force
             row += (1.0 if site.contact else 0.0, 1.0 if site.wall_contact else 0.0)
             self.trace.append(row)
+
+    def _shared_box(self) -> list[float]:
+        """Where the users' next scenario is anchored: the mean of this copy and the
+        copies the live peers last sent, so every site's simulated user anchors on
+        (nearly) one position even while the copies still disagree."""
+        site = self.site
+        acc, n = list(site.box_pos), 1
+        for ln in site.links.values():
+            if ln.weight >= 0.5:
+                cp = ln.copy_pos
+                acc[0] += cp[0]
+                acc[1] += cp[1]
+                acc[2] += cp[2]
+                n += 1
+        return [acc[0] / n, acc[1] / n, acc[2] / n]
 
     def _device_output(self, now: float) -> None:
         """The force for a real device: clamp to its limit, ramp out on stale data."""

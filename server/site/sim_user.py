@@ -3,26 +3,42 @@
 The engine's :class:`SimulatedHand` (mass mh with arm impedance, eq A.5) follows the
 site's own behaviour of the engine's scenarios (:func:`make_behaviours`), and feels the
 force the site rendered on the previous tick (the one-sample computation delay of
-eq A.6–A.7), exactly as in :class:`server.engine.simulator.Simulator`. The scenarios
-play one after another in a loop. Their phase comes from the wall clock (Unix time
-modulo the cycle), so separate site processes on one machine (or NTP-synchronised
-machines) act out the same scenario at the same moment without talking to each other.
-Between scenarios the intent blends over :data:`BLEND_S` by minimum jerk, so the hand
-never jumps.
+eq A.6–A.7), exactly as in :class:`server.engine.simulator.Simulator`.
+
+The scenarios play one after another in a loop. Their phase comes from the wall clock
+(Unix time modulo the cycle), so separate site processes on one machine (or
+NTP-synchronised machines) act out the same scenario at the same moment without talking
+to each other. Two things a simulator run never needs but an endless loop does:
+
+* **Getting there.** Between scenarios the hand must not pass through the box (from the
+  −y face to the top, say). It moves straight out from the box *where the box is now*
+  (the loop passes the mean of this site's copy and the peers' copies, so all sites'
+  users see nearly one box) onto a ring round it, along the ring, and straight in to the
+  next scenario's start, by minimum-jerk segments, pushing nothing on the way. This
+  move takes TRANSITION_S at every site, and each scenario's own clock starts after it
+  (the last TRANSITION_S of its slot are cut), so the users stay in step.
+* **Where it acts.** The scenarios keep their world-fixed paths (written for the box at
+  its initial position), so every site's user acts on the same places and the loop
+  cannot run away: push-together squeezes the box back to the middle each cycle.
+  Anchoring the paths on the moving box instead was tried and drifts without bound.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Callable, Sequence
 
 from ..engine.scenarios import DEFAULT_DURATION_S, SCENARIOS, make_behaviours, min_jerk
 from ..engine.session import Session
-from ..engine.users import ZERO3, HandCommand, SimulatedHand
+from ..engine.users import HandCommand, SimulatedHand
 
-__all__ = ["SimUser", "BLEND_S"]
+__all__ = ["SimUser", "TRANSITION_S", "BACKOFF_M"]
 
-BLEND_S = 1.0
+TRANSITION_S = 2.0      # the move between scenarios; each scenario's clock starts after it
+BACKOFF_M = 0.03        # the ring round the box passes its corners this far out
+
+Vec3 = tuple[float, float, float]
 
 
 class SimUser:
@@ -33,22 +49,28 @@ class SimUser:
                  clock: Callable[[], float] = time.time) -> None:
         self.site_id = site_id
         self.dt = session.control_period_s
+        self.initial = session.box.initial_position_m
+        self.half = session.box.half_extents_m
         self.scenarios = tuple(scenarios)
         self.behaviours = [make_behaviours(name, session)[site_id] for name in self.scenarios]
         self.durations = [DEFAULT_DURATION_S[name] for name in self.scenarios]
         self.cycle_s = sum(self.durations)
         self._clock = clock
         self.index, t = self._phase()
-        start = self.behaviours[self.index].command(t).intent_position_m
+        start = self._command(self.index, t).intent_position_m
         self.hand = SimulatedHand(mass_kg=session.site(site_id).hand_mass_kg, position_m=start,
                                   control_period_s=self.dt)
         self._cmd = HandCommand(start)
-        self._from: HandCommand | None = None
-        self._blend_until = 0.0
+        self._path: list[Vec3] = []
+        self._path_t0 = 0.0
 
     @property
     def scenario(self) -> str:
         return self.scenarios[self.index]
+
+    @property
+    def moving_between(self) -> bool:
+        return bool(self._path)
 
     def _phase(self) -> tuple[int, float]:
         """(scenario index, time into it) from the wall clock."""
@@ -59,22 +81,67 @@ class SimUser:
             t -= d
         return len(self.durations) - 1, self.durations[-1]
 
-    def step(self, force_n: Sequence[float]) -> None:
+    def _command(self, k: int, t: float) -> HandCommand:
+        """Scenario k at ``t`` s into its slot: its own clock starts once the move
+        between scenarios (TRANSITION_S, the same at every site) is over."""
+        return self.behaviours[k].command(max(0.0, t - TRANSITION_S))
+
+    def _start_scenario(self, k: int, box_pos: Sequence[float]) -> None:
+        """Plan the way from the last command to the new scenario, round the box."""
+        p = self._cmd.intent_position_m
+        self.index = k
+        self._path = self._waypoints(p, self._command(k, 0.0).intent_position_m, box_pos)
+        self._path_t0 = self._clock()
+
+    def _waypoints(self, p: Vec3, target: Vec3, box: Sequence[float]) -> list[Vec3]:
+        """p → straight out from the box's centre onto a ring round it → along the ring
+        → straight in to ``target``. The ring is the ellipse through the corners of the
+        box grown by BACKOFF_M (so all of it is outside the box); moving along a ray from
+        the centre only ever leaves, or only ever enters, the box."""
+        ax, ay = (math.sqrt(2.0) * (self.half[a] + BACKOFF_M) for a in range(2))
+
+        def angle(q: Vec3) -> float:
+            return math.atan2((q[1] - box[1]) / ay, (q[0] - box[0]) / ax)
+
+        def ring(theta: float) -> Vec3:
+            return (box[0] + ax * math.cos(theta), box[1] + ay * math.sin(theta), p[2])
+
+        def outward(q: Vec3, theta: float) -> Vec3:
+            """The ring point on ``q``'s ray if ``q`` is inside the ring, else ``q``."""
+            inside = ((q[0] - box[0]) / ax) ** 2 + ((q[1] - box[1]) / ay) ** 2 < 1.0
+            return ring(theta) if inside else q
+
+        a0, a1 = angle(p), angle(target)
+        turn = (a1 - a0 + math.pi) % (2.0 * math.pi) - math.pi        # the shorter way round
+        steps = max(1, math.ceil(abs(turn) / (math.pi / 4)))
+        out = [p, outward(p, a0)]
+        out += [ring(a0 + turn * i / steps) for i in range(1, steps)]
+        out += [outward(target, a1), target]
+        return out
+
+    def _along_path(self) -> HandCommand:
+        segs = len(self._path) - 1
+        seg_s = TRANSITION_S / segs
+        u = (self._clock() - self._path_t0) / seg_s
+        if u >= segs:
+            end = self._path[-1]
+            self._path = []
+            return HandCommand(end)
+        k = int(u)
+        s, ds = min_jerk(u - k)
+        a, b = self._path[k], self._path[k + 1]
+        return HandCommand(tuple(a[i] + s * (b[i] - a[i]) for i in range(3)),   # type: ignore[arg-type]
+                           tuple(ds * (b[i] - a[i]) / seg_s for i in range(3)))  # type: ignore[arg-type]
+
+    def step(self, force_n: Sequence[float], box_pos: Sequence[float] | None = None) -> None:
         """Advance the hand one period under the previous command and ``force_n`` (the
-        force the site rendered last tick), then pick the next command."""
+        force the site rendered last tick), then pick the next command. ``box_pos``:
+        where the box is (to go round it between scenarios)."""
         self.hand.step(self._cmd, force_n)
         k, t = self._phase()
         if k != self.index:
-            self._from, self.index = self._cmd, k
-            self._blend_until = self._clock() + BLEND_S
-        cmd = self.behaviours[k].command(t)
-        if self._from is not None:
-            left = self._blend_until - self._clock()
-            if left <= 0.0:
-                self._from = None
-            else:
-                cmd = _blend(self._from, cmd, min_jerk(1.0 - left / BLEND_S)[0])
-        self._cmd = cmd
+            self._start_scenario(k, box_pos if box_pos is not None else self.initial)
+        self._cmd = self._along_path() if self._path else self._command(k, t)
 
     @property
     def position(self) -> list[float]:
@@ -83,11 +150,3 @@ class SimUser:
     @property
     def velocity(self) -> list[float]:
         return self.hand.velocity
-
-
-def _blend(a: HandCommand, b: HandCommand, s: float) -> HandCommand:
-    def mix(u: Sequence[float], v: Sequence[float]) -> tuple[float, float, float]:
-        return (u[0] + s * (v[0] - u[0]), u[1] + s * (v[1] - u[1]), u[2] + s * (v[2] - u[2]))
-    return HandCommand(mix(a.intent_position_m, b.intent_position_m),
-                       mix(a.intent_velocity_m_per_s or ZERO3, b.intent_velocity_m_per_s),
-                       mix(a.exogenous_force_n, b.exogenous_force_n))
