@@ -22,6 +22,7 @@ import websockets
 from fastapi import FastAPI, WebSocket
 
 from server.bridge import PeerBridge
+from server.bridge.bridge import HORIZON_SLEW_S_PER_S
 from server.bridge.emulation import MAX_TIMER_LEAD_S
 from server.bridge.frames import encode_packet_frame
 from server.bridge.handshake import encode_hello
@@ -373,11 +374,11 @@ def test_horizon_slews_from_the_configured_delay_to_the_measured_one():
                 med = st["rtt_median_ms"]
                 return h is not None and med is not None and abs(h * 1e3 - med / 2) < 1.0
 
-            await until(converged, 30.0, "the horizon to reach the measured delay")
+            await until(converged, 40.0, "the horizon to reach the measured delay")
             assert seen[0] <= 0.088 + 1e-9 and seen[0] > 0.08      # it starts at the session's
             assert min(seen) > 0.006                               # never collapses
             steps = [a - b for a, b in zip(seen, seen[1:])]
-            assert max(steps) <= 0.010 * 0.2 + 1e-9                # slew: 10 ms/s, dt <= 0.2 s
+            assert max(steps) <= HORIZON_SLEW_S_PER_S * 0.2 + 1e-9  # slew limit, dt <= 0.2 s
             assert sites[1].runtime.ve.horizon_s[2] == seen[-1]
         finally:
             for s in sites.values():

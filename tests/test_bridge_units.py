@@ -281,14 +281,23 @@ def test_rtt_median_ignores_a_spike():
     assert st.rtt_median_s == pytest.approx(0.0805)   # even count: mean of the middle two
 
 
+def test_rtt_low_percentile_ignores_a_stall_burst():
+    st = LinkStats()
+    for _ in range(40):
+        st.on_rtt(0.080)
+    for k in range(1, 81):            # a stall: 80 samples late by up to 0.8 s
+        st.on_rtt(0.080 + 0.01 * k)
+    assert st.rtt_median_s > 0.2 and st.rtt_low_s == 0.080
+
+
 def test_horizon_slews_toward_the_measured_delay_and_is_clamped():
-    # 10 ms/s: from 88 ms toward 95 ms in 0.1 s steps, 1 ms per step, then it stays
+    # 5 ms/s: from 88 ms toward 91 ms in 0.1 s steps, 0.5 ms per step, then it stays
     h, seen = 0.088, []
-    for _ in range(10):
-        h = next_horizon_s(h, 0.095, 0.1)
+    for _ in range(8):
+        h = next_horizon_s(h, 0.091, 0.1)
         seen.append(round(h * 1e3, 9))
-    assert seen == [89.0, 90.0, 91.0, 92.0, 93.0, 94.0, 95.0, 95.0, 95.0, 95.0]
-    assert next_horizon_s(0.088, 20.0, 0.1) == pytest.approx(0.089)   # a stall's burst
+    assert seen == [88.5, 89.0, 89.5, 90.0, 90.5, 91.0, 91.0, 91.0]
+    assert next_horizon_s(0.088, 20.0, 0.1) == pytest.approx(0.0885)  # a stall's burst
     assert next_horizon_s(0.999, 20.0, 1.0) == 1.0                    # never beyond 1 s
     assert next_horizon_s(0.001, -5.0, 1.0) == 0.0                    # never negative
     for bad in ((math.nan, 0.05, 0.1), (0.05, math.nan, 0.1), (0.05, 0.06, math.nan)):

@@ -15,15 +15,17 @@ replaces an older one (a peer that restarted before its old socket timed out). D
 retries with capped exponential backoff (0.2 s doubling to 5 s, ±20 % jitter) forever.
 
 Delay-aware prediction (thesis 9.2): the measured one-way delay of each link (half the
-median RTT of the last second) is fed to :meth:`SiteRuntime.set_prediction_horizon` so
-the predictor (eq 5.5) looks ahead by the delay the link actually has, not only the
-configured one. The horizon starts at the configured delay and moves toward the measured
-one at most :data:`HORIZON_SLEW_S_PER_S` (10 ms per second), clamped to [0, 1] s, and it
-is held for :data:`STALL_HOLD_S` after this process stalled (its own timers late): a
-predictor that looks too far ahead destabilises the coupled copies quickly (with the
-three-user gains, 40 ms too far diverges in simulation), and a stalled event loop inflates
-every RTT sample it was sitting on. Only sane estimates count (finite, ≥ 0, at least
-:data:`MIN_RTT_SAMPLES` samples).
+10th percentile of the last second's RTTs) is fed to
+:meth:`SiteRuntime.set_prediction_horizon` so the predictor (eq 5.5) looks ahead by the
+delay the link actually has, not only the configured one. The horizon starts at the
+configured delay and moves toward the measured one at most :data:`HORIZON_SLEW_S_PER_S`
+(5 ms per second), clamped to [0, 1] s, and it is held for :data:`STALL_HOLD_S` after
+this process stalled (its own timers late). Why a low percentile, slowly: the coupled
+copies are lopsidedly sensitive to the horizon. In the engine's simulator, with the
+three-user gains in ``push-together``, predicting 40 ms *short* of the true delay changes
+the peak copy discrepancy by 6 %, while predicting 15 ms *beyond* it diverges; and stalls
+and queueing only ever make RTT samples late, which drags a mean or a median up. Only
+sane estimates count (finite, ≥ 0, at least :data:`MIN_RTT_SAMPLES` samples).
 
 Live session changes (scheme, gains) are flooded as JSON ``session`` control frames; each
 announcement carries an id, so it is applied once and forwarded once per site whatever the
@@ -66,7 +68,7 @@ MAINTENANCE_PERIOD_S = 0.1      # horizon updates and idle checks
 MIN_RTT_SAMPLES = 8             # before the measured delay may drive the predictor
 MAX_HORIZON_S = 1.0
 HORIZON_DEADBAND_S = 0.25e-3    # don't post a new horizon for less than this change
-HORIZON_SLEW_S_PER_S = 0.010    # the horizon moves at most 10 ms per second
+HORIZON_SLEW_S_PER_S = 0.005    # the horizon moves at most 5 ms per second
 STALL_S = 0.1                   # maintenance this late: the event loop stalled
 STALL_HOLD_S = 2.0              # then hold the horizons while the polluted samples age out
 SEND_QUEUE_FRAMES = 512         # per link; a full queue drops (and counts) the frame
@@ -628,7 +630,7 @@ class PeerBridge:
     def _update_horizon(self, link: _Link, dt_s: float) -> None:
         """Delay-aware prediction: the horizon follows the measured one-way delay."""
         st = link.stats
-        target = st.rtt_median_s / 2.0
+        target = st.rtt_low_s / 2.0
         if st.rtt_samples < MIN_RTT_SAMPLES or not math.isfinite(target) or target < 0.0:
             return
         current = link.horizon_s
@@ -663,7 +665,7 @@ class PeerBridge:
                 "reordered": s["reordered"] if s else 0, "horizon_ms": horizon * 1e3,
                 "horizon_measured": link.horizon_s is not None,
                 "rtt_last_ms": ms("rtt_last_s"), "rtt_min_ms": ms("rtt_min_s"),
-                "rtt_median_ms": ms("rtt_median_s"),
+                "rtt_median_ms": ms("rtt_median_s"), "rtt_low_ms": ms("rtt_low_s"),
                 "duplicates": s["duplicates"] if s else 0, "received": s["received"] if s else 0,
                 "role": "dial" if link.url else ("accept" if pid < self.site_id else "none"),
                 "url": link.url, "connects": link.connects, "last_error": link.last_error,

@@ -137,6 +137,19 @@ class LinkStats:
         mid = n // 2
         return ordered[mid] if n % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
 
+    @property
+    def rtt_low_s(self) -> float:
+        """10th percentile of the recent RTT samples (nearest rank; NaN before the first).
+
+        Scheduling stalls and queueing on either end only ever make samples *late*, so a
+        low percentile stays at the link's base delay through a stall's burst of inflated
+        samples that drags the median and the mean up; with jitter σ it sits about 1.3σ
+        under the mean RTT. It is what the prediction horizon follows (bridge.py)."""
+        if not self._rtts:
+            return math.nan
+        ordered = sorted(self._rtts)
+        return ordered[max(0, math.ceil(0.10 * len(ordered)) - 1)]
+
     def rtt_percentiles_s(self, qs: tuple[float, ...] = (50.0, 99.0)) -> dict[str, float]:
         """Nearest-rank percentiles of the last :data:`RTT_HISTORY_SAMPLES` RTT samples
         (``{"p50": …, "p99": …, "max": …, "n": …}``; empty before the first)."""
@@ -178,6 +191,7 @@ class LinkStats:
         return {
             "rtt_s": known(self.srtt_s), "rtt_last_s": known(self.rtt_last_s),
             "rtt_min_s": known(self.rtt_min_s), "rtt_median_s": known(self.rtt_median_s),
+            "rtt_low_s": known(self.rtt_low_s),
             "one_way_delay_s": known(self.one_way_delay_s),
             "jitter_s": self.jitter_s if self.received > 1 else None,
             "loss": self.loss, "lost": self.lost, "received": self.received,
