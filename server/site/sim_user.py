@@ -17,10 +17,13 @@ to each other. Two things a simulator run never needs but an endless loop does:
   next scenario's start, by minimum-jerk segments, pushing nothing on the way. This
   move takes TRANSITION_S at every site, and each scenario's own clock starts after it
   (the last TRANSITION_S of its slot are cut), so the users stay in step.
-* **Where it acts.** The scenarios keep their world-fixed paths (written for the box at
-  its initial position), so every site's user acts on the same places and the loop
-  cannot run away: push-together squeezes the box back to the middle each cycle.
-  Anchoring the paths on the moving box instead was tried and drifts without bound.
+* **Where it acts.** A scenario is written for the box at its initial position; after
+  push-to-wall the box rests on the wall, out of reach of those paths (no gravity, no
+  pulling in push mode). So each scenario is acted out at the height where the box is
+  when it starts (the same mean of the copies), except push-to-wall, whose target is
+  the wall itself: that one resets the height every cycle, so the scenarios' pushes
+  cannot add up to a drift. Sideways (x) the paths stay world-fixed: with three users
+  the third one's light touch on the −x face would otherwise walk the box away.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ __all__ = ["SimUser", "TRANSITION_S", "BACKOFF_M"]
 
 TRANSITION_S = 2.0      # the move between scenarios; each scenario's clock starts after it
 BACKOFF_M = 0.03        # the ring round the box passes its corners this far out
+_ABSOLUTE_Y = frozenset({"push-to-wall"})   # scenarios whose vertical target is the wall
 
 Vec3 = tuple[float, float, float]
 
@@ -57,6 +61,7 @@ class SimUser:
         self.cycle_s = sum(self.durations)
         self._clock = clock
         self.index, t = self._phase()
+        self.offset: Vec3 = (0.0, 0.0, 0.0)
         start = self._command(self.index, t).intent_position_m
         self.hand = SimulatedHand(mass_kg=session.site(site_id).hand_mass_kg, position_m=start,
                                   control_period_s=self.dt)
@@ -82,14 +87,20 @@ class SimUser:
         return len(self.durations) - 1, self.durations[-1]
 
     def _command(self, k: int, t: float) -> HandCommand:
-        """Scenario k at ``t`` s into its slot: its own clock starts once the move
-        between scenarios (TRANSITION_S, the same at every site) is over."""
-        return self.behaviours[k].command(max(0.0, t - TRANSITION_S))
+        """Scenario k at ``t`` s into its slot, shifted to where the box was when it
+        began: its own clock starts once the move between scenarios (TRANSITION_S, the
+        same at every site) is over."""
+        c = self.behaviours[k].command(max(0.0, t - TRANSITION_S))
+        o, p = self.offset, c.intent_position_m
+        return HandCommand((p[0] + o[0], p[1] + o[1], p[2] + o[2]),
+                           c.intent_velocity_m_per_s, c.exogenous_force_n)
 
     def _start_scenario(self, k: int, box_pos: Sequence[float]) -> None:
-        """Plan the way from the last command to the new scenario, round the box."""
+        """Anchor the new scenario on the box and plan the way there, round the box."""
         p = self._cmd.intent_position_m
         self.index = k
+        dy = 0.0 if self.scenarios[k] in _ABSOLUTE_Y else box_pos[1] - self.initial[1]
+        self.offset = (0.0, dy, 0.0)
         self._path = self._waypoints(p, self._command(k, 0.0).intent_position_m, box_pos)
         self._path_t0 = self._clock()
 
@@ -136,7 +147,7 @@ class SimUser:
     def step(self, force_n: Sequence[float], box_pos: Sequence[float] | None = None) -> None:
         """Advance the hand one period under the previous command and ``force_n`` (the
         force the site rendered last tick), then pick the next command. ``box_pos``:
-        where the box is (to go round it between scenarios)."""
+        where the box is (to anchor the next scenario and go round it on the way)."""
         self.hand.step(self._cmd, force_n)
         k, t = self._phase()
         if k != self.index:
