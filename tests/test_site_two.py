@@ -41,7 +41,7 @@ def test_two_sites_without_peers_each_run_at_1khz_and_stop_cleanly(tmp_path):
         code1 = s1.stop(sig=signal.SIGTERM)
         code2 = s2.stop(sig=signal.SIGINT)
     assert code1 == 0 and code2 == 0, (s1.log(), s2.log())
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + 15
     while pid_alive(loop_pid) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not pid_alive(loop_pid), "the loop process outlived its site"

@@ -130,7 +130,10 @@ class SiteRuntime:
         if proc.is_alive():
             log.warning("site %d: loop process did not quit; terminating it", self.site_id)
             proc.terminate()
-            proc.join(1.0)
+            proc.join(2.0)
+        if proc.is_alive():                 # never leave an orphan loop behind
+            proc.kill()
+            proc.join(2.0)
         if self._loop is not None and self._channel is not None:
             try:
                 self._loop.remove_reader(self._channel.fileno())
