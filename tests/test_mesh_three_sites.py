@@ -31,6 +31,13 @@ from site_helpers import TOKEN, SiteProcess, free_port, start_site, wait_healthy
 
 pytestmark = pytest.mark.timeout(240)
 
+# These tests measure real-time behaviour (1 kHz loops, RTTs within 3 ms, copies that stay
+# coupled). On an oversubscribed machine none of that holds: at a load average of 12-19 on
+# 2 cores the bridges and loops of three sites fall hundreds of ms behind, the effective
+# delays far exceed the ones the three-user gains were designed for, and the copies
+# diverge (observed). They are skipped, saying so, beyond this many runnable tasks per core.
+MAX_LOAD_PER_CORE = 3.0
+
 SESSION = load_session("three-user")
 IDS = (1, 2, 3)
 RTT_MS = {frozenset((1, 2)): 176.0, frozenset((1, 3)): 80.0, frozenset((2, 3)): 112.0}
@@ -84,6 +91,10 @@ class Mesh:
 
 @pytest.fixture(scope="module")
 def mesh(tmp_path_factory):
+    load, cores = os.getloadavg()[0], os.cpu_count() or 1
+    if load > MAX_LOAD_PER_CORE * cores:
+        pytest.skip(f"load average {load:.1f} on {cores} cores: too busy to keep real time "
+                    f"(limit {MAX_LOAD_PER_CORE:g} per core)")
     m = Mesh(tmp_path_factory.mktemp("mesh"))
     try:
         for i in IDS:
@@ -125,12 +136,14 @@ def test_links_measure_the_emulated_round_trips(mesh):
     missing = {k: (last[k]["rtt_median_ms"], RTT_MS[frozenset(k)]) for k in last if k not in ok}
     assert not missing, f"median RTT vs emulated (ms) off by more than 10 % + 3 ms: {missing}"
     for (i, j), row in ok.items():
-        # the predictor's horizon follows the measured one-way delay (slew-limited)
-        measured = row["rtt_median_ms"] / 2.0
-        brief = {k: row[k] for k in ("i", "j", "horizon_ms", "horizon_measured", "rtt_median_ms",
-                                     "rtt_ms", "rtt_min_ms", "received", "connects")}
+        # the predictor's horizon walks (slew-limited) from the configured one-way delay
+        # toward half the link's low RTT percentile, and never beyond the measured delay
+        configured, low = RTT_MS[frozenset((i, j))] / 2.0, row["rtt_low_ms"] / 2.0
+        tol = 0.10 * configured + 3.0
+        brief = {k: row[k] for k in ("i", "j", "horizon_ms", "horizon_measured", "rtt_low_ms",
+                                     "rtt_median_ms", "rtt_min_ms", "received", "connects")}
         assert row["horizon_measured"], brief
-        assert abs(row["horizon_ms"] - measured) <= 0.10 * measured + 3.0, brief
+        assert min(configured, low) - tol <= row["horizon_ms"] <= max(configured, low) + tol, brief
         assert row["loss"] == 0.0 and row["rx_hz"] > 60.0
 
 
