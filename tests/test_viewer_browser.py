@@ -4,11 +4,12 @@ The page must receive the GUI over viser's websocket, draw the 3-D scene (a scre
 of the canvas is not blank), show the simulated user's avatar moving (two screenshots
 differ while ``GET /api/state`` reports the HIP moved), and the browser-hand gizmo, when
 dragged, must become this site's hand: the API then reports the browser hand in charge
-and the HIP where it was dragged.
+and a drag of the gizmo moves the HIP by the distance dragged on the screen.
 """
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -21,7 +22,14 @@ pytestmark = pytest.mark.timeout(240)
 
 WIDTH, HEIGHT = 800, 520
 SCENE_COLS = slice(0, 440)          # left of the GUI panel
-MIN_DRAG_MOVE_M = 0.005
+SCENE_CANVAS_JS = """() => {            // the 3-D canvas: the largest (uPlot draws on canvases too)
+    let best = null, area = 0;
+    for (const c of document.querySelectorAll('canvas')) {
+        const r = c.getBoundingClientRect();
+        if (r.width * r.height > area) { area = r.width * r.height; best = r; }
+    }
+    return {x: best.x, y: best.y, width: best.width, height: best.height};
+}"""
 
 
 def _hip(site) -> np.ndarray:
@@ -29,7 +37,8 @@ def _hip(site) -> np.ndarray:
 
 
 def _scene(page) -> np.ndarray:
-    return image(page.screenshot())[:, SCENE_COLS]
+    # software WebGL on a busy machine can take long to composite a frame
+    return image(page.screenshot(timeout=120_000))[:, SCENE_COLS]
 
 
 def test_viewer_draws_moves_and_takes_the_browser_hand(tmp_path):
@@ -77,39 +86,67 @@ def test_viewer_draws_moves_and_takes_the_browser_hand(tmp_path):
         assert moved, "the avatar did not move between screenshots"
 
         mark("avatar moved")
-        # drag the browser hand's y arrow toward −y (down on the screen in the top view)
+
+        def drag(axis: int, px: float) -> None:
+            """Grab the browser hand's arrow along ``axis`` (0: x, right on the screen in
+            the top view; 1: y, up) and drag it ``px`` along that screen direction."""
+            canvas = page.evaluate(SCENE_CANVAS_JS)
+            grab = _hip(site)
+            grab[axis] += 0.025      # mid-arrow (scale 0.05 m): most room for a lagging gizmo
+            gx, gy = project(grab, TOP_CAMERA, canvas["width"], canvas["height"])
+            x0, y0 = canvas["x"] + gx, canvas["y"] + gy
+            dx, dy = (px, 0.0) if axis == 0 else (0.0, -px)
+            page.mouse.move(x0, y0)
+            page.mouse.down()
+            page.mouse.move(x0 + dx / 3, y0 + dy / 3, steps=2)
+            page.mouse.move(x0 + dx, y0 + dy, steps=3)
+            page.mouse.up()
+
+        def settled() -> np.ndarray:
+            """The HIP once it has stopped moving (held by the browser hand)."""
+            prev = _hip(site)
+            for _ in range(40):
+                time.sleep(0.4)
+                now = _hip(site)
+                if np.linalg.norm(now - prev) < 3e-4:
+                    return now
+                prev = now
+            return prev
+
+        # 1. grab the gizmo: it becomes this site's hand (the API says so). The gizmo rides
+        # on the moving avatar, so grab the y arrow (the push axis: motion along it does
+        # not make the grab miss) and pull it a little toward −y.
         engaged = False
         for attempt in range(3):
             if attempt:                  # a missed grab orbits the camera: start afresh
                 open_viewer()
                 time.sleep(1.0)
-            canvas = page.locator("canvas").first.bounding_box()
-            hip = _hip(site)
-            grab = hip + np.array([0.0, 0.035, 0.0])           # on the y arrow (scale 0.05 m)
-            gx, gy = project(grab, TOP_CAMERA, canvas["width"], canvas["height"])
-            x0, y0 = canvas["x"] + gx, canvas["y"] + gy
-            page.mouse.move(x0, y0)
-            page.mouse.down()
-            page.mouse.move(x0, y0 + 20, steps=2)
-            page.mouse.move(x0, y0 + 60, steps=3)
-            page.mouse.up()
+            drag(1, -15.0)
             deadline = time.monotonic() + 10.0
-            while time.monotonic() < deadline:
-                state = site.get("/api/state")
-                if state["device"]["browser_hand"]:
-                    engaged = True
-                    break
+            while time.monotonic() < deadline and not engaged:
+                engaged = bool(site.get("/api/state")["device"]["browser_hand"])
                 time.sleep(0.3)
             if engaged:
                 break
         mark("browser hand engaged")
         assert engaged, "dragging the gizmo did not make it this site's hand"
-        # 60 px at this camera is ~40 mm along −y; the HIP follows the dragged target (the
-        # gizmo on a slow client may lag the avatar, so only a clear move along −y is asked)
-        deadline = time.monotonic() + 10.0
-        while time.monotonic() < deadline:
-            dy = _hip(site)[1] - hip[1]
-            if dy < -MIN_DRAG_MOVE_M:
+
+        # 2. now the gizmo stays where it was dropped and the HIP sits still on it: a drag
+        # of the x arrow by 60 px (~40 mm at this camera; along the box's faces, never
+        # into the wall) must move the HIP by about that much along +x
+        px_per_m = HEIGHT / (2 * TOP_CAMERA["position"][2] * math.tan(TOP_CAMERA["fov_rad"] / 2))
+        expected_dx = 60.0 / px_per_m
+        dx = 0.0
+        for attempt in range(2):
+            if attempt:
+                open_viewer()
+                time.sleep(1.0)
+            before = settled()
+            drag(0, 60.0)
+            after = settled()
+            dx = after[0] - before[0]
+            if 0.5 * expected_dx < dx < 1.5 * expected_dx:
                 break
-            time.sleep(0.3)
-        assert dy < -MIN_DRAG_MOVE_M, f"HIP moved {dy * 1e3:.1f} mm along y after the drag"
+        mark("HIP dragged")
+        assert 0.5 * expected_dx < dx < 1.5 * expected_dx, \
+            f"HIP moved {dx * 1e3:.1f} mm along x, expected about {expected_dx * 1e3:.0f} mm"

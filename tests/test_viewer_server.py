@@ -84,3 +84,13 @@ def test_a_change_made_elsewhere_reaches_the_panel(running):
     rt.apply_session_change(rt.session.with_scheme("ff-predictive"))   # e.g. through the API
     assert _wait(lambda: viewer.panel.scheme.value == "ff-predictive")
     assert "ff-predictive" in viewer.panel.session_md.content
+
+
+def test_the_browser_hand_takes_the_simulated_users_place(running):
+    rt, viewer = running
+    target = (0.05, -0.035, 0.0)             # clear of the box and the wall
+    rt.set_browser_hand(target)
+    # the arm impedance (a damped spring) holds the hand at rest on its target
+    assert _wait(lambda: np.linalg.norm(np.subtract(rt.latest_snapshot().hip_pos, target)) < 1e-3)
+    viewer.hand.release()
+    assert _wait(lambda: np.linalg.norm(np.subtract(rt.latest_snapshot().hip_pos, target)) > 5e-3)

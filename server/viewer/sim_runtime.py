@@ -24,13 +24,25 @@ from ..engine.session import Session
 from ..engine.simulator import Simulator
 from ..engine.site import SiteSnapshot
 from ..engine.trace import TraceRecorder, write_csv
-from ..engine.users import hold
+from ..engine.users import Behaviour, HandCommand
 
 __all__ = ["SimulatedRuntime"]
 
 BATCH_S = 0.004            # the thread wakes every 4 ms and catches the simulation up
 MAX_CATCH_UP_TICKS = 50    # after a stall, skip ahead rather than run faster than real time
 RECORD_TICKS = 600_000     # at most 10 min of recording at 1 kHz
+
+
+class _Steerable:
+    """This site's person: the scenario's plan, or the browser hand's target when set."""
+
+    def __init__(self, plan: Behaviour) -> None:
+        self.plan = plan
+        self.target: tuple[float, float, float] | None = None
+
+    def command(self, t_s: float) -> HandCommand:
+        target = self.target
+        return self.plan.command(t_s) if target is None else HandCommand(target)
 
 
 class SimulatedRuntime:
@@ -62,9 +74,11 @@ class SimulatedRuntime:
 
     def _new_sim(self) -> None:
         s = self.session
-        self.behaviours = make_behaviours(self.scenario, s)
+        behaviours = make_behaviours(self.scenario, s)
+        self._me = _Steerable(behaviours[self.site_id])
+        behaviours[self.site_id] = self._me
         offsets = {i: face_contact(s, i).offset_m for i in s.site_ids}
-        self.sim = Simulator(s, self.behaviours, seed=self.seed, grasp_offsets=offsets)
+        self.sim = Simulator(s, behaviours, seed=self.seed, grasp_offsets=offsets)
         self._snap = self.sim.sites[self.site_id].snapshot()
 
     # ------------------------------------------------------------------ facade
@@ -119,11 +133,9 @@ class SimulatedRuntime:
         with self._lock:
             target, pending = self._target, self._pending_session
             self._pending_session = None
-        sim = self.sim
-        sim.behaviours[self.site_id] = (self.behaviours[self.site_id] if target is None
-                                        else hold(target))
+        self._me.target = target
         if pending is not None:
-            for site in sim.sites.values():
+            for site in self.sim.sites.values():
                 site.apply_session(pending)
 
     def _run(self) -> None:
