@@ -191,9 +191,11 @@ def test_full_mesh_comes_up_measures_and_predicts():
                     assert st["rtt_min_ms"] >= emulated - 2e3 * MAX_TIMER_LEAD_S - 0.05
                     assert st["rtt_ms"] < emulated + 1000.0
                     assert st["loss"] == 0.0 and st["rx_hz"] > 0.0
-                    # the predictor horizon is the measured one-way delay (eq 5.5, 9.2)
+                    # the predictor horizon follows the measured one-way delay (eq 5.5,
+                    # 9.2), which cannot be shorter than the emulated one by more than the
+                    # emulators' timer lead
                     h = s.runtime.horizons[j]
-                    assert h >= SESSION.one_way_delay_s(i, j) - 1e-4
+                    assert h >= SESSION.one_way_delay_s(i, j) - MAX_TIMER_LEAD_S - 1e-4
                     assert s.runtime.ve.horizon_s[j] == h
                     assert s.runtime.ve.links[j].accepted > 0
                     assert s.runtime.active[j] is True
