@@ -101,16 +101,10 @@ def mesh(tmp_path_factory):
             m.start(i, wait=False)
         for sp in m.sites.values():
             wait_healthy(sp)
+        # each site imports the analysis at start, in the background; let it finish first
+        poll(lambda: all("analysis ready" in sp.log() for sp in m.sites.values()), 60.0,
+             "every site's analysis import")
         poll(m.all_connected, 30.0, "all six link ends")
-        # A site imports the analysis (scipy, ~5 s on this machine) on its first session
-        # change, inside its main process: that stalls its event loop and so its peer
-        # links. Until the site imports it at start, a no-op change (the current scheme)
-        # on each site takes that stall here, before anything is measured.
-        for i in IDS:
-            r = m.sites[i].client.put("/api/session/scheme", json={"scheme": SESSION.scheme},
-                                      timeout=60.0, headers=m.sites[i].auth())
-            assert r.status_code == 200, r.text
-        poll(m.all_connected, 30.0, "all six link ends after the warm-up")
         yield m
     finally:
         for sp in m.sites.values():

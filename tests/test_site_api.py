@@ -52,6 +52,11 @@ def test_health_names_the_site(site):
     assert site.get("/api/health") == {"status": "ok", "site": 1}
 
 
+def test_the_analysis_is_imported_at_start_up(site):
+    # before any live change: the first one must not stall the event loop importing it
+    wait_until(lambda: "analysis ready" in site.log(), 60, f"no 'analysis ready' in the log:\n{site.log()}")
+
+
 def test_state_has_box_avatars_forces_and_every_peer(site):
     st = site.get("/api/state")
     session = load_session(SESSION)
