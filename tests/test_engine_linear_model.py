@@ -18,7 +18,7 @@ from server.engine import load_session
 from server.engine.simulator import Simulator
 from server.engine.users import HandCommand
 
-FORCE_N = 1.0
+FORCE_N = 0.2   # small enough that the box stays well inside the runaway guard radius
 
 
 @dataclasses.dataclass(frozen=True)

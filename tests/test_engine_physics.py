@@ -32,7 +32,10 @@ def feed_force(site: SiteVE, peer: int, force_y: float, seq: int) -> None:
     """Inject a constant force on the copy through the feedforward path (eq 5.8):
     the peer 'reports' an interaction force f; the copy receives kff·f."""
     kff = site.session.feedforward_gain
-    packet = PeerPacket(peer, seq, site.time_s, (0, 1.0, 0), Z, (0, 1.0, 0), Z,
+    # The fake peer's copy sits where ours is (the copy coupler is zero anyway): a
+    # remote copy far away would rightly trip the sync guard.
+    here = tuple(site.box_pos)
+    packet = PeerPacket(peer, seq, site.time_s, (0.5, 0.0, 0.0), Z, here, tuple(site.box_vel),
                         interaction_force=(0.0, force_y / kff, 0.0))
     if site.links[peer].packet is None:
         site.links[peer].seed(packet, site.time_s)       # a link already faded in
@@ -42,7 +45,7 @@ def feed_force(site: SiteVE, peer: int, force_y: float, seq: int) -> None:
 
 def test_free_box_under_constant_force_follows_the_mass_damper_solution():
     s = isolated()
-    m, b, T, F = s.box.mass_kg, s.box.damping_n_s_per_m, s.control_period_s, 0.8
+    m, b, T, F = s.box.mass_kg, s.box.damping_n_s_per_m, s.control_period_s, 0.2  # stays < 0.5 m
     site = SiteVE(s, 1, hip_pos=(0.5, 0.0, 0.0))          # hand far from the box
     n = 2000
     ys, vs = [], []

@@ -147,3 +147,26 @@ def test_session_channel_overrides_reach_both_directions():
     assert ln.forward.jitter_s == ln.reverse.jitter_s == 0.01
     assert dataclasses.replace(ln.forward, one_way_delay_s=0) == dataclasses.replace(
         ln.reverse, one_way_delay_s=0)
+
+
+def test_sync_guard_trips_fast_on_a_runaway_copy_and_re_engages_later():
+    dt = 0.001
+    link = PeerLink(2, 0.008, guard_m=0.1, guard_hold_s=1.0, guard_fade_s=0.05)
+    link.seed(pkt(1), 0.0)
+    t, seq = 0.0, 2
+    assert not link.check_guard(0.05, t)              # a few cm: normal operation
+    assert link.check_guard(0.3, t)                   # 30 cm: synchronisation failed
+    ramp_out = []
+    for k in range(2000):
+        t += dt
+        if k % 8 == 0:
+            link.accept(pkt(seq), t)                  # packets keep coming: not a silence
+            seq += 1
+        link.refresh(t, dt)
+        ramp_out.append(link.weight)
+        link.check_guard(0.05, t)
+    w = np.array(ramp_out)
+    assert w[55] == 0.0 and w[30] > 0.0               # out within the 50 ms guard fade
+    assert w[1000] == 0.0                             # held out for a second ...
+    assert w[-1] == 1.0                               # ... then faded back in
+    assert link.guard_trips == 1

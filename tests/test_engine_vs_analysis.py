@@ -71,7 +71,8 @@ def model_response(session, forcing: int, force: float, environment: str) -> dic
 def test_engine_matches_the_multirate_model_step_response(preset, scheme, environment):
     session = linear(preset, scheme, environment)
     forcing = max(session.site_ids)
-    force = 1.0 if environment == "free" else -1.0          # into the wall in contact
+    # a step small enough to keep the box well inside the sync guard's runaway radius
+    force = 0.1 if environment == "free" else -1.0          # into the wall in contact
     preload = PRELOAD_N if environment == "contact" else 0.0
     model = model_response(session, forcing, force, environment)
     behaviours = {i: Push((force if i == forcing else 0.0) - preload) for i in session.site_ids}

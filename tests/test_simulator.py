@@ -28,6 +28,7 @@ def test_push_together_at_176_ms_is_stable_for_every_table_6_2_preset(preset):
     assert r.metrics.stable, r.metrics.reason
     # the copies stay together to within millimetres while the box travels ±15 mm
     assert r.metrics.peak_discrepancy_m < 0.01
+    assert not any(r.guard_trips.values())       # the safety guard never acts in nominal runs
 
 
 def test_prediction_reduces_free_motion_discrepancy():
@@ -91,8 +92,9 @@ def test_centralized_baseline_renders_late_force_and_shows_the_hub_box():
     np.testing.assert_array_equal(client[m + 95], hub[m - 1])
 
 
-def test_workspace_escape_ends_cleanly_as_unstable():
-    """Copy couplers far beyond the stability limit at 176 ms: the run stops itself."""
+def test_unstable_gains_end_cleanly_as_unstable():
+    """Copy couplers far beyond the stability limit at 176 ms: reported unstable, and the
+    guard keeps the boxes bounded."""
     import dataclasses
 
     s = load_session("two-user-no-prediction")
@@ -101,6 +103,8 @@ def test_workspace_escape_ends_cleanly_as_unstable():
     s = s.replace(links=(dataclasses.replace(ln, gains_at_a=g, gains_at_b=g),))
     r = run_scenario(s, "single-push", duration_s=6.0)
     assert not r.metrics.stable
+    assert sum(r.guard_trips.values()) > 0
+    assert max(np.abs(r.trace.positions("box", i)).max() for i in s.site_ids) < 1.0
     summary = json.dumps(r.summary(), allow_nan=False)        # finite: no NaN leaks out
     assert '"stable": false' in summary
 
@@ -140,3 +144,26 @@ def test_cli_bad_input_is_one_clear_line(args, needle):
     assert p.returncode != 0
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0]
+
+
+def test_sync_guard_keeps_a_mistuned_mesh_bounded():
+    """Predicting 88 ms ahead over a 1 ms link (a horizon far beyond the real delay) makes
+    the three-user couplers drive the copies away together, exponentially: without the
+    guard the boxes leave for tens of metres in half a second. The guard trips the links;
+    each site carries on alone and every box stays within reach, forces within limits."""
+    from server.engine.scenarios import make_behaviours
+    from server.engine.simulator import Simulator
+
+    s = load_session("three-user").with_rtt(0.002)
+    sim = Simulator(s, make_behaviours("push-together", s))
+    for site in sim.sites.values():
+        for j in site.peer_ids:
+            site.set_prediction_horizon(j, 0.088)
+    trace = sim.run(6.0)
+    assert not sim.aborted
+    trips = [ln.guard_trips for site in sim.sites.values() for ln in site.links.values()]
+    assert min(trips) >= 1
+    for i in s.site_ids:
+        assert np.isfinite(trace.positions("box", i)).all()
+        assert np.abs(trace.positions("box", i)).max() < 1.0
+        assert np.linalg.norm(trace.positions("force", i), axis=1).max() <= s.site(i).max_force_n + 1e-9

@@ -23,6 +23,13 @@ MAX_FORCE_N = 15.0               # a desktop device's peak force (pantograph / P
 MAX_EXTRAPOLATION_S = 0.05       # never extrapolate a peer further than this past its packet
 LINK_SILENT_AFTER_S = 0.25       # no packet for this long: the link is silent
 LINK_FADE_S = 0.5                # couplers fade out/in over this time (no jolt)
+SYNC_GUARD_M = 0.10              # a copy this far from ours (5 box widths): synchronisation
+                                 # has failed (e.g. delays far beyond the design); fade out
+SYNC_GUARD_HOLD_S = 1.0          # ... stay out this long, then fade back in
+SYNC_GUARD_FADE_S = 0.05         # a tripped link fades out this fast (a diverging coupling
+                                 # can e-fold in tens of ms; 0.5 s would be too late)
+RUNAWAY_SPEED_M_PER_S = 2.0      # a box faster than any desktop device's hand: the couplers
+RUNAWAY_RADIUS_M = 0.5           # (or beyond this from its start) are driving it; trip all links
 
 # Simulated human arm (hand impedance toward the user's intended position).
 # Relaxed-grasp values of the order reported for the human arm/hand in haptics

@@ -8,6 +8,8 @@
   grow: its mean over the last quarter of the run is below ``growth_limit`` times its
   mean over the second quarter. An unstable coupling grows exponentially and fails this
   by orders of magnitude; a stable one under a periodic task stays within a small factor.
+  A run in which the sync guard had to cut the couplers (``peer.py``) is not stable either:
+  the guard kept it bounded, the coupling failed.
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ def relative_kinetic_energy(boxes: Sequence[np.ndarray], mass_kg: float, dt_s: f
 
 def compute_metrics(boxes: Sequence[np.ndarray], forces: Sequence[np.ndarray], *,
                     mass_kg: float, dt_s: float, aborted: str = "",
-                    growth_limit: float = 10.0) -> RunMetrics:
+                    growth_limit: float = 10.0, guard_trips: int = 0) -> RunMetrics:
     rows = boxes[0].shape[0]
     finite = all(np.isfinite(b).all() for b in boxes) and all(np.isfinite(f).all() for f in forces)
     if rows < 8 or not finite:
@@ -61,6 +63,8 @@ def compute_metrics(boxes: Sequence[np.ndarray], forces: Sequence[np.ndarray], *
     f = np.concatenate([np.linalg.norm(x, axis=1) for x in forces])
     rms_f = float(np.sqrt(np.mean(f ** 2)))
     reason = aborted
+    if not reason and guard_trips:
+        reason = f"the sync guard cut the couplers {guard_trips} times"
     if not reason and max(float(np.abs(b).max()) for b in boxes) > WORKSPACE_LIMIT_M:
         reason = f"a copy left the {WORKSPACE_LIMIT_M:g} m workspace"
     if not reason and len(boxes) > 1:

@@ -8,6 +8,13 @@ When a packet is overdue it extrapolates the remote HIP and copy along their vel
 A link that stays silent fades its couplers out smoothly (weight 1 → 0) so the site
 carries on alone; when packets return it fades them back in, so the copies re-converge
 without a jolt. All times are the receiving site's clock.
+
+A safety guard covers what no gain design can: delays far beyond the design (an overloaded
+machine, a congested route) can make the coupled copies diverge. If the remote copy is
+more than ``guard_m`` from ours while the link is engaged (and more than twice as far as
+when it started to engage), the link trips: it fades out fast (``guard_fade_s``), stays
+out for ``guard_hold_s``, then fades back in as after a silence. Each site then stays stable on its own (a
+passive VE: box, wall, local user), and the copies re-converge when it re-engages.
 """
 
 from __future__ import annotations
@@ -35,12 +42,17 @@ class PeerLink:
         "packet", "arrival_s", "ramp", "weight",
         "hip_pos", "hip_vel", "copy_pos", "copy_vel", "interaction_force", "user_force",
         "received", "accepted", "stale", "duplicates", "lost", "extrapolating",
+        "guard_m", "guard_hold_s", "guard_fade_s", "engage_limit_m", "guard_trips", "_hold_until_s", "_engaged_ref_m",
     )
 
     def __init__(self, remote_id: int, packet_period_s: float, *,
                  max_extrapolation_s: float = D.MAX_EXTRAPOLATION_S,
                  silent_after_s: float = D.LINK_SILENT_AFTER_S,
-                 fade_s: float = D.LINK_FADE_S) -> None:
+                 fade_s: float = D.LINK_FADE_S,
+                 guard_m: float = D.SYNC_GUARD_M,
+                 guard_hold_s: float = D.SYNC_GUARD_HOLD_S,
+                 engage_limit_m: float = D.RUNAWAY_RADIUS_M,
+                 guard_fade_s: float = D.SYNC_GUARD_FADE_S) -> None:
         self.remote_id = remote_id
         self.packet_period_s = packet_period_s
         self.max_extrapolation_s = max_extrapolation_s
@@ -58,6 +70,13 @@ class PeerLink:
         self.user_force = [0.0, 0.0, 0.0]
         self.received = self.accepted = self.stale = self.duplicates = self.lost = 0
         self.extrapolating = False
+        self.guard_m = guard_m
+        self.guard_hold_s = guard_hold_s
+        self.engage_limit_m = engage_limit_m
+        self.guard_fade_s = guard_fade_s
+        self.guard_trips = 0
+        self._hold_until_s = -1.0
+        self._engaged_ref_m: float | None = None
 
     def seed(self, packet: PeerPacket, now_s: float) -> None:
         """Start as if ``packet`` had just arrived and the link were fully faded in (a
@@ -115,17 +134,51 @@ class PeerLink:
                 self.copy_pos[a] = p.copy_pos[a] + p.copy_vel[a] * extra
         step = dt_s / self.fade_s if self.fade_s > 0 else 1.0
         ramp = self.ramp
-        if age > self.silent_after_s:
+        held = now_s < self._hold_until_s
+        if held or age > self.silent_after_s:
             if ramp > 0.0:
-                self.ramp = max(0.0, ramp - step)
+                down = dt_s / self.guard_fade_s if held and self.guard_fade_s > 0 else step
+                self.ramp = max(0.0, ramp - down)
                 self.weight = smoothstep(self.ramp)
         elif ramp < 1.0:
             self.ramp = min(1.0, ramp + step)
             self.weight = smoothstep(self.ramp)
 
+    def check_guard(self, discrepancy_m: float, now_s: float) -> bool:
+        """Trip the guard if synchronisation has visibly failed; True when it trips.
+
+        Armed whenever the link has any weight, including while it fades in: the
+        reference is the discrepancy when it started to engage, and a link never engages
+        on a copy farther than ``engage_limit_m`` (it stays out and retries later).
+        """
+        if self.weight == 0.0:
+            self._engaged_ref_m = None
+            return False
+        if self._engaged_ref_m is None:
+            if discrepancy_m > self.engage_limit_m:
+                self.trip(now_s)
+                return True
+            self._engaged_ref_m = discrepancy_m
+        if discrepancy_m > max(self.guard_m, 2.0 * self._engaged_ref_m):
+            self.trip(now_s)
+            return True
+        return False
+
+    def trip(self, now_s: float) -> None:
+        """Fade this link out now and keep it out for ``guard_hold_s``."""
+        if now_s < self._hold_until_s:
+            return
+        self._hold_until_s = now_s + self.guard_hold_s
+        self.guard_trips += 1
+        self._engaged_ref_m = None
+
+    @property
+    def guard_holding(self) -> bool:
+        return self._hold_until_s >= 0.0 and self.weight < 1.0 and self.guard_trips > 0
+
     def stats(self) -> dict[str, float | int | bool]:
         return {
             "received": self.received, "accepted": self.accepted, "stale": self.stale,
             "duplicates": self.duplicates, "lost": self.lost, "weight": self.weight,
-            "extrapolating": self.extrapolating,
+            "extrapolating": self.extrapolating, "guard_trips": self.guard_trips,
         }

@@ -41,6 +41,7 @@ class SimulationResult:
     sim_seconds: float
     wall_seconds: float
     channel_stats: dict[str, dict[str, int]] = field(default_factory=dict)
+    guard_trips: dict[int, int] = field(default_factory=dict)   # sync guard trips per site
 
     def summary(self) -> dict:
         """The ``cohaptic simulate --json`` object (finite numbers only)."""
@@ -62,6 +63,7 @@ class SimulationResult:
             "wall_seconds": self.wall_seconds,
             "realtime_factor": self.sim_seconds / self.wall_seconds if self.wall_seconds > 0 else 0.0,
             "channels": self.channel_stats,
+            "guard_trips": {str(i): n for i, n in self.guard_trips.items()},
         }
 
 
@@ -187,9 +189,10 @@ def run_scenario(session: Session, scenario: str, *, duration_s: float | None = 
     duration = duration_s if duration_s is not None else DEFAULT_DURATION_S[scenario]
     trace = sim.run(duration)
     ids = session.site_ids
+    trips = {i: sum(ln.guard_trips for ln in site.links.values()) for i, site in sim.sites.items()}
     metrics = compute_metrics([trace.positions("box", i) for i in ids],
                               [trace.positions("force", i) for i in ids],
                               mass_kg=session.box.mass_kg, dt_s=session.control_period_s,
-                              aborted=sim.aborted)
+                              aborted=sim.aborted, guard_trips=sum(trips.values()))
     return SimulationResult(session, scenario, seed, trace, metrics, trace.rows * sim.dt, 0.0,
-                            sim.channel_stats())
+                            sim.channel_stats(), trips)

@@ -27,6 +27,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
+from . import defaults as D
 from .contact import FaceContact, OnsetImpulse, box_face_force, grasp_force, wall_force
 from .integrator import zoh_step
 from .packet import PeerPacket
@@ -119,6 +120,7 @@ class SiteVE:
         self.wall = session.wall
         # state
         self.box_pos = list(session.box.initial_position_m)
+        self._start = tuple(session.box.initial_position_m)
         self.box_vel = [0.0, 0.0, 0.0]
         self.hip_pos = [float(c) for c in hip_pos]
         self.hip_vel = [0.0, 0.0, 0.0]
@@ -153,6 +155,7 @@ class SiteVE:
         self.net_force = [0.0, 0.0, 0.0]
         self.user_force = [0.0, 0.0, 0.0]
         self.force_clipped = False
+        self.guard_trips = 0
         self.contact = False
         self.wall_contact = False
         self.sent_pos = list(self.box_pos)
@@ -248,12 +251,17 @@ class SiteVE:
         sf = self.sync_force
         sf[0] = sf[1] = sf[2] = 0.0
         tmp = self._tmp
+        self._runaway_guard(bp, bv)
         for j, link in self.links.items():
             pf = self.peer_force[j]
             w = link.weight
             if w == 0.0:
                 pf[0] = pf[1] = pf[2] = 0.0
                 continue
+            cp = link.copy_pos
+            dx, dy, dz = cp[0] - bp[0], cp[1] - bp[1], cp[2] - bp[2]
+            if link.check_guard(math.sqrt(dx * dx + dy * dy + dz * dz), self.time_s):
+                self.guard_trips += 1
             g = self.gains[j]
             # remote user j on the local copy: feedback (eq 5.6) ...
             if self.push:
@@ -268,7 +276,7 @@ class SiteVE:
             kfb = self.kfb if self.use_fb else 1.0
             kff, ff = self.kff, link.interaction_force
             ko, bo = g.copy_stiffness_n_per_m, g.copy_damping_n_s_per_m
-            cp, cv = link.copy_pos, link.copy_vel
+            cv = link.copy_vel
             f0 = w * (kfb * tmp[0] + kff * ff[0] + ko * (cp[0] - bp[0]) + bo * (cv[0] - bv[0]))
             f1 = w * (kfb * tmp[1] + kff * ff[1] + ko * (cp[1] - bp[1]) + bo * (cv[1] - bv[1]))
             f2 = w * (kfb * tmp[2] + kff * ff[2] + ko * (cp[2] - bp[2]) + bo * (cv[2] - bv[2]))
@@ -297,6 +305,20 @@ class SiteVE:
         nf[2] = fx[2] - b0 * bv[2]
         if self.planar:
             nf[2] = fx[2] = 0.0
+
+    def _runaway_guard(self, bp: list[float], bv: list[float]) -> None:
+        """The couplers must never drive the box away: if it moves faster than any hand
+        would, or leaves the workspace, every link trips (see :mod:`.peer`) and the
+        site carries on alone (a passive VE) until they fade back in."""
+        x0 = self._start
+        dx, dy, dz = bp[0] - x0[0], bp[1] - x0[1], bp[2] - x0[2]
+        speed2 = bv[0] * bv[0] + bv[1] * bv[1] + bv[2] * bv[2]
+        if speed2 > D.RUNAWAY_SPEED_M_PER_S ** 2 or dx * dx + dy * dy + dz * dz > D.RUNAWAY_RADIUS_M ** 2:
+            now = self.time_s
+            for link in self.links.values():
+                if link.weight > 0.0:
+                    link.trip(now)
+                    self.guard_trips += 1
 
     def _integrate_box(self) -> None:
         zoh_step(self.box_pos, self.box_vel, self.net_force, self.mass, self.dt)
