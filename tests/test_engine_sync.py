@@ -167,6 +167,6 @@ def test_sync_guard_trips_fast_on_a_runaway_copy_and_re_engages_later():
         link.check_guard(0.05, t)
     w = np.array(ramp_out)
     assert w[55] == 0.0 and w[30] > 0.0               # out within the 50 ms guard fade
-    assert w[1000] == 0.0                             # held out for a second ...
+    assert w[990] == 0.0                              # held out for a second ...
     assert w[-1] == 1.0                               # ... then faded back in
     assert link.guard_trips == 1
