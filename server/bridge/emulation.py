@@ -32,10 +32,11 @@ import random
 from dataclasses import dataclass
 from typing import Callable
 
+from ..engine.channel import LossProcess
 from ..engine.session import ChannelConfig, Session
 
 __all__ = [
-    "NetworkProfile", "NETWORK_PROFILES", "LinkImpairment", "impairment_for", "LossProcess",
+    "NetworkProfile", "NETWORK_PROFILES", "LinkImpairment", "impairment_for",
     "LinkEmulator", "DUPLICATE_LAG_S", "MAX_TIMER_LEAD_S",
 ]
 
@@ -110,30 +111,6 @@ def impairment_for(session: Session, sender: int, receiver: int,
     return LinkImpairment.from_channel(session.link(sender, receiver).channel_from(sender))
 
 
-class LossProcess:
-    """Bernoulli or Gilbert–Elliott loss, as the simulator's channel draws it."""
-
-    def __init__(self, impairment: LinkImpairment, rng: random.Random) -> None:
-        self.loss = impairment.loss
-        self.gilbert = impairment.loss_model == "gilbert"
-        self.rng = rng
-        r = 1.0 / impairment.mean_burst_packets
-        self.p_enter_bad = self.loss * r / (1.0 - self.loss) if self.loss > 0.0 else 0.0
-        self.p_leave_bad = r
-        self.bad = False
-
-    def lost(self) -> bool:
-        if self.loss <= 0.0:
-            return False
-        if not self.gilbert:
-            return self.rng.random() < self.loss
-        if self.bad:
-            self.bad = self.rng.random() >= self.p_leave_bad
-        else:
-            self.bad = self.rng.random() < self.p_enter_bad
-        return self.bad
-
-
 class LinkEmulator:
     """Delays, jitters, drops and duplicates the frames of one outgoing link."""
 
@@ -143,7 +120,8 @@ class LinkEmulator:
         self.impairment = impairment
         self.release = release
         self.rng = rng or random.Random()
-        self._loss = LossProcess(impairment, self.rng)
+        self._loss = LossProcess(impairment.loss, impairment.loss_model,
+                                 impairment.mean_burst_packets, self.rng)
         self._loop = loop
         self._closed = False
         self.in_flight = 0

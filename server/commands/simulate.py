@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ..engine.errors import CohapticError, SessionError
+from ..jsonsafe import finite_or_none
 
 __all__ = ["register"]
 
@@ -64,17 +65,6 @@ def _apply_overrides(session, args: argparse.Namespace):
     return session.with_channel(**channel) if channel else session
 
 
-def _finite(obj: Any) -> Any:
-    """JSON-safe: non-finite floats become null (an unstable run never prints NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
-
-
 def run(args: argparse.Namespace) -> int:
     from ..engine.session import load_session
     from ..engine.simulator import run_scenario
@@ -86,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     result = run_scenario(session, args.scenario, duration_s=args.duration_s, seed=args.seed,
                           user_model=args.users)
     result.wall_seconds = time.perf_counter() - t0
-    summary = _finite(result.summary())
+    summary = finite_or_none(result.summary())
     if args.out:
         _write_outputs(args.out, result, summary)
         summary["out"] = str(args.out)

@@ -17,7 +17,37 @@ import random
 
 from .session import ChannelConfig
 
-__all__ = ["Channel"]
+__all__ = ["Channel", "LossProcess"]
+
+
+class LossProcess:
+    """Bernoulli or Gilbert–Elliott packet loss: one draw per packet (:meth:`lost`).
+
+    Shared by the simulator's channel and the site bridge's link emulation, so both lose
+    packets by the same law.
+    """
+
+    def __init__(self, loss: float, loss_model: str, mean_burst_packets: float,
+                 rng: random.Random) -> None:
+        self.loss = loss
+        self.gilbert = loss_model == "gilbert"
+        self.rng = rng
+        r = 1.0 / mean_burst_packets
+        self.p_enter_bad = loss * r / (1.0 - loss) if loss > 0.0 else 0.0
+        self.p_leave_bad = r
+        self.bad = False
+
+    def lost(self) -> bool:
+        if self.loss <= 0.0:
+            return False
+        if not self.gilbert:
+            return self.rng.random() < self.loss
+        # Gilbert–Elliott: update the state, lose everything in the bad state.
+        if self.bad:
+            self.bad = self.rng.random() >= self.p_leave_bad
+        else:
+            self.bad = self.rng.random() < self.p_enter_bad
+        return self.bad
 
 
 class Channel:
@@ -28,24 +58,8 @@ class Channel:
         self.dt = control_period_s
         self.rng = rng
         self.base_ticks = round(config.one_way_delay_s / control_period_s)
-        self._bad = False
-        r = 1.0 / config.mean_burst_packets
-        self._p_enter_bad = config.loss * r / (1.0 - config.loss) if config.loss > 0 else 0.0
-        self._p_leave_bad = r
+        self._loss = LossProcess(config.loss, config.loss_model, config.mean_burst_packets, rng)
         self.sent = self.dropped = self.duplicated = 0
-
-    def _lost(self) -> bool:
-        c = self.config
-        if c.loss <= 0.0:
-            return False
-        if c.loss_model == "bernoulli":
-            return self.rng.random() < c.loss
-        # Gilbert–Elliott: update the state, lose everything in the bad state.
-        if self._bad:
-            self._bad = self.rng.random() >= self._p_leave_bad
-        else:
-            self._bad = self.rng.random() < self._p_enter_bad
-        return self._bad
 
     def _delay_ticks(self) -> int:
         if self.config.jitter_s <= 0.0:
@@ -56,7 +70,7 @@ class Channel:
     def transmit(self, send_tick: int) -> list[int]:
         """Arrival ticks of one packet sent at ``send_tick``: none, one, or two."""
         self.sent += 1
-        if self._lost():
+        if self._loss.lost():
             self.dropped += 1
             return []
         arrival = send_tick + self._delay_ticks()

@@ -8,22 +8,13 @@ still answer ``/api/state`` so that one can see what happened.
 from __future__ import annotations
 
 import json
-import math
 from typing import Any
 
 from fastapi.responses import Response
 
+from ..jsonsafe import finite_or_none
+
 __all__ = ["json_response", "finite_or_none"]
-
-
-def finite_or_none(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [finite_or_none(v) for v in obj]
-    return obj
 
 
 def json_response(doc: Any, status_code: int = 200) -> Response:
