@@ -41,6 +41,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--device", default="ws", metavar="sim|ws|serial:PATH",
                    help="sim: simulated user acting out the scenarios; ws: wait for a /ws/device "
                         "client (default); serial:PATH: a serial haptic device")
+    p.add_argument("--device-file", default=None, metavar="F",
+                   help="TOML device file (its [device] table: protocol, axes, units, force "
+                        "limit; see docs/devices.md) for --device serial:PATH")
     p.add_argument("--token-file", default=None, metavar="F",
                    help="file whose first line is the session token (default: a random token, printed)")
     p.add_argument("--emulate-links", action="store_true",
@@ -58,6 +61,18 @@ def parse_device(text: str) -> str:
     if text.startswith("serial:") and len(text) > len("serial:"):
         return text
     raise CohapticError(f"--device {text!r}: choose sim, ws or serial:PATH")
+
+
+def _device_config(path: str | None, device: str) -> Any:
+    """The ``--device-file``'s :class:`DeviceConfig` (None without the flag); only a
+    serial device reads one, so the flag is refused with any other ``--device``."""
+    if path is None:
+        return None
+    if not device.startswith("serial:"):
+        raise CohapticError(f"--device-file needs --device serial:PATH (got --device {device})")
+    from ..devices.device_config import load_device_config
+
+    return load_device_config(path)      # DeviceConfigError names the field: one line
 
 
 def parse_peers(items: list[str], session: Any, site_id: int) -> dict[int, str]:
@@ -150,6 +165,7 @@ def run(args: argparse.Namespace) -> int:
         raise CohapticError(f"--site {args.site}: session {session.name!r} has sites "
                             f"{', '.join(map(str, session.site_ids))}")
     device = parse_device(args.device)
+    device_config = _device_config(args.device_file, device)
     peers = parse_peers(args.peer, session, args.site)
     token, generated = load_token(args.token_file)
     api_port = args.api_port if args.api_port is not None else 8000 + args.site
@@ -159,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
         _check_port(args.viewer_host, viewer_port, "--viewer-port")
 
     runtime = SiteRuntime(session, args.site, device=device, realtime=args.realtime,
-                          spin_s=_spin_s())
+                          spin_s=_spin_s(), device_config=device_config)
     ctx = SiteContext(runtime=runtime, token=token)
     ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
     ctx.bridge = runtime.bridge = _make_bridge(runtime, peers, token, args.emulate_links,

@@ -27,6 +27,7 @@ instead, and count a resync.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import gc
 import math
 import os
@@ -79,6 +80,7 @@ class LoopConfig:
     trace_capacity: int
     realtime: bool = False
     spin_s: float = DEFAULT_SPIN_S
+    device_config: Any = None    # serial: a DeviceConfig (--device-file); None: the defaults
 
 
 def rest_position(session: Session, site_id: int) -> tuple[float, float, float]:
@@ -222,10 +224,15 @@ class HapticLoop:
         except ImportError as exc:
             self.log(f"serial device support is missing ({exc}); running without a device")
             return
-        cfg = DeviceConfig(max_force_n=self.device_max_force_n)
+        given = self.config.device_config
+        if given is None:
+            cfg = DeviceConfig(max_force_n=self.device_max_force_n)
+        else:       # the device's own limit, and the session's: the smaller holds
+            cfg = dataclasses.replace(given, max_force_n=min(given.max_force_n, self.device_max_force_n))
         self.serial = SerialDevice(path, cfg).start()
-        self.device_max_force_n = min(self.device_max_force_n, cfg.max_force_n)
-        self.log(f"serial device on {path}: waiting for it to connect")
+        self.device_max_force_n = cfg.max_force_n
+        self.log(f"serial device on {path} ({cfg.name}, {cfg.protocol} protocol, "
+                 f"max {cfg.max_force_n:g} N): waiting for it to connect")
 
     def log(self, text: str) -> None:
         self.channel.send(ipc.encode_log(text))

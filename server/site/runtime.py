@@ -49,7 +49,7 @@ class SiteRuntime:
 
     def __init__(self, session: Session, site_id: int, *, device: str = "ws",
                  realtime: bool = False, spin_s: float = DEFAULT_SPIN_S,
-                 trace_capacity: int = 16384) -> None:
+                 trace_capacity: int = 16384, device_config: Any = None) -> None:
         if site_id not in session.site_ids:
             raise RuntimeError_(f"site {site_id} is not in session {session.name!r} "
                                 f"(sites {', '.join(map(str, session.site_ids))})")
@@ -58,6 +58,7 @@ class SiteRuntime:
         self.device = device
         self.realtime = realtime
         self.spin_s = spin_s
+        self.device_config = device_config      # a serial device's DeviceConfig, or None
         self.rejected: collections.Counter = collections.Counter()
         self.bridge: Any = None          # set by the composer; the viewer reads it
         self.layout = ipc.SnapshotLayout(site_id, session.peers(site_id))
@@ -92,7 +93,7 @@ class SiteRuntime:
         config = LoopConfig(session=self.session, site_id=self.site_id, device=self.device,
                             snapshot_name=self._block.name, trace_name=self._trace.name,
                             trace_capacity=self._trace_capacity, realtime=self.realtime,
-                            spin_s=self.spin_s)
+                            spin_s=self.spin_s, device_config=self.device_config)
         ctx = multiprocessing.get_context("spawn")
         self._process = ctx.Process(target=run_loop, args=(config, loop_end),
                                     name=f"cohaptic-loop-{self.site_id}", daemon=True)
