@@ -65,6 +65,8 @@ def test_a_text_protocol_device_file_drives_the_hip(tmp_path):
             assert all(abs(x) < 0.2 for x in xs), xs       # metres, not millimetres
             assert site.get("/api/state")["device"]["max_force_n"] <= 3.0
             assert "mm rig, text protocol" in site.log()
+            wait_until(lambda: site.get("/api/state")["device"].get("protocol") == "text", 10,
+                       "the adapter's status (protocol) is not in /api/state")
     finally:
         emu.terminate()
         emu.wait(10)

@@ -15,6 +15,7 @@ Two mechanisms, chosen for the two kinds of traffic:
 
 from __future__ import annotations
 
+import json
 import pickle
 import socket
 import struct
@@ -33,6 +34,7 @@ __all__ = [
     "encode_log", "decode_session",
     "TAG_PEER", "TAG_SAMPLE", "TAG_HORIZON", "TAG_ACTIVE", "TAG_BROWSER", "TAG_DEVICE",
     "TAG_SESSION", "TAG_REC_START", "TAG_REC_STOP", "TAG_QUIT", "TAG_OUT", "TAG_FORCE", "TAG_LOG",
+    "TAG_DEVICE_STATUS", "encode_device_status", "decode_device_status",
 ]
 
 # ---------------------------------------------------------------- message tags
@@ -49,6 +51,7 @@ TAG_QUIT = b"Q"[0]        # main -> loop: exit cleanly
 TAG_OUT = b"O"[0]         # loop -> main: (dest, packet bytes) to send to a peer
 TAG_FORCE = b"F"[0]       # loop -> main: force for the websocket device
 TAG_LOG = b"L"[0]         # loop -> main: a line for the site's log
+TAG_DEVICE_STATUS = b"V"[0]  # loop -> main: a serial device's status() as JSON (10 Hz)
 
 _SAMPLE = struct.Struct("<qd3d3dBd")    # seq, t_s, pos, vel, has_vel, received monotonic s
 _HORIZON = struct.Struct("<Hd")
@@ -140,6 +143,17 @@ def decode_force(msg: bytes) -> tuple[int, float, tuple[float, float, float]]:
 
 def encode_log(text: str) -> bytes:
     return bytes((TAG_LOG,)) + text.encode("utf-8", "replace")[:4000]
+
+
+def encode_device_status(status: dict[str, Any]) -> bytes:
+    return bytes((TAG_DEVICE_STATUS,)) + json.dumps(status, separators=(",", ":")).encode()
+
+
+def decode_device_status(msg: bytes) -> dict[str, Any]:
+    doc = json.loads(msg[1:])
+    if not isinstance(doc, dict):
+        raise ValueError("a device status must be a JSON object")
+    return doc
 
 
 # ---------------------------------------------------------------- the socket channel

@@ -66,6 +66,7 @@ _SPIN_STEP_S = 2e-6         # adaptive spin: quantile estimator step ...
 _SPIN_MIN_S = 2e-5          # ... floor ...
 _SPIN_MARGIN_S = 1e-5       # ... and margin over the p95 sleep overshoot
 _VELOCITY_CUTOFF_HZ = 40.0  # low-pass of a differentiated device velocity
+STATUS_EVERY_TICKS = 100    # a serial device's status() goes to the main process at 10 Hz
 
 
 @dataclass(frozen=True)
@@ -448,6 +449,18 @@ class HapticLoop:
         v[i["sim_scenario"]] = self.sim.index if self.sim is not None else -1.0
         return v
 
+    def send_device_status(self) -> None:
+        """The serial adapter's :meth:`status` (connection, port, protocol, rx rate,
+        rejections by reason) to the main process; dropped and counted if the socket is
+        full, like every loop message."""
+        try:
+            msg = ipc.encode_device_status(self.serial.status())
+        except Exception as exc:          # a status bug must not stop the loop
+            self.counters["ipc_bad"] += 1
+            self.log(f"loop: serial status not sent: {exc!r}")
+            return
+        self.channel.send(msg)
+
     def _summary_to_stats(self) -> None:
         v = self._stats
         for name, value in self.stats.summary.items():
@@ -496,6 +509,8 @@ class HapticLoop:
             self.publish(woke)
             work = clock() - woke
             k += 1
+            if self.serial is not None and k % STATUS_EVERY_TICKS == 0:
+                self.send_device_status()      # in the slack after the tick, never before it
             if self.stats.add(late, work):
                 self.stats.summarise(clock())
                 self._summary_to_stats()

@@ -71,6 +71,7 @@ class SiteRuntime:
         self._outgoing: Callable[[int, bytes], None] | None = None
         self._force_handler: Callable[[int, float, tuple[float, float, float]], None] | None = None
         self._last: tuple[SiteSnapshot, dict[str, float]] | None = None
+        self._serial_status: tuple[float, dict[str, Any]] | None = None   # (received, status)
         self._started_wall = 0.0
         self.logs: collections.deque[str] = collections.deque(maxlen=50)
         # recording
@@ -204,7 +205,7 @@ class SiteRuntime:
         if got is None:
             return {"kind": self.device}
         _, s = got
-        return {
+        out = {
             "kind": "serial" if self.device.startswith("serial:") else self.device,
             "attached": bool(s["device_attached"]),
             "sample_age_s": s["device_age_s"] if s["device_age_s"] >= 0 else None,
@@ -216,6 +217,21 @@ class SiteRuntime:
             "browser_hand": bool(s["browser_hand"]),
             "sim_scenario": int(s["sim_scenario"]),
         }
+        return self._with_serial_status(out)
+
+    def _with_serial_status(self, out: dict[str, Any]) -> dict[str, Any]:
+        """A serial device's adapter status (sent by the loop at 10 Hz) merged in: the
+        loop's own keys win (its sample age, force and limit are the ones it acts on);
+        ``attached`` is the port's connection; ``status_age_s`` says how old it is."""
+        got = self._serial_status
+        if got is None:
+            return out
+        received_s, status = got
+        for key, value in status.items():
+            out.setdefault(key, value)
+        out["attached"] = bool(status.get("connected"))
+        out["status_age_s"] = time.monotonic() - received_s
+        return out
 
     def loop_counters(self) -> dict[str, int]:
         got = self._read()
@@ -307,6 +323,11 @@ class SiteRuntime:
             elif tag == ipc.TAG_FORCE:
                 if self._force_handler is not None:
                     self._force_handler(*ipc.decode_force(msg))
+            elif tag == ipc.TAG_DEVICE_STATUS:
+                try:
+                    self._serial_status = (time.monotonic(), ipc.decode_device_status(msg))
+                except ValueError:             # json errors are ValueErrors
+                    self.rejected["loop:device_status"] += 1
             elif tag == ipc.TAG_LOG:
                 text = msg[1:].decode("utf-8", "replace")
                 self.logs.append(text)
