@@ -19,18 +19,29 @@ from server.engine.simulator import Simulator, run_scenario
 from server.engine.scenarios import make_behaviours
 
 
-def site_step_cost_us(repeats: int = 5, ticks: int = 5000) -> dict[str, float]:
-    """Median µs per SiteVE.step() of site 1 of three-user (two peers), mid-scenario."""
+def site_step_cost_us(repeats: int = 5, ticks: int = 4000) -> dict[str, float]:
+    """Median µs per SiteVE.step() of site 1 of three-user (two live peers), timed inside a
+    running simulation so that its links carry packets (a silent link costs less)."""
     session = load_session("three-user")
     sim = Simulator(session, make_behaviours("push-together", session))
     sim.run(1.0, record=False)                 # a realistic state: in contact, packets flowing
     site = sim.sites[1]
+    step = site.step
+    spent = [0.0]
+
+    def timed_step():
+        t0 = time.perf_counter()
+        out = step()
+        spent[0] += time.perf_counter() - t0
+        return out
+
+    site.step = timed_step                     # the simulator calls the instance attribute
     samples = []
     for _ in range(repeats):
-        t0 = time.process_time()
+        spent[0] = 0.0
         for _ in range(ticks):
-            site.step()
-        samples.append((time.process_time() - t0) / ticks * 1e6)
+            sim.step()
+        samples.append(spent[0] / ticks * 1e6)
     return {"median_us": statistics.median(samples), "min_us": min(samples)}
 
 
