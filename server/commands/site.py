@@ -25,6 +25,10 @@ __all__ = ["register", "parse_peers", "parse_device"]
 
 log = logging.getLogger("cohaptic.site")
 
+# the bridge's named profiles (server.bridge.NETWORK_PROFILES, thesis Table 2.1), spelled
+# out so that the CLI loads without importing the bridge
+LINK_PROFILES = ("bristol", "amsterdam", "north-carolina", "lan")
+
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
@@ -48,6 +52,9 @@ def register(subparsers: Any) -> None:
                    help="file whose first line is the session token (default: a random token, printed)")
     p.add_argument("--emulate-links", action="store_true",
                    help="apply the session's delay/jitter/loss to outgoing peer packets in the application")
+    p.add_argument("--link-profile", default=None, choices=LINK_PROFILES, metavar="NAME",
+                   help="with --emulate-links: every link gets this network profile's delay "
+                        f"and jitter (thesis Table 2.1) instead of the session's ({', '.join(LINK_PROFILES)})")
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO for the haptic loop")
     p.add_argument("--viewer-host", default="127.0.0.1", metavar="H")
     p.add_argument("--viewer-port", type=int, default=None, metavar="P", help="default 8080 + site id")
@@ -124,7 +131,7 @@ def _spin_s() -> float:
 
 
 def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
-                 on_session_change: Any) -> Any:
+                 profile: str | None, on_session_change: Any) -> Any:
     try:
         from ..bridge import PeerBridge
     except ImportError as exc:
@@ -135,7 +142,7 @@ def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
         return None
     try:
         return PeerBridge(runtime, peers=peers, token=token, emulate_links=emulate,
-                          on_session_change=on_session_change)
+                          profile=profile, on_session_change=on_session_change)
     except ValueError as exc:
         raise CohapticError(str(exc)) from None
 
@@ -164,6 +171,9 @@ def run(args: argparse.Namespace) -> int:
     if args.site not in session.site_ids:
         raise CohapticError(f"--site {args.site}: session {session.name!r} has sites "
                             f"{', '.join(map(str, session.site_ids))}")
+    if args.link_profile is not None and not args.emulate_links:
+        raise CohapticError(f"--link-profile {args.link_profile} needs --emulate-links "
+                            "(the profile replaces the emulated links' delay and jitter)")
     device = parse_device(args.device)
     device_config = _device_config(args.device_file, device)
     peers = parse_peers(args.peer, session, args.site)
@@ -179,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
     ctx = SiteContext(runtime=runtime, token=token)
     ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
     ctx.bridge = runtime.bridge = _make_bridge(runtime, peers, token, args.emulate_links,
-                                               ctx.session_control.apply_remote)
+                                               args.link_profile, ctx.session_control.apply_remote)
     if not args.no_viewer:
         ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control)
     app = create_app(ctx)
