@@ -4,6 +4,7 @@ made at one site is applied at the other."""
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 
@@ -45,6 +46,22 @@ def test_two_sites_without_peers_each_run_at_1khz_and_stop_cleanly(tmp_path):
     while pid_alive(loop_pid) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not pid_alive(loop_pid), "the loop process outlived its site"
+    # the resource tracker (same process group) reports double unregistrations and leaked
+    # shared memory when it exits: wait for the group to be empty, then read the logs
+    for sp in (s1, s2):
+        while _group_alive(sp.proc.pid) and time.monotonic() < deadline + 15:
+            time.sleep(0.05)
+        assert "resource_tracker" not in sp.log() and "KeyError" not in sp.log(), sp.log()
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:          # pragma: no cover - a foreign process reused the id
+        return True
+    return True
 
 
 @pytest.fixture(scope="module")

@@ -265,9 +265,15 @@ class SeqlockBlock:
 
 def _open(size: int, name: str | None) -> tuple[shared_memory.SharedMemory, bool]:
     """(block, owner): a new zeroed-header block of ``size`` bytes, or the creator's
-    block ``name``. A spawned child shares its parent's resource tracker, whose
-    registry is a set: attaching registers the name again (a no-op), and the creator's
-    unlink unregisters it once."""
+    block ``name``.
+
+    Only the creator unregisters a block (its :func:`_close` unlinks it). A spawned child
+    shares its parent's resource tracker (``spawn_main(tracker_fd=...)``), whose registry
+    is a set: attaching registers the name again (a no-op). A child must never
+    unregister it: that empties the shared registry, and the creator's unlink then
+    unregisters a name the tracker no longer holds, which the tracker reports at
+    shutdown as a ``KeyError`` traceback per block (the cause of those tracebacks in
+    the site logs, from the first version of this module)."""
     if name is not None:
         return shared_memory.SharedMemory(name=name), False
     shm = shared_memory.SharedMemory(create=True, size=size)

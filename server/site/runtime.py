@@ -108,6 +108,9 @@ class SiteRuntime:
                 if time.monotonic() > deadline:
                     raise RuntimeError_(f"the loop process did not start within {START_TIMEOUT_S:g} s")
                 await asyncio.sleep(0.01)
+        except BaseException:
+            await self.stop()           # a failed start frees its shared memory too
+            raise
         finally:
             loop_end.close()            # the child holds its own copy now
         self._started_wall = time.monotonic()
