@@ -25,6 +25,7 @@ from typing import Any, Sequence
 
 from server.engine.errors import CohapticError
 from server.engine.scenarios import SCENARIOS, STANDOFF_M, face_contact, make_behaviours, min_jerk
+from server.engine.scenarios import rest_position as engine_rest_position
 from server.engine.session import Session
 from server.engine.users import ZERO3, Behaviour, HandCommand, Vec3, hold
 
@@ -304,8 +305,7 @@ def rest_position(session: Session | None, site_id: int | None) -> Vec3:
     does not start inside the box), or the origin when no session is known."""
     if session is None or site_id is None or site_id not in session.site_ids:
         return ZERO3
-    c = face_contact(session, site_id)
-    return _add(_add(session.box.initial_position_m, c.offset_m), c.normal, -STANDOFF_M)
+    return engine_rest_position(session, site_id)
 
 
 def _toward_box(session: Session | None, site_id: int | None, reach_m: float) -> Vec3:

@@ -34,6 +34,7 @@ __all__ = [
     "make_behaviours",
     "initial_hand_position",
     "face_contact",
+    "rest_position",
     "min_jerk",
 ]
 
@@ -265,6 +266,16 @@ def make_behaviours(name: str, session: Session) -> dict[int, Behaviour]:
     except KeyError:
         raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}") from None
     return {sid: build(session, sid) for sid in session.site_ids}
+
+
+def rest_position(session: Session, site_id: int) -> Vec3:
+    """Where a free hand waits: off its face of the box by the stand-off, so an idle user
+    never pushes the box (and a hand never starts inside it)."""
+    c = face_contact(session, site_id)
+    b = session.box.initial_position_m
+    return (b[0] + c.offset_m[0] - c.normal[0] * STANDOFF_M,
+            b[1] + c.offset_m[1] - c.normal[1] * STANDOFF_M,
+            b[2] + c.offset_m[2] - c.normal[2] * STANDOFF_M)
 
 
 def initial_hand_position(name: str, session: Session, site_id: int) -> Vec3:

@@ -42,7 +42,7 @@ import numpy as np
 from ..devices.force_safety import safe_force
 from ..engine.errors import PacketError
 from ..engine.packet import PeerPacket
-from ..engine.scenarios import STANDOFF_M, face_contact
+from ..engine.scenarios import rest_position
 from ..engine.session import Session
 from ..engine.site import SiteVE
 from ..engine.users import HandCommand, SimulatedHand
@@ -82,14 +82,6 @@ class LoopConfig:
     realtime: bool = False
     spin_s: float = DEFAULT_SPIN_S
     device_config: Any = None    # serial: a DeviceConfig (--device-file); None: the defaults
-
-
-def rest_position(session: Session, site_id: int) -> tuple[float, float, float]:
-    """Where a hand waits before any device sample: off its face of the box by the
-    scenarios' stand-off, so an idle site never pushes the box."""
-    fc = face_contact(session, site_id)
-    b = session.box.initial_position_m
-    return tuple(b[a] + fc.offset_m[a] - fc.normal[a] * STANDOFF_M for a in range(3))  # type: ignore[return-value]
 
 
 # ---------------------------------------------------------------- timing statistics
