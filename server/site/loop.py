@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from ..devices.force_safety import safe_force
+from ..devices.force_safety import clamp_force, stale_force_scale
 from ..engine.errors import PacketError
 from ..engine.packet import PeerPacket
 from ..engine.scenarios import rest_position
@@ -409,8 +409,10 @@ class HapticLoop:
         uf = self.site.user_force
         if math.sqrt(uf[0] * uf[0] + uf[1] * uf[1] + uf[2] * uf[2]) > self.device_max_force_n:
             self.counters["device_clamped"] += 1
-        f = safe_force(uf, self.device_max_force_n, age, stale_after_s=STALE_AFTER_S, ramp_s=RAMP_S)
-        self.device_scale = 0.0 if age > STALE_AFTER_S + RAMP_S else min(1.0, max(0.0, 1.0 - max(0.0, age - STALE_AFTER_S) / RAMP_S))
+        scale = stale_force_scale(age, stale_after_s=STALE_AFTER_S, ramp_s=RAMP_S)
+        fx, fy, fz = clamp_force(uf, self.device_max_force_n)
+        f = (fx * scale, fy * scale, fz * scale)       # = safe_force(...), keeping the scale
+        self.device_scale = scale
         self.device_force[:] = f
         if self.mode == "ws":
             self.channel.send(ipc.encode_force(self.sample_seq, self.sample_t_s, f))
