@@ -114,10 +114,6 @@ class PeerLink:
     def age_s(self, now_s: float) -> float:
         return now_s - self.arrival_s if self.packet is not None else float("inf")
 
-    @property
-    def silent_since_fade(self) -> bool:
-        return self.weight == 0.0
-
     def refresh(self, now_s: float, dt_s: float) -> None:
         """Once per control period: extrapolate if overdue, advance the fade."""
         p = self.packet
@@ -171,10 +167,6 @@ class PeerLink:
         self._hold_until_s = now_s + self.guard_hold_s
         self.guard_trips += 1
         self._engaged_ref_m = None
-
-    @property
-    def guard_holding(self) -> bool:
-        return self._hold_until_s >= 0.0 and self.weight < 1.0 and self.guard_trips > 0
 
     def stats(self) -> dict[str, float | int | bool]:
         return {

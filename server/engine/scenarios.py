@@ -20,7 +20,6 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import Sequence
 
 from .session import Session
 from .users import Behaviour, HandCommand, Vec3
@@ -32,7 +31,6 @@ __all__ = [
     "FaceContact",
     "ScriptedBehaviour",
     "make_behaviours",
-    "initial_hand_position",
     "face_contact",
     "rest_position",
     "min_jerk",
@@ -276,12 +274,3 @@ def rest_position(session: Session, site_id: int) -> Vec3:
     return (b[0] + c.offset_m[0] - c.normal[0] * STANDOFF_M,
             b[1] + c.offset_m[1] - c.normal[1] * STANDOFF_M,
             b[2] + c.offset_m[2] - c.normal[2] * STANDOFF_M)
-
-
-def initial_hand_position(name: str, session: Session, site_id: int) -> Vec3:
-    """Where the hand starts: where its behaviour wants it at t = 0."""
-    return make_behaviours(name, session)[site_id].command(0.0).intent_position_m
-
-
-def scenario_names() -> Sequence[str]:
-    return SCENARIOS

@@ -136,13 +136,6 @@ class PairGains:
     copy_stiffness_n_per_m: float   # ko_ij: copy j -> copy i
     copy_damping_n_s_per_m: float   # bo_ij
 
-    def scaled_user(self, factor: float) -> "PairGains":
-        return dataclasses.replace(
-            self,
-            user_stiffness_n_per_m=self.user_stiffness_n_per_m * factor,
-            user_damping_n_s_per_m=self.user_damping_n_s_per_m * factor,
-        )
-
 
 @dataclass(frozen=True)
 class ChannelConfig:
