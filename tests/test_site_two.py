@@ -66,11 +66,16 @@ def _group_alive(pgid: int) -> bool:
 
 @pytest.fixture(scope="module")
 def linked(tmp_path_factory):
+    # The links are emulated at the session's delay (88 ms each way): over bare loopback
+    # the predictor would look 88 ms ahead over a ~0 ms link until the horizon has walked
+    # down, a mistuned coupling that the engine's sync guard rightly cuts now and then.
     tmp = tmp_path_factory.mktemp("linked")
     p2 = free_port()
-    with site_process(tmp, session=SESSION, site=2, device="sim", api_port=p2) as s2:
+    emulate = ("--emulate-links",)
+    with site_process(tmp, session=SESSION, site=2, device="sim", api_port=p2,
+                      extra_args=emulate) as s2:
         with site_process(tmp, session=SESSION, site=1, device="sim",
-                          peers={2: f"ws://127.0.0.1:{p2}"}) as s1:
+                          peers={2: f"ws://127.0.0.1:{p2}"}, extra_args=emulate) as s1:
             deadline = time.monotonic() + 15
             while True:
                 peers = s1.get("/api/peers")
