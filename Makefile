@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench venv clean
+.PHONY: demo test test-unit test-system bench venv clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -18,8 +18,15 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/cohaptic demo
 
+# Both tiers: tests/unit (pure, seconds) and tests/system (processes, sockets, browser).
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+test-unit: $(STAMP)
+	$(BIN)/python -m pytest -q tests/unit
+
+test-system: $(STAMP)
+	$(BIN)/python -m pytest -q tests/system
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

@@ -23,8 +23,8 @@ TARGETS_S = {"evaluation": 0.1, "slsqp": 60.0, "global": 600.0}
 
 
 def _time_evaluations(preset: str, repeats: int) -> dict[str, float]:
-    from server.analysis import evaluate
-    from server.engine import load_session
+    from cohaptic.analysis import evaluate
+    from cohaptic.engine import load_session
 
     s = load_session(preset)
     evaluate(s)
@@ -37,8 +37,8 @@ def _time_evaluations(preset: str, repeats: int) -> dict[str, float]:
 
 
 def _optimise(preset: str, method: str) -> dict[str, Any]:
-    from server.analysis import optimize_gains
-    from server.engine import load_session
+    from cohaptic.analysis import optimize_gains
+    from cohaptic.engine import load_session
 
     r = optimize_gains(load_session(preset), method=method)
     out = r.summary()

@@ -35,11 +35,11 @@ from typing import Iterator
 import httpx
 
 from bench.common import percentiles, write_report
-from client_sim.serial_emulator import SerialEmulator
-from server.devices.device_config import DeviceConfig
-from server.devices.serial_device import SerialDevice
-from server.devices.ws_protocol import encode_force, encode_welcome, parse_device_message
-from server.engine.users import SimulatedHand, hold
+from cohaptic.client_sim.serial_emulator import SerialEmulator
+from cohaptic.devices.device_config import DeviceConfig
+from cohaptic.devices.serial_device import SerialDevice
+from cohaptic.devices.ws_protocol import encode_force, encode_welcome, parse_device_message
+from cohaptic.engine.users import SimulatedHand, hold
 
 RATE_HZ = 1000.0
 TOKEN = "bench-token-0123456789"
@@ -113,7 +113,7 @@ def real_site(device: str) -> Iterator[int]:
         token = Path(tmp) / "token"
         token.write_text(TOKEN + "\n")
         log = open(Path(tmp) / "site.log", "wb")
-        proc = subprocess.Popen([sys.executable, "-m", "server.cli", "site", "--session",
+        proc = subprocess.Popen([sys.executable, "-m", "cohaptic.cli", "site", "--session",
                                  "two-user-prediction", "--site", "1", "--api-port", str(port),
                                  "--device", device, "--token-file", str(token), "--no-viewer"],
                                 stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -187,7 +187,7 @@ async def _standin_site(port_box: list[int], stop: asyncio.Event) -> None:
 
 
 async def _run_client(url: str, seconds: float) -> dict[str, object]:
-    from client_sim.hand_client import ClientOptions, HandClient
+    from cohaptic.client_sim.hand_client import ClientOptions, HandClient
 
     client = HandClient(ClientOptions(site_url=url, token=TOKEN, behaviour="hold", rate_hz=RATE_HZ,
                                       record_round_trips=True, duration_s=seconds + WARM_UP_S))

@@ -14,9 +14,9 @@ import statistics
 import time
 
 from bench.common import write_report
-from server.engine import load_session
-from server.engine.simulator import Simulator, run_scenario
-from server.engine.scenarios import make_behaviours
+from cohaptic.engine import load_session
+from cohaptic.engine.simulator import Simulator, run_scenario
+from cohaptic.engine.scenarios import make_behaviours
 
 
 def site_step_cost_us(repeats: int = 5, ticks: int = 4000) -> dict[str, float]:

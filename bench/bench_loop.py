@@ -35,7 +35,7 @@ import psutil
 import websockets
 
 from bench.common import percentiles, write_report
-from server.devices.ws_protocol import encode_hello, encode_sample
+from cohaptic.devices.ws_protocol import encode_hello, encode_sample
 
 REPO = Path(__file__).resolve().parents[1]
 TOKEN = "bench-token-0123456789"
@@ -52,7 +52,7 @@ def _start_site(tmp: Path, session: str, realtime: bool, spin_us: float | None,
     port = _free_port()
     tok = tmp / "token"
     tok.write_text(TOKEN + "\n")
-    args = [sys.executable, "-m", "server.cli", "site", "--session", session, "--site", "1",
+    args = [sys.executable, "-m", "cohaptic.cli", "site", "--session", session, "--site", "1",
             "--api-port", str(port), "--device", device, "--token-file", str(tok), "--no-viewer"]
     if realtime:
         args.append("--realtime")

@@ -35,7 +35,7 @@ import httpx
 import psutil
 
 from bench.common import percentiles, write_report
-from server.commands.demo import ProcessGroupSupervisor, free_port_block, site_commands
+from cohaptic.commands.demo import ProcessGroupSupervisor, free_port_block, site_commands
 
 IDS = (1, 2, 3)
 API_RATE_HZ = 100.0
@@ -144,7 +144,7 @@ def _cpu_seconds(pid: int) -> float:
 
 
 async def _run(seconds: float) -> dict[str, Any]:
-    viewer = importlib.util.find_spec("server.viewer") is not None
+    viewer = importlib.util.find_spec("cohaptic.viewer") is not None
     api_base = free_port_block()
     viewer_base = free_port_block() if viewer else None
     workdir = Path(tempfile.mkdtemp(prefix="cohaptic-bench-mesh-"))
@@ -270,9 +270,9 @@ def frame_costs_us(n: int = 20000) -> dict[str, float]:
     """CPU per frame of the bridge's own work, in process (no network): wrapping a packet
     in its header, and checking + measuring a received frame (header, packet validation,
     link statistics and RTT sample). Best of three runs, microseconds."""
-    from server.bridge.frames import decode_packet_frame, encode_packet_frame
-    from server.bridge.link_stats import LinkStats
-    from server.engine.packet import PeerPacket
+    from cohaptic.bridge.frames import decode_packet_frame, encode_packet_frame
+    from cohaptic.bridge.link_stats import LinkStats
+    from cohaptic.engine.packet import PeerPacket
 
     pkt = PeerPacket(site_id=1, seq=1, send_time_s=0.0, hip_pos=(0.0, 0.1, 0.0),
                      hip_vel=(0.0, 0.0, 0.0), copy_pos=(0.0, 0.0, 0.0),

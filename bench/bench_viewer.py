@@ -64,10 +64,10 @@ async def _sample(runtime: Any, viewer: Any, seconds: float) -> dict[str, Any]:
 async def _run(seconds: float, realtime: bool) -> dict[str, Any]:
     from playwright.async_api import async_playwright
 
-    from server.engine import load_session
-    from server.site.runtime import SiteRuntime
-    from server.viewer import SiteViewer
-    from server.viewer.headless import launch_options, raw_viewer_client
+    from cohaptic.engine import load_session
+    from cohaptic.site.runtime import SiteRuntime
+    from cohaptic.viewer import SiteViewer
+    from cohaptic.viewer.headless import launch_options, raw_viewer_client
 
     session = load_session("two-user-prediction")
     runtime = SiteRuntime(session, 1, device="sim", realtime=realtime)

@@ -1,11 +1,11 @@
 """What a simulated person does with the device: behaviours by name.
 
-Every behaviour implements the engine's :class:`server.engine.users.Behaviour` protocol
+Every behaviour implements the engine's :class:`cohaptic.engine.users.Behaviour` protocol
 (``command(t_s) -> HandCommand``) and drives the engine's :class:`SimulatedHand`, so a
 client process and the simulator share one hand model. Names:
 
 * the engine's scenarios (``push-together``, ``push-to-wall``, ``single-push``,
-  ``hands-off``): the very behaviours :mod:`server.engine.scenarios` gives each site;
+  ``hands-off``): the very behaviours :mod:`cohaptic.engine.scenarios` gives each site;
 * ``sine``: a periodic reach along one direction;
 * ``reach``: minimum-jerk point-to-point reaches through targets, with dwells (Flash &
   Hogan 1985: the standard model of unconstrained human arm movement);
@@ -23,11 +23,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-from server.engine.errors import CohapticError
-from server.engine.scenarios import SCENARIOS, STANDOFF_M, face_contact, make_behaviours, min_jerk
-from server.engine.scenarios import rest_position as engine_rest_position
-from server.engine.session import Session
-from server.engine.users import ZERO3, Behaviour, HandCommand, Vec3, hold
+from cohaptic.engine.errors import CohapticError
+from cohaptic.engine.scenarios import SCENARIOS, STANDOFF_M, face_contact, make_behaviours, min_jerk
+from cohaptic.engine.scenarios import rest_position as engine_rest_position
+from cohaptic.engine.session import Session
+from cohaptic.engine.users import ZERO3, Behaviour, HandCommand, Vec3, hold
 
 __all__ = [
     "BEHAVIOURS",

@@ -19,7 +19,7 @@ import threading
 import time
 from pathlib import Path
 
-from server.engine.errors import CohapticError
+from cohaptic.engine.errors import CohapticError
 
 from .behaviours import BEHAVIOURS
 
@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _session(arg: str | None):
     if arg is None:
         return None
-    from server.engine.session import load_session
+    from cohaptic.engine.session import load_session
     return load_session(arg)
 
 
@@ -124,8 +124,8 @@ def run_client(args: argparse.Namespace) -> int:
 def run_emulator(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from server.devices.device_config import DeviceConfig, load_device_config
-    from server.engine.users import SimulatedHand
+    from cohaptic.devices.device_config import DeviceConfig, load_device_config
+    from cohaptic.engine.users import SimulatedHand
 
     from .behaviours import make_behaviour
     from .serial_emulator import FAULTS, SerialEmulator

@@ -26,13 +26,13 @@ from typing import Callable
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
-from server.devices.force_safety import safe_force
-from server.devices.ws_protocol import (CLOSE_POLICY_VIOLATION, MAX_FRAME_BYTES, DeviceMessageError,
+from cohaptic.devices.force_safety import safe_force
+from cohaptic.devices.ws_protocol import (CLOSE_POLICY_VIOLATION, MAX_FRAME_BYTES, DeviceMessageError,
                                         Force, Welcome, encode_hello, encode_sample, parse_site_message)
-from server.engine import defaults as D
-from server.engine.errors import CohapticError
-from server.engine.session import Session
-from server.engine.users import Behaviour, SimulatedHand
+from cohaptic.engine import defaults as D
+from cohaptic.engine.errors import CohapticError
+from cohaptic.engine.session import Session
+from cohaptic.engine.users import Behaviour, SimulatedHand
 
 from .behaviours import make_behaviour
 

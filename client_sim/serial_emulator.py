@@ -2,7 +2,7 @@
 
 For tests, and for people without hardware: ``SerialEmulator`` opens a pty pair with
 ``os.openpty``, keeps the master, and behaves on it as a device speaking ``binary`` or
-``text`` (:mod:`server.devices.serial_protocol`): at the device rate it reads the force
+``text`` (:mod:`cohaptic.devices.serial_protocol`): at the device rate it reads the force
 frames the host sent, steps a simulated hand (the engine's :class:`SimulatedHand`, driven
 by a behaviour) under that force, and writes the hand's position in device units.
 
@@ -26,11 +26,11 @@ import tty
 from dataclasses import dataclass, field
 from typing import Sequence
 
-from server.devices.device_config import DeviceConfig
-from server.devices.force_safety import clamp_force
-from server.devices.serial_protocol import (FRAME_BYTES, SEQ_MODULUS, START, crc16, encode_frame,
+from cohaptic.devices.device_config import DeviceConfig
+from cohaptic.devices.force_safety import clamp_force
+from cohaptic.devices.serial_protocol import (FRAME_BYTES, SEQ_MODULUS, START, crc16, encode_frame,
                                             make_decoder)
-from server.engine.users import Behaviour, SimulatedHand, hold
+from cohaptic.engine.users import Behaviour, SimulatedHand, hold
 
 __all__ = ["FAULTS", "SerialEmulator", "EmulatorStats"]
 

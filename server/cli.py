@@ -1,4 +1,4 @@
-"""``cohaptic``: one console script, one module per subcommand in ``server.commands``.
+"""``cohaptic``: one console script, one module per subcommand in ``cohaptic.commands``.
 
 Each command module defines ``register(subparsers)``, which adds its parser and sets
 ``func`` to a handler taking the parsed args and returning an exit code. Modules import
@@ -15,11 +15,11 @@ from .engine.errors import CohapticError
 
 # Subcommand name -> module. The order is the order of ``cohaptic --help``.
 COMMANDS = {
-    "demo": "server.commands.demo",
-    "site": "server.commands.site",
-    "simulate": "server.commands.simulate",
-    "analyze": "server.commands.analyze",
-    "optimize": "server.commands.optimize",
+    "demo": "cohaptic.commands.demo",
+    "site": "cohaptic.commands.site",
+    "simulate": "cohaptic.commands.simulate",
+    "analyze": "cohaptic.commands.analyze",
+    "optimize": "cohaptic.commands.optimize",
 }
 
 

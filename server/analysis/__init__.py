@@ -4,7 +4,7 @@ The thesis's method (Ch 3.3, 4, 5, 6, 8.2, Appendix A) as a tool: build the pack
 closed loop of any session, read its transparency measures f1–f3 and spectral radii, and
 choose gains by goal programming. Public surface::
 
-    from server.analysis import evaluate, spectral_radii, is_stable, optimize_gains
+    from cohaptic.analysis import evaluate, spectral_radii, is_stable, optimize_gains
 """
 
 from __future__ import annotations

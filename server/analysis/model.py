@@ -303,7 +303,7 @@ class LinearModel:
     i → j a delay line of n_ij packets (slot s holds the packet sent s periods ago).
     ``w`` are the exogenous inputs held over each packet period, ``y`` the hand and copy
     states of every site. ``blocks`` and ``links`` keep the structure for the fast
-    frequency response (:func:`server.analysis.measures.frequency_response`).
+    frequency response (:func:`cohaptic.analysis.measures.frequency_response`).
     """
 
     session: Session

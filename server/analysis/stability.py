@@ -8,7 +8,7 @@ designs (digest §5) and keeps a margin against parameter changes.
 In free motion (kw = 0) the whole system can translate rigidly: one eigenvalue sits
 exactly at z = 1 whatever the gains. It is not an instability (nothing grows; the box is
 simply somewhere else), so it is removed before taking the radius. Uncoupled hands are
-not in the model at all (see :mod:`server.analysis.model`), so they add no z = 1 modes.
+not in the model at all (see :mod:`cohaptic.analysis.model`), so they add no z = 1 modes.
 """
 
 from __future__ import annotations

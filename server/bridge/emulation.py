@@ -2,7 +2,7 @@
 
 This kernel has no ``netem``, so each site delays, jitters and drops its *outgoing*
 frames itself, per link, before they reach the websocket: the same impairment model as
-the simulator's channel (``server.engine.channel``, Ch 2 and 9.2): a one-way delay
+the simulator's channel (``cohaptic.engine.channel``, Ch 2 and 9.2): a one-way delay
 ``d``, a normal jitter of standard deviation ``σ`` truncated at zero extra delay below
 ``−d`` (a frame never leaves before it was sent), Bernoulli or Gilbert–Elliott loss
 (p_enter_bad = loss·r/(1−loss), r = 1/mean burst), and duplicates. Delays are continuous

@@ -1,6 +1,6 @@
 """The peer bridge's binary wire frame: a 32-byte link header + the 180-byte peer packet.
 
-The engine's :class:`~server.engine.packet.PeerPacket` is stamped with the *loop's* clock
+The engine's :class:`~cohaptic.engine.packet.PeerPacket` is stamped with the *loop's* clock
 (tick × Tc), which the bridge in the main process cannot read without a round trip
 through the IPC. So the bridge wraps each packet, unchanged, in its own header stamped
 with its own monotonic clock (``time.monotonic``): a per-connection sequence number, the
@@ -13,7 +13,7 @@ its loop as they came.
 Header (little-endian, 32 bytes): kind u8 (1 = packet), version u8, reserved u16,
 seq u32, send_time_s f64, echo_time_s f64 (< 0: nothing received yet), echo_hold_s f64.
 
-Decoding never raises anything but :class:`~server.engine.errors.PacketError`, whose
+Decoding never raises anything but :class:`~cohaptic.engine.errors.PacketError`, whose
 ``reason`` (``size``, ``kind``, ``version``, ``non_finite``, ``range``) is what the bridge
 counts rejections by.
 """

@@ -1,1 +1,1 @@
-"""One module per ``cohaptic`` subcommand (see ``server.cli``)."""
+"""One module per ``cohaptic`` subcommand (see ``cohaptic.cli``)."""

@@ -79,7 +79,7 @@ def site_commands(token_file: Path, api_base: int, viewer_base: int | None) -> l
     out = []
     for i in SITE_IDS:
         api = api_base + i - 1
-        argv = [sys.executable, "-m", "server.cli", "site", "--session", SESSION,
+        argv = [sys.executable, "-m", "cohaptic.cli", "site", "--session", SESSION,
                 "--site", str(i), "--api-port", str(api), "--device", "sim",
                 "--token-file", str(token_file), "--emulate-links"]
         for j in SITE_IDS:
@@ -193,7 +193,7 @@ def _tail(path: Path, lines: int = 15) -> str:
 def run(args: argparse.Namespace) -> int:
     if args.duration_s is not None and not args.duration_s > 0:
         raise CohapticError(f"--duration-s must be > 0, got {args.duration_s:g}")
-    headless = args.headless or importlib.util.find_spec("server.viewer") is None
+    headless = args.headless or importlib.util.find_spec("cohaptic.viewer") is None
     for i in SITE_IDS:
         _check_free(args.api_port_base + i - 1, f"API of site {i}")
         if not headless:

@@ -25,7 +25,7 @@ __all__ = ["register", "parse_peers", "parse_device"]
 
 log = logging.getLogger("cohaptic.site")
 
-# the bridge's named profiles (server.bridge.NETWORK_PROFILES, thesis Table 2.1), spelled
+# the bridge's named profiles (cohaptic.bridge.NETWORK_PROFILES, thesis Table 2.1), spelled
 # out so that the CLI loads without importing the bridge
 LINK_PROFILES = ("bristol", "amsterdam", "north-carolina", "lan")
 

@@ -535,7 +535,7 @@ def load_session(name_or_path: str | Path) -> Session:
     text: str
     p = Path(name_or_path)
     if str(name_or_path) in PRESETS:
-        text = resources.files("server.engine").joinpath(f"presets/{name_or_path}.toml").read_text()
+        text = resources.files("cohaptic.engine").joinpath(f"presets/{name_or_path}.toml").read_text()
         default_name = str(name_or_path)
     elif p.is_file():
         text = p.read_text()

@@ -5,7 +5,7 @@ f_h (Ch 3.3, Appendix A.1–A.2). A real hand also has impedance: it is pulled t
 the person wants it and damps its own motion. With a pure mass, the no-prediction design
 of Table 6.2 is marginally unstable when both users hold the box (digest §7), while real
 hands are not; so the default simulated user has arm stiffness and damping toward an
-intended trajectory (defaults in :mod:`server.engine.defaults`), and the ``linear`` user
+intended trajectory (defaults in :mod:`cohaptic.engine.defaults`), and the ``linear`` user
 (``stiffness = damping = 0``) is exactly the thesis's model, for cross-checks.
 
 Force on the hand:  f = k_arm (x_intent − x) + b_arm (v_intent − v) + f_exo + f_device,

@@ -4,6 +4,6 @@ commands to it without ever blocking it. See ``docs/site.md``.
 
 Public surface::
 
-    from server.site.runtime import SiteRuntime
-    from server.site.app import create_app
+    from cohaptic.site.runtime import SiteRuntime
+    from cohaptic.site.app import create_app
 """

@@ -4,7 +4,7 @@ One router per resource (``routes_*.py``), the device websocket, the peer websoc
 (served by the bridge when it is present), and the dashboard in ``static/`` at ``/``
 when it has an ``index.html``. The app's lifespan starts the loop process, then the
 bridge and the viewer, and stops them in the reverse order. Routes stay thin: they call
-into the runtime and :mod:`server.site.session_control`; no physics here.
+into the runtime and :mod:`cohaptic.site.session_control`; no physics here.
 """
 
 from __future__ import annotations
@@ -33,9 +33,9 @@ class SiteContext:
 
     runtime: SiteRuntime
     token: str
-    bridge: Any = None                       # server.bridge.PeerBridge, when present
-    viewer: Any = None                       # server.viewer.SiteViewer, when present
-    session_control: Any = None              # server.site.session_control.SessionControl
+    bridge: Any = None                       # cohaptic.bridge.PeerBridge, when present
+    viewer: Any = None                       # cohaptic.viewer.SiteViewer, when present
+    session_control: Any = None              # cohaptic.site.session_control.SessionControl
     recordings_dir: Path = field(default_factory=lambda: Path("out/recordings"))
     extra: dict[str, Any] = field(default_factory=dict)
 

@@ -1,13 +1,13 @@
 """``/ws/device``: a haptic device (real or simulated client) streams samples, gets forces.
 
-Protocol: :mod:`server.devices.ws_protocol`. The device opens with ``hello`` carrying the
+Protocol: :mod:`cohaptic.devices.ws_protocol`. The device opens with ``hello`` carrying the
 session token; a wrong token or a bad hello closes with 1008. After ``welcome`` (whose
 ``max_force_n`` is the smaller of the device's and the session's limit), each ``sample``
 goes to the loop through the runtime, and the loop answers every tick with a ``force``
 echoing the newest sample's ``seq``/``t_s``. The loop, not this endpoint, applies the
 safety rules, so they hold even when this process is slow: the force is clamped to the
 limit, and ramps to zero once the newest sample is older than 20 ms
-(:mod:`server.devices.force_safety`).
+(:mod:`cohaptic.devices.force_safety`).
 
 Bad frames (malformed, oversized, wrongly typed, non-finite) are dropped and counted by
 reason in ``/api/metrics`` (``device:<reason>``); a client that keeps sending them

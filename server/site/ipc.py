@@ -371,7 +371,7 @@ class SnapshotLayout:
 
 # ---------------------------------------------------------------- trace ring
 class TraceRing:
-    """Shared ring of trace rows (:mod:`server.engine.trace` columns for one site).
+    """Shared ring of trace rows (:mod:`cohaptic.engine.trace` columns for one site).
 
     The loop appends one row per tick while recording; the main process copies out what
     is new every few tens of milliseconds. Header: total rows ever written (u64).

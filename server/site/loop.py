@@ -2,7 +2,7 @@
 
 Why a process: a loop thread that shares the GIL with the web servers misses most of its
 deadlines (measured for the issue), so the loop owns a process and talks to the main
-process only through :mod:`server.site.ipc`, which never blocks it.
+process only through :mod:`cohaptic.site.ipc`, which never blocks it.
 
 Each tick k (deadline ``t0 + k·Tc``; sleep until shortly before it, then spin; the spin
 adapts to the p95 of the sleep's recent overshoot, at most ``spin_s``, so a quiet
@@ -53,7 +53,7 @@ __all__ = ["LoopConfig", "run_loop", "HapticLoop", "LatenessStats", "STALE_AFTER
            "RAMP_S", "RESYNC_S", "DEFAULT_SPIN_S", "rest_position"]
 
 STALE_AFTER_S = 0.020       # device data older than this: force ramps to zero ...
-RAMP_S = 0.020              # ... over this long (server.devices.force_safety)
+RAMP_S = 0.020              # ... over this long (cohaptic.devices.force_safety)
 RESYNC_S = 1.0              # further behind than this: re-base the deadlines
 DEFAULT_SPIN_S = 0.0002     # busy-wait at most the last 200 µs before a deadline
 WINDOW_TICKS = 1000

@@ -1,6 +1,6 @@
 """``POST /api/recording/start|stop``: record this site's trace (token required).
 
-The file is the simulator's trace format (``server.engine.trace``: one CSV row per
+The file is the simulator's trace format (``cohaptic.engine.trace``: one CSV row per
 control period, loadable with ``np.genfromtxt(path, delimiter=",", names=True)``), for
 this site's columns. Files go into the site's recordings folder (``out/recordings``
 under the working directory); a client may choose only the file name.

@@ -1,6 +1,6 @@
 """``/api/session``: read the session; change the scheme or gains live (token required).
 
-Thin over :class:`server.site.session_control.SessionControl`: a bad field is a 422
+Thin over :class:`cohaptic.site.session_control.SessionControl`: a bad field is a 422
 naming it, gains the analysis finds unstable a 409 with the spectral radius (unless
 ``force``), and an accepted change is applied here and broadcast to every peer.
 """

@@ -2,7 +2,7 @@
 
 Every other part of the site (REST API, device endpoint, peer bridge, viewer) goes
 through this facade: it reads the newest snapshot from the seqlock block and posts
-commands to the loop over the non-blocking message socket (:mod:`server.site.ipc`). No
+commands to the loop over the non-blocking message socket (:mod:`cohaptic.site.ipc`). No
 method waits for the loop, so a slow client can never make the loop late; and nothing
 here computes physics: the loop process owns the engine's :class:`SiteVE`.
 """
@@ -342,7 +342,7 @@ class SiteRuntime:
         return str(self._rec_path) if self._rec_path is not None else None
 
     def recording_start(self, path: str) -> None:
-        """Record this site's trace (``server.engine.trace`` format) until stopped.
+        """Record this site's trace (``cohaptic.engine.trace`` format) until stopped.
         Thread-safe (the viewer calls it from its own threads)."""
         with self._rec_lock:
             if self._rec_path is not None:

@@ -1,7 +1,7 @@
 """The one validated path for live scheme and gain changes (REST API and viewer alike).
 
 A change is checked field by field (a bad value names its field: HTTP 422), then the
-new session is run through the linear analysis (``server.analysis.is_stable``, the
+new session is run through the linear analysis (``cohaptic.analysis.is_stable``, the
 spectral radius of the packet-rate closed loop, thesis Ch 6 B / 8.2); gains it finds
 unstable are refused with that radius (HTTP 409) unless the caller forces them. An
 accepted change goes to this site's loop (``SiteVE.apply_session``, which keeps every
@@ -46,7 +46,7 @@ class UnstableChange(CohapticError):
 
 
 # ---------------------------------------------------------------- the analysis, loaded early
-# ``server.analysis`` pulls in scipy: about 5 s on a loaded machine. Imported on the first
+# ``cohaptic.analysis`` pulls in scipy: about 5 s on a loaded machine. Imported on the first
 # live change, inside the site's main process, it stalled the asyncio loop long enough for
 # the peer links to fade. So it is imported once, in a background thread started when the
 # site starts (:func:`preload_analysis`), and every validation waits for that import.
@@ -57,7 +57,7 @@ _analysis: Any = None                 # the module, or None when it is not insta
 
 
 def preload_analysis() -> threading.Thread:
-    """Start importing ``server.analysis`` in a background thread (once per process);
+    """Start importing ``cohaptic.analysis`` in a background thread (once per process);
     the thread, for callers that want to wait."""
     global _analysis_thread
     with _analysis_lock:
@@ -84,7 +84,7 @@ def _import_analysis() -> None:
 
 
 def _analysis_module() -> Any:
-    """``server.analysis`` (None if not installed), waiting for the import to finish."""
+    """``cohaptic.analysis`` (None if not installed), waiting for the import to finish."""
     preload_analysis()
     _analysis_ready.wait()
     return _analysis

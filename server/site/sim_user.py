@@ -3,7 +3,7 @@
 The engine's :class:`SimulatedHand` (mass mh with arm impedance, eq A.5) follows the
 site's own behaviour of the engine's scenarios (:func:`make_behaviours`), and feels the
 force the site rendered on the previous tick (the one-sample computation delay of
-eq A.6–A.7), exactly as in :class:`server.engine.simulator.Simulator`.
+eq A.6–A.7), exactly as in :class:`cohaptic.engine.simulator.Simulator`.
 
 The scenarios play one after another in a loop. Their phase comes from the wall clock
 (Unix time modulo the cycle), so separate site processes on one machine (or

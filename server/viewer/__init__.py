@@ -2,12 +2,12 @@
 
 Public surface::
 
-    from server.viewer import SiteViewer
+    from cohaptic.viewer import SiteViewer
     viewer = SiteViewer(runtime, host="127.0.0.1", port=8081)
     viewer.start(); ...; viewer.stop()
 
-``runtime`` is a :class:`server.site.runtime.SiteRuntime` (or the offline
-:class:`server.viewer.sim_runtime.SimulatedRuntime`). See ``docs/viewer.md``.
+``runtime`` is a :class:`cohaptic.site.runtime.SiteRuntime` (or the offline
+:class:`cohaptic.viewer.sim_runtime.SimulatedRuntime`). See ``docs/viewer.md``.
 """
 
 from .viewer import SiteViewer

@@ -1,12 +1,12 @@
-"""``python -m server.viewer``: watch a simulated session in the browser, no network needed.
+"""``python -m cohaptic.viewer``: watch a simulated session in the browser, no network needed.
 
 Runs one scenario of a session through the engine's simulator at real time (every site,
 the session's delays) and serves the viewer of one site on loopback::
 
-    .venv/bin/python -m server.viewer --session two-user-prediction --scenario push-to-wall
+    .venv/bin/python -m cohaptic.viewer --session two-user-prediction --scenario push-to-wall
     # then open http://127.0.0.1:8081/
 
-Scheme and gain changes from the GUI are validated by ``server.site.session_control``
+Scheme and gain changes from the GUI are validated by ``cohaptic.site.session_control``
 as on a real site.
 """
 
@@ -24,7 +24,7 @@ from .viewer import SiteViewer
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m server.viewer", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m cohaptic.viewer", description=__doc__.split("\n")[0])
     ap.add_argument("--session", default="two-user-prediction", help="preset name or TOML path")
     ap.add_argument("--scenario", default="push-together", choices=SCENARIOS)
     ap.add_argument("--site", type=int, default=1, help="the site whose view is shown")
@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
         session = load_session(args.session)
         runtime = SimulatedRuntime(session, args.site, scenario=args.scenario)
     except (CohapticError, ValueError) as exc:
-        print(f"python -m server.viewer: error: {exc}", file=sys.stderr)
+        print(f"python -m cohaptic.viewer: error: {exc}", file=sys.stderr)
         return 2
     viewer = SiteViewer(runtime, host=args.host, port=args.port or 8080 + args.site)
     runtime.start()

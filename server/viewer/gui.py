@@ -2,7 +2,7 @@
 
 * **Session**: the scheme selector and this site's gain sliders (k_ii, b_ii, and per peer
   k_ij, b_ij, ko_ij, bo_ij: Ch 3.3, eq 5.6). A change goes through
-  :class:`~server.viewer.session_changes.SessionChanges`, the same validated path as
+  :class:`~cohaptic.viewer.session_changes.SessionChanges`, the same validated path as
   ``PUT /api/session/…``: an unstable set of gains is refused with its spectral radius,
   and the refusal is shown here.
 * **Links**: per peer connected, RTT, jitter, loss, receive rate and the prediction

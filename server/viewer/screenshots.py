@@ -12,7 +12,7 @@ The viewer shots run the whole session in the engine's simulator
 (:class:`SimulatedRuntime`); the dashboard shot starts two real ``cohaptic site``
 processes on free loopback ports. Needs Debian's ``chromium`` and ``playwright``::
 
-    .venv/bin/python -m server.viewer.screenshots --out docs/img
+    .venv/bin/python -m cohaptic.viewer.screenshots --out docs/img
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def dashboard_shot(browser, out: Path) -> None:
         token.write_text("screenshot-token-0123456789\n")
         try:
             for site in (2, 1):
-                cmd = [sys.executable, "-m", "server.cli", "site", "--session",
+                cmd = [sys.executable, "-m", "cohaptic.cli", "site", "--session",
                        "two-user-prediction", "--site", str(site), "--device", "sim",
                        "--api-port", str(ports[site]), "--no-viewer", "--token-file", str(token),
                        "--emulate-links"]

@@ -1,12 +1,12 @@
 """Live scheme and gain changes from the viewer, through the site's one validated path.
 
 The REST API (``PUT /api/session/…``) and the viewer must refuse the same things, so
-the viewer calls the site's :class:`server.site.session_control.SessionControl`
+the viewer calls the site's :class:`cohaptic.site.session_control.SessionControl`
 (``change_scheme``, ``change_gains``): a bad value is refused naming its field, gains
 the linear model finds unstable (spectral radius ≥ δ of the slow-rate closed loop,
 digest §5) are refused with that radius unless forced, and an accepted session is
 applied to this site's loop and broadcast to every peer. Without a ``SessionControl``
-(the offline :class:`~server.viewer.sim_runtime.SimulatedRuntime`) the same module
+(the offline :class:`~cohaptic.viewer.sim_runtime.SimulatedRuntime`) the same module
 functions ``validate_scheme_change``/``validate_gain_change`` check the change and it is
 applied with ``runtime.apply_session_change``.
 
@@ -53,7 +53,7 @@ class SessionChanges:
 
     @property
     def control(self) -> Any:
-        """The site's ``SessionControl``, else the ``server.site.session_control`` module."""
+        """The site's ``SessionControl``, else the ``cohaptic.site.session_control`` module."""
         if self._control is None:
             self._control = _default_control()
         return self._control

@@ -1,0 +1,354 @@
+"""Unit tests of the site's parts that need no server: IPC, snapshot layout, timing
+statistics, force safety in the loop, live-change validation, tokens, the sim user."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from cohaptic.analysis import is_stable
+from cohaptic.engine import SessionError, load_session
+from cohaptic.engine.scenarios import DEFAULT_DURATION_S, SCENARIOS
+from cohaptic.engine.site import SiteVE
+from cohaptic.site import ipc
+from cohaptic.site.loop import RAMP_S, STALE_AFTER_S, HapticLoop, LatenessStats, LoopConfig
+from cohaptic.site.session_control import (
+    UnstableChange,
+    validate_gain_change,
+    validate_scheme_change,
+)
+from cohaptic.site.sim_user import SimUser
+from cohaptic.site.tokens import TokenError, bearer_token, load_token, token_matches
+
+
+# ------------------------------------------------------------------ IPC
+def test_seqlock_never_returns_a_torn_copy_of_a_concurrent_writer_in_another_process():
+    import multiprocessing
+    import struct
+    import time
+    from site_helpers import SEQLOCK_FLOATS, seqlock_writer
+    st = struct.Struct(f"<{SEQLOCK_FLOATS}d")
+    block = ipc.SeqlockBlock(st.size)
+    assert block.read() is None                       # nothing published yet
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    writer = ctx.Process(target=seqlock_writer, args=(block.name, stop))
+    writer.start()
+    try:
+        good, seen = 0, set()
+        deadline = time.monotonic() + 20
+        while (good < 500 or len(seen) < 20) and time.monotonic() < deadline:
+            data = block.read()
+            if data is not None:
+                values = st.unpack(data)
+                assert len(set(values)) == 1          # one write, never a mix of two
+                good += 1
+                seen.add(values[0])
+        assert good >= 500 and len(seen) >= 20       # read often, while it kept writing
+    finally:
+        stop.set()
+        writer.join(10)
+        block.close()
+
+
+def test_channel_never_blocks_and_counts_what_it_drops():
+    a, b = ipc.channel_pair()
+    ca, cb = ipc.Channel(a), ipc.Channel(b)
+    assert cb.recv() is None
+    sent = sum(ca.send(b"x" * 1000) for _ in range(100_000))   # far beyond the buffer
+    assert sent < 100_000 and ca.dropped == 100_000 - sent
+    assert cb.recv() == b"x" * 1000                             # boundaries kept
+    ca.close()
+    while cb.recv() is not None:
+        pass
+    assert cb.closed                                            # EOF seen, not an error
+    cb.close()
+
+
+def test_snapshot_layout_decodes_exactly_what_the_engine_snapshot_says():
+    session = load_session("three-user")
+    site = SiteVE(session, 1, hip_pos=(0.0, -0.03, 0.0))
+    other = SiteVE(session, 2, hip_pos=(0.0, 0.03, 0.0))
+    for _ in range(30):
+        for dest, pkt in other.step():
+            if dest == 1:
+                site.receive(pkt)
+        site.set_hip((0.001, -0.019, 0.0), (0.0, 0.01, 0.0))
+        site.step()
+    layout = ipc.SnapshotLayout(1, session.peers(1))
+    stats = [float(k) for k in range(len(ipc.STAT_NAMES))]
+    import struct
+    data = struct.pack(f"<{layout.n}d", *layout.values(site, stats))
+    snap, got_stats = layout.decode(data)
+    assert snap == site.snapshot()
+    assert list(got_stats.values()) == stats
+
+
+def test_trace_ring_reports_overrun_and_returns_rows_in_order():
+    ring = ipc.TraceRing(1, capacity=8)
+    for k in range(20):
+        ring.append([float(k)] * ring.width)
+    rows, pos, lost = ring.read_since(0)
+    assert pos == 20 and lost == 12
+    assert [r[0] for r in rows] == [float(k) for k in range(12, 20)]
+    ring.close()
+
+
+# ------------------------------------------------------------------ timing statistics
+def test_lateness_percentiles_match_numpy():
+    rng = np.random.default_rng(1)
+    stats = LatenessStats(warmup_windows=0)
+    samples = rng.exponential(1e-4, 1000)
+    samples[::100] = 2e-3                               # ten late ticks
+    for x in samples:
+        done = stats.add(float(x), 1e-5)
+    assert done
+    s = stats.summarise(stats.window_started + 1.0)
+    assert s["rate_hz"] == pytest.approx(1000.0)
+    assert s["late_ticks"] == 10 == s["total_late_ticks"]
+    srt = np.sort(samples)
+    assert s["lateness_p50_ms"] == pytest.approx(srt[500] * 1e3)
+    assert s["lateness_p99_ms"] == pytest.approx(srt[990] * 1e3)
+    assert s["lateness_max_ms"] == pytest.approx(samples.max() * 1e3)
+    # since-start histogram: 10 µs bins, upper edge
+    assert abs(s["total_p50_ms"] - np.percentile(samples, 50) * 1e3) <= 0.011
+
+
+# ------------------------------------------------------------------ the loop's device output
+@pytest.fixture
+def ws_loop():
+    session = load_session("two-user-prediction")
+    layout = ipc.SnapshotLayout(1, session.peers(1))
+    block = ipc.SeqlockBlock(layout.size)
+    ring = ipc.TraceRing(1, 64)
+    main_end, loop_end = ipc.channel_pair()
+    cfg = LoopConfig(session=session, site_id=1, device="ws", snapshot_name=block.name,
+                     trace_name=ring.name, trace_capacity=64)
+    loop = HapticLoop(cfg, loop_end)
+    yield loop, ipc.Channel(main_end), session
+    loop.shutdown()
+    block.close()
+    ring.close()
+
+
+def _forces(ch: ipc.Channel) -> list[tuple]:
+    out = []
+    while (msg := ch.recv()) is not None:
+        if msg[0] == ipc.TAG_FORCE:
+            out.append(ipc.decode_force(msg))
+    return out
+
+
+@pytest.mark.parametrize("age_s,scale", [(0.0, 1.0), (STALE_AFTER_S, 1.0),
+                                         (STALE_AFTER_S + RAMP_S / 2, 0.5),
+                                         (STALE_AFTER_S + RAMP_S, 0.0), (1.0, 0.0)])
+def test_device_force_is_clamped_then_ramped_by_data_age(ws_loop, age_s, scale):
+    """A hand 2 cm deep in the -y face: k11·0.02 ≈ 40 N on the site; the 2 N device gets
+    2 N while data is fresh, then a linear ramp to zero from 20 ms to 40 ms of age."""
+    import time
+    loop, main, session = ws_loop
+    limit = 2.0
+    loop.handle(ipc.encode_device(True, limit))
+    hy = session.box.half_extents_m[1]
+    now = time.monotonic()
+    loop.handle(ipc.encode_sample(7, 0.5, (0.0, -hy + 0.02, 0.0), (0.0, 0.0, 0.0), now - age_s))
+    loop.site.set_hip((0.0, -hy + 0.02, 0.0), (0.0, 0.0, 0.0))
+    loop.sample_rx_s = now - age_s
+    loop.tick()
+    expected_site = session.site(1).local_stiffness_n_per_m * 0.02
+    assert math.hypot(*loop.site.user_force) == pytest.approx(min(expected_site, session.site(1).max_force_n), rel=0.05)
+    seq, t_s, f = _forces(main)[-1]
+    assert (seq, t_s) == (7, 0.5)                         # echo of the newest sample
+    assert math.hypot(*f) == pytest.approx(limit * scale, abs=0.05)
+
+
+def test_device_velocity_is_differentiated_when_the_device_sends_none(ws_loop):
+    loop, _, _ = ws_loop
+    for k in range(200):                                   # 0.1 m/s along x, 1 kHz samples
+        loop.handle(ipc.encode_sample(k, k * 1e-3, (1e-4 * k, 0.0, 0.0), None, 0.0))
+    assert loop.sample_vel[0] == pytest.approx(0.1, rel=1e-3)
+    assert loop.sample_vel[1] == 0.0
+
+
+def test_loop_survives_garbage_messages(ws_loop):
+    loop, main, _ = ws_loop
+    for junk in (b"P" + b"\x00" * 10, b"S\x01", b"Z", b"C not a pickle"):
+        main.send(junk)
+    loop.drain()
+    assert loop.counters["ipc_bad"] == 4
+    loop.tick()                                            # and still steps
+
+
+def test_peer_packets_reach_the_engine(ws_loop):
+    loop, main, session = ws_loop
+    pkt = SiteVE(session, 2, hip_pos=(0.0, 0.05, 0.0)).initial_packet()
+    main.send(ipc.encode_peer_packet(dataclasses.replace(pkt, seq=1).to_bytes()))
+    loop.drain()
+    assert loop.counters["peer_packets"] == 1
+    assert loop.site.links[2].packet is not None and loop.site.links[2].packet.seq == 1
+
+
+# ------------------------------------------------------------------ live changes
+def test_scheme_change_validation():
+    s = load_session("two-user-prediction")
+    assert validate_scheme_change(s, "ff-predictive").scheme == "ff-predictive"
+    with pytest.raises(SessionError) as err:
+        validate_scheme_change(s, "centralized")
+    assert err.value.field == "scheme"
+    with pytest.raises(SessionError):
+        validate_scheme_change(s, 3)
+
+
+def test_gain_change_touches_only_the_named_direction_and_site():
+    s = load_session("three-user")
+    new = validate_gain_change(s, {"site": 2, "peer": 3, "copy_damping_n_s_per_m": 1.5}, False)
+    assert new.gains(2, 3).copy_damping_n_s_per_m == 1.5
+    assert new.gains(3, 2) == s.gains(3, 2) and new.gains(1, 2) == s.gains(1, 2)
+    new = validate_gain_change(s, {"site": 3, "local_stiffness_n_per_m": 600.0,
+                                   "local_damping_n_s_per_m": 10.0}, False)
+    assert (new.site(3).local_stiffness_n_per_m, new.site(3).local_damping_n_s_per_m) == (600.0, 10.0)
+    assert new.site(1) == s.site(1)
+
+
+@pytest.mark.parametrize("change,field", [
+    ({"peer": 2, "user_stiffness_n_per_m": 1.0}, "site"),
+    ({"site": 1, "user_stiffness_n_per_m": 1.0}, "peer"),
+    ({"site": 1, "peer": 1, "user_stiffness_n_per_m": 1.0}, "peer"),
+    ({"site": 1, "peer": 2, "user_stiffness_n_per_m": -1.0}, "user_stiffness_n_per_m"),
+    ({"site": 1, "peer": 2, "user_stiffness_n_per_m": float("nan")}, "user_stiffness_n_per_m"),
+    ({"site": 1, "peer": 2, "user_stiffness_n_per_m": True}, "user_stiffness_n_per_m"),
+    ({"site": 1, "peer": 2, "stiffness": 1.0}, "stiffness"),
+    ({"site": 1}, "body"),
+    ({"pairs": {"1-9": {"copy_stiffness_n_per_m": 1.0}}}, "pairs.1-9"),
+])
+def test_bad_gain_changes_name_their_field(change, field):
+    with pytest.raises(SessionError) as err:
+        validate_gain_change(load_session("two-user-prediction"), change, False)
+    assert err.value.field == field
+
+
+def test_unstable_gains_are_refused_with_the_analysis_radius_unless_forced():
+    s = load_session("two-user-prediction")
+    change = {"site": 1, "peer": 2, "copy_stiffness_n_per_m": 50000.0}
+    with pytest.raises(UnstableChange) as err:
+        validate_gain_change(s, change, False)
+    forced = validate_gain_change(s, change, True)
+    ok, radius = is_stable(forced)
+    assert not ok and err.value.spectral_radius == pytest.approx(radius) and radius >= 0.99
+
+
+def test_grouped_gain_changes_apply_together():
+    s = load_session("three-user")
+    new = validate_gain_change(s, {"sites": {"1": {"local_damping_n_s_per_m": 20.0}},
+                                   "pairs": {"1-3": {"user_damping_n_s_per_m": 1.1}}}, False)
+    assert new.site(1).local_damping_n_s_per_m == 20.0
+    assert new.gains(1, 3).user_damping_n_s_per_m == 1.1
+
+
+# ------------------------------------------------------------------ tokens
+def test_tokens(tmp_path):
+    f = tmp_path / "t"
+    f.write_text("secret-token-1\nignored\n")
+    assert load_token(f) == ("secret-token-1", False)
+    tok, generated = load_token(None)
+    assert generated and len(tok) >= 20 and tok != load_token(None)[0]
+    f.write_text("short\n")
+    with pytest.raises(TokenError):
+        load_token(f)
+    with pytest.raises(TokenError):
+        load_token(tmp_path / "missing")
+    assert token_matches("abc", "abc") and not token_matches("abc", "abd")
+    assert not token_matches("abc", None) and not token_matches("abc", 3)  # type: ignore[arg-type]
+    assert bearer_token("Bearer xyz") == "xyz" and bearer_token("Basic xyz") is None
+    assert bearer_token(None) is None and bearer_token("Bearer ") is None
+
+
+# ------------------------------------------------------------------ the simulated user
+def test_sim_user_cycles_through_the_scenarios_by_wall_clock():
+    session = load_session("two-user-prediction")
+    clock = [0.0]
+    user = SimUser(session, 1, clock=lambda: clock[0])
+    cycle = sum(DEFAULT_DURATION_S[n] for n in SCENARIOS)
+    seen = []
+    t = 0.0
+    while t < cycle:
+        clock[0] = t
+        user.step((0.0, 0.0, 0.0))
+        if not seen or seen[-1] != user.scenario:
+            seen.append(user.scenario)
+        t += 0.05
+    assert seen == list(SCENARIOS)
+    clock[0] = cycle + 0.01                               # and round again
+    user.step((0.0, 0.0, 0.0))
+    assert user.scenario == SCENARIOS[0]
+
+
+@pytest.mark.parametrize("k", range(len(SCENARIOS)))
+def test_sim_user_goes_round_the_box_between_scenarios_without_jumps(k):
+    """Across each switch (e.g. the −y face of push-together to the top of push-to-wall)
+    the hand moves continuously and, between backing off and coming in, stays out of the
+    box, which moves under the hand's own pushes (one site's VE, the engine's physics)."""
+    session = load_session("two-user-prediction")
+    switch = sum(DEFAULT_DURATION_S[n] for n in SCENARIOS[:k + 1])
+    clock = [switch - 4.0]
+    user = SimUser(session, 1, clock=lambda: clock[0])
+    site = SiteVE(session, 1, hip_pos=user.position)
+    half = session.box.half_extents_m
+    prev, force = list(user.position), (0.0, 0.0, 0.0)
+    biggest, depths = 0.0, []
+    for _ in range(6000):                                  # 6 s at 1 kHz across the switch
+        clock[0] += 1e-3
+        site.set_hip(user.position, user.velocity)
+        site.step()
+        user.step(force, site.box_pos)
+        force = tuple(site.user_force)
+        biggest = max(biggest, math.dist(prev, user.position))
+        prev = list(user.position)
+        if user.moving_between:                            # depth of the intent in the box
+            p, b = user._cmd.intent_position_m, site.box_pos
+            depths.append(min(half[a] - abs(p[a] - b[a]) for a in range(2)))
+    assert biggest < 3e-3                                  # < 3 m/s: no teleport
+    assert depths, "no transition planned"
+    n = len(depths)
+    assert max(depths[n // 4: 3 * n // 4]) < 0.0           # never through the box
+
+
+def test_recording_from_another_thread_while_the_loop_thread_drains(tmp_path):
+    """The viewer starts and stops recordings from its own threads."""
+    import asyncio
+    import threading
+
+    from cohaptic.site.runtime import SiteRuntime
+
+    async def scenario() -> dict:
+        rt = SiteRuntime(load_session("two-user-prediction"), 1, device="sim")
+        await rt.start()
+        try:
+            out: dict = {}
+            t = threading.Thread(target=lambda: rt.recording_start(str(tmp_path / "t.csv")))
+            t.start()
+            t.join()
+            await asyncio.sleep(0.4)
+            t = threading.Thread(target=lambda: out.update(rt.recording_stop()))
+            t.start()
+            while t.is_alive():
+                await asyncio.sleep(0.01)
+            return out
+        finally:
+            await rt.stop()
+
+    info = asyncio.run(scenario())
+    data = np.genfromtxt(info["path"], delimiter=",", names=True)
+    assert data.shape[0] == info["rows"] >= 200
+    assert np.allclose(np.diff(data["t_s"]), 1e-3)
+
+
+def test_json_out_writes_non_finite_numbers_as_null():
+    import json
+
+    from cohaptic.site.json_out import json_response
+    r = json_response({"box_pos": [1.0, float("nan"), float("inf")], "peers": [{"w": -float("inf")}]})
+    assert json.loads(r.body) == {"box_pos": [1.0, None, None], "peers": [{"w": None}]}
