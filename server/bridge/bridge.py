@@ -1,94 +1,57 @@
 """The peer bridge: one websocket per pair of sites, carrying peer packets both ways.
 
-The site's loop process emits peer packets; the runtime hands them to the bridge
-(:meth:`SiteRuntime.set_outgoing_handler`), which wraps each in its link header
-(:mod:`.frames`), optionally passes it through the link emulator (:mod:`.emulation`) and
-writes it to the peer's websocket. Frames from peers are checked (size, kind, version,
-finite numbers, the sender's site id), measured (:mod:`.link_stats`) and delivered to the
-loop unchanged (:meth:`SiteRuntime.deliver_peer_packet`). Nothing here can block the loop:
-the loop only ever sees the runtime's non-blocking IPC.
-
-Topology and connection rule: a site dials the peers with a *higher* id (URL from
-``--peer ID=ws://HOST:PORT``; ``/ws/peer`` is appended) and accepts connections from
-lower ids, so each pair has exactly one websocket; a newer connection from the same peer
-replaces an older one (a peer that restarted before its old socket timed out). Dialing
-retries with capped exponential backoff (0.2 s doubling to 5 s, ±20 % jitter) forever.
-
-Delay-aware prediction (thesis 9.2): the measured one-way delay of each link (half the
-10th percentile of the last second's RTTs) is fed to
-:meth:`SiteRuntime.set_prediction_horizon` so the predictor (eq 5.5) looks ahead by the
-delay the link actually has, not only the configured one. The horizon starts at the
-configured delay and moves toward the measured one at most :data:`HORIZON_SLEW_S_PER_S`
-(5 ms per second), clamped to [0, 1] s, and it is held for :data:`STALL_HOLD_S` after
-this process stalled (its own timers late). Why a low percentile, slowly: the coupled
-copies are lopsidedly sensitive to the horizon. In the engine's simulator, with the
-three-user gains in ``push-together``, predicting 40 ms *short* of the true delay changes
-the peak copy discrepancy by 6 %, while predicting 15 ms *beyond* it diverges; and stalls
-and queueing only ever make RTT samples late, which drags a mean or a median up. Only
-sane estimates count (finite, ≥ 0, at least :data:`MIN_RTT_SAMPLES` samples).
-
-Live session changes (scheme, gains) are flooded as JSON ``session`` control frames; each
-announcement carries an id, so it is applied once and forwarded once per site whatever the
-topology. Bad input (malformed, oversized, wrongly typed, non-finite frames) is rejected and
-counted by reason in ``runtime.rejected`` (keys ``peer:<reason>``); a peer that keeps
-sending garbage is closed with 1008 (policy violation) and must reconnect.
+``PeerBridge`` takes the runtime's outgoing packets, wraps each in its link header
+(:mod:`.frames`), optionally emulates the link (:mod:`.emulation`) and writes it to the
+peer; frames from peers are checked, measured (:mod:`.link_stats`) and delivered to the
+loop unchanged. This module keeps start, accept, dial and serve; the parts are the socket
+adapters (:mod:`.sockets`), the link state (:mod:`.link`), the horizon controller
+(:mod:`.horizon`, thesis Ch 9.2), the session flood (:mod:`.announcements`) and the
+status tables (:mod:`.status`). Topology, dialing rule and the reasoning behind the
+horizon are in ``docs/bridge.md``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import inspect
-import json
 import logging
 import math
 import random
 import secrets
 import time
-from collections import Counter, deque
-from typing import Any, Callable, Protocol
+from typing import Any, Callable
 
-from ..engine.errors import CohapticError, PacketError, SessionError
+from ..engine.backoff import backoff_delay_s
+from ..engine.errors import CohapticError, PacketError
 from ..engine.packet import PACKET_SIZE, PeerPacket
-from ..engine.session import Session, parse_session
-from .emulation import LinkEmulator, LinkImpairment, impairment_for
+from ..engine.session import Session
+from .announcements import AnnouncementFlood
+from .emulation import LinkEmulator, impairment_for
 from .frames import MAX_CONTROL_BYTES, MAX_ECHO_HOLD_S, PACKET_FRAME_SIZE, decode_packet_frame, \
     encode_packet_frame
 from .handshake import CLOSE_POLICY_VIOLATION, Refusal, check_accept, check_hello, \
     encode_accept, encode_hello, encode_refuse, parse_control
+from .horizon import HORIZON_SLEW_S_PER_S, MIN_RTT_SAMPLES, StallHold, next_horizon_s
+from .link import GarbageMeter, Link
 from .link_stats import LinkStats
+from .seams import BridgeRuntime
+from .sockets import ClientSocket, Closed, ServerSocket, Socket
+from .status import metrics_row, peer_row
 
 __all__ = ["PeerBridge", "BridgeConfigError", "GarbageMeter", "backoff_delay_s", "peer_url",
-           "next_horizon_s"]
+           "next_horizon_s", "HORIZON_SLEW_S_PER_S", "MIN_RTT_SAMPLES"]
 
 log = logging.getLogger("cohaptic.bridge")
 
 HANDSHAKE_TIMEOUT_S = 3.0
 IDLE_TIMEOUT_S = 5.0            # no frame for this long on an open link: close and redial
 MAINTENANCE_PERIOD_S = 0.1      # horizon updates and idle checks
-MIN_RTT_SAMPLES = 8             # before the measured delay may drive the predictor
-MAX_HORIZON_S = 1.0
-HORIZON_DEADBAND_S = 0.25e-3    # don't post a new horizon for less than this change
-HORIZON_SLEW_S_PER_S = 0.005    # the horizon moves at most 5 ms per second
-STALL_S = 0.1                   # maintenance this late: the event loop stalled
-STALL_HOLD_S = 2.0              # then hold the horizons while the polluted samples age out
 SEND_QUEUE_FRAMES = 512         # per link; a full queue drops (and counts) the frame
-BACKOFF_INITIAL_S, BACKOFF_CAP_S, BACKOFF_JITTER = 0.2, 5.0, 0.2
-GARBAGE_LIMIT, GARBAGE_LEAK_PER_S = 10.0, 1.0
 CLOSE_NORMAL, CLOSE_GOING_AWAY = 1000, 1001
-_SEEN_ANNOUNCEMENTS = 256
 
 
 class BridgeConfigError(CohapticError, ValueError):
     """The bridge was configured with something that cannot work (names the problem)."""
-
-
-def backoff_delay_s(attempt: int, rng: random.Random, *, initial_s: float = BACKOFF_INITIAL_S,
-                    cap_s: float = BACKOFF_CAP_S, jitter: float = BACKOFF_JITTER) -> float:
-    """Capped exponential backoff with multiplicative jitter: ``initial·2^attempt``, at most
-    ``cap_s``, times a uniform factor in ``[1 − jitter, 1 + jitter]`` (then capped again),
-    so that sites restarted together do not redial in lockstep."""
-    base = initial_s * 2.0 ** min(max(attempt, 0), 32)
-    return min(cap_s, min(cap_s, base) * rng.uniform(1.0 - jitter, 1.0 + jitter))
 
 
 def peer_url(url: str) -> str:
@@ -99,159 +62,10 @@ def peer_url(url: str) -> str:
     return url if url.endswith("/ws/peer") else url + "/ws/peer"
 
 
-def next_horizon_s(current_s: float, target_s: float, dt_s: float, *,
-                   slew_s_per_s: float = HORIZON_SLEW_S_PER_S,
-                   max_s: float = MAX_HORIZON_S) -> float:
-    """One slew-limited step of the prediction horizon toward the measured delay, in
-    ``[0, max_s]``: the horizon changes by at most ``slew_s_per_s · dt_s``."""
-    if not (math.isfinite(current_s) and math.isfinite(target_s) and math.isfinite(dt_s)):
-        raise ValueError(f"horizon step needs finite values, got {current_s!r}, {target_s!r}, "
-                         f"{dt_s!r}")
-    step = slew_s_per_s * max(dt_s, 0.0)
-    h = current_s + min(step, max(-step, target_s - current_s))
-    return min(max_s, max(0.0, h))
-
-
-class GarbageMeter:
-    """Leaky bucket of bad frames: +1 per bad frame, leaking ``leak_per_s``; a peer whose
-    level exceeds ``limit`` keeps sending garbage and is disconnected."""
-
-    __slots__ = ("limit", "leak_per_s", "level", "_t")
-
-    def __init__(self, limit: float = GARBAGE_LIMIT, leak_per_s: float = GARBAGE_LEAK_PER_S):
-        self.limit, self.leak_per_s = limit, leak_per_s
-        self.level, self._t = 0.0, -math.inf
-
-    def bad(self, now_s: float) -> bool:
-        """Count one bad frame at ``now_s``; True when the peer should be disconnected."""
-        if math.isfinite(self._t):
-            self.level = max(0.0, self.level - self.leak_per_s * (now_s - self._t))
-        self._t = now_s
-        self.level += 1.0
-        return self.level > self.limit
-
-
-# --------------------------------------------------------------------------- sockets
-class _Closed(Exception):
-    """The websocket is gone."""
-
-
-class _Socket(Protocol):
-    async def send(self, data: bytes | str) -> None: ...
-    async def recv(self) -> bytes | str: ...
-    async def close(self, code: int, reason: str) -> None: ...
-
-
-class _ServerSocket:
-    """A Starlette/FastAPI websocket accepted at ``/ws/peer``."""
-
-    def __init__(self, ws: Any) -> None:
-        self.ws = ws
-
-    async def send(self, data: bytes | str) -> None:
-        try:
-            if isinstance(data, bytes):
-                await self.ws.send_bytes(data)
-            else:
-                await self.ws.send_text(data)
-        except Exception as exc:  # the ASGI server raises various types once closed
-            raise _Closed(str(exc)) from None
-
-    async def recv(self) -> bytes | str:
-        try:
-            msg = await self.ws.receive()
-        except Exception as exc:
-            raise _Closed(str(exc)) from None
-        if msg.get("type") == "websocket.disconnect":
-            raise _Closed(f"closed by peer ({msg.get('code')})")
-        data = msg.get("bytes")
-        if data is not None:
-            return data
-        text = msg.get("text")
-        return text if text is not None else b""
-
-    async def close(self, code: int, reason: str) -> None:
-        try:
-            await self.ws.close(code=code, reason=reason[:120])
-        except Exception:
-            pass
-
-
-class _ClientSocket:
-    """A ``websockets`` client connection (the dialing side)."""
-
-    def __init__(self, ws: Any) -> None:
-        self.ws = ws
-
-    async def send(self, data: bytes | str) -> None:
-        from websockets.exceptions import ConnectionClosed
-
-        try:
-            await self.ws.send(data)
-        except ConnectionClosed as exc:
-            raise _Closed(str(exc)) from None
-
-    async def recv(self) -> bytes | str:
-        from websockets.exceptions import ConnectionClosed
-
-        try:
-            return await self.ws.recv()
-        except ConnectionClosed as exc:
-            raise _Closed(str(exc)) from None
-
-    async def close(self, code: int, reason: str) -> None:
-        try:
-            await self.ws.close(code=code, reason=reason[:120])
-        except Exception:
-            pass
-
-
-# --------------------------------------------------------------------------- one link
-class _Link:
-    """Everything the bridge knows about one peer, across its successive connections."""
-
-    def __init__(self, peer_id: int, url: str | None, outgoing: LinkImpairment | None,
-                 emulated_rtt_s: float | None) -> None:
-        self.peer_id = peer_id
-        self.url = url
-        self.outgoing = outgoing
-        self.emulated_rtt_s = emulated_rtt_s
-        self.sock: _Socket | None = None
-        self.stats = LinkStats()
-        self.emulator: LinkEmulator | None = None
-        self.queue: asyncio.Queue[bytes | str] | None = None
-        self.seq = 0
-        self.echo_send_s = -1.0
-        self.echo_arrival_s = 0.0
-        self.connected_since_s = math.nan
-        self.horizon_s: float | None = None
-        self.garbage = GarbageMeter()
-        self.close_request: tuple[int, str] | None = None
-        self.connects = 0
-        self.last_error: str | None = None
-        self.rejected: Counter[str] = Counter()
-        self.tx_frames = self.tx_unconnected = self.tx_queue_full = 0
-
-    @property
-    def connected(self) -> bool:
-        return self.sock is not None
-
-    def enqueue(self, item: bytes | str) -> None:
-        q = self.queue
-        if q is None:
-            self.tx_unconnected += 1
-            return
-        try:
-            q.put_nowait(item)
-        except asyncio.QueueFull:
-            self.tx_queue_full += 1
-
-
-# --------------------------------------------------------------------------- the bridge
 class PeerBridge:
     """The websocket mesh of one site (see the module docstring)."""
 
-    def __init__(self, runtime: Any, *, peers: dict[int, str], token: str,
+    def __init__(self, runtime: BridgeRuntime, *, peers: dict[int, str], token: str,
                  emulate_links: bool, profile: str | None = None,
                  on_session_change: Callable[[Session], Any] | None = None,
                  seed: int | None = None) -> None:
@@ -271,7 +85,7 @@ class PeerBridge:
                 raise BridgeConfigError(f"--peer {pid}: site {pid} is not a peer of site "
                                         f"{self.site_id} in session {session.name!r} "
                                         f"(peers: {list(self._peer_ids)})")
-        self._links: dict[int, _Link] = {}
+        self._links: dict[int, Link] = {}
         for pid in self._peer_ids:
             url = peer_url(peers[pid]) if pid in peers and pid > self.site_id else None
             out = rtt = None
@@ -282,14 +96,12 @@ class PeerBridge:
                 except ValueError as exc:
                     raise BridgeConfigError(str(exc)) from None
                 rtt = out.one_way_delay_s + back.one_way_delay_s
-            self._links[pid] = _Link(pid, url, out, rtt)
+            self._links[pid] = Link(pid, url, out, rtt)
         self._tasks: list[asyncio.Task[None]] = []
         self._serving: set[asyncio.Task[Any]] = set()
         self._stopping = False
-        self._boot = secrets.token_hex(4)
-        self._announcements = 0
-        self._seen: deque[str] = deque(maxlen=_SEEN_ANNOUNCEMENTS)
-        self.stalls = 0
+        self._flood = AnnouncementFlood(self.site_id, secrets.token_hex(4))
+        self._stall = StallHold(MAINTENANCE_PERIOD_S, time.monotonic())
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -316,6 +128,7 @@ class PeerBridge:
 
     @property
     def fingerprint(self) -> str:
+        """The session fingerprint peers must match in the handshake."""
         return self.runtime.session.fingerprint()
 
     # ------------------------------------------------------------------ accepting
@@ -326,7 +139,7 @@ class PeerBridge:
             self._serving.add(task)
         try:
             await websocket.accept()
-            sock = _ServerSocket(websocket)
+            sock = ServerSocket(websocket)
             try:
                 first = await asyncio.wait_for(sock.recv(), HANDSHAKE_TIMEOUT_S)
                 hello = check_hello(parse_control(first, MAX_CONTROL_BYTES),
@@ -337,7 +150,7 @@ class PeerBridge:
                 log.warning("site %d refused a peer: %s", self.site_id, r)
                 try:
                     await sock.send(encode_refuse(r.reason, r.detail))
-                except _Closed:
+                except Closed:
                     pass
                 await sock.close(CLOSE_POLICY_VIOLATION, f"{r.reason}: {r.detail}")
                 return
@@ -345,14 +158,14 @@ class PeerBridge:
                 self._count(None, "handshake_timeout")
                 await sock.close(CLOSE_POLICY_VIOLATION, "no hello in time")
                 return
-            except _Closed:
+            except Closed:
                 return
             if self._stopping:
                 await sock.close(CLOSE_GOING_AWAY, "site stopping")
                 return
             try:
                 await sock.send(encode_accept(self.site_id, self.fingerprint))
-            except _Closed:
+            except Closed:
                 return
             await self._serve(self._links[hello.site_id], sock)
         finally:
@@ -360,7 +173,7 @@ class PeerBridge:
                 self._serving.discard(task)
 
     # ------------------------------------------------------------------ dialing
-    async def _dial_forever(self, link: _Link) -> None:
+    async def _dial_forever(self, link: Link) -> None:
         from websockets.asyncio.client import connect
 
         attempt = 0
@@ -375,12 +188,12 @@ class PeerBridge:
             except Exception as exc:   # refused, unreachable, HTTP error, timeout
                 link.last_error = f"connect: {type(exc).__name__}: {exc}"
             else:
-                if await self._dial_handshake(link, _ClientSocket(ws)):
+                if await self._dial_handshake(link, ClientSocket(ws)):
                     attempt = 0
             await asyncio.sleep(backoff_delay_s(attempt, self._rng))
             attempt += 1
 
-    async def _dial_handshake(self, link: _Link, sock: _ClientSocket) -> bool:
+    async def _dial_handshake(self, link: Link, sock: ClientSocket) -> bool:
         """Say hello, check the answer, serve the link; True if it was established."""
         try:
             await sock.send(encode_hello(self.site_id, self.fingerprint, self.token,
@@ -394,7 +207,7 @@ class PeerBridge:
             log.warning("site %d: link to site %d refused: %s", self.site_id, link.peer_id, r)
             await sock.close(CLOSE_POLICY_VIOLATION, r.reason)
             return False
-        except (_Closed, asyncio.TimeoutError, TimeoutError) as exc:
+        except (Closed, asyncio.TimeoutError, TimeoutError) as exc:
             link.last_error = f"handshake: {type(exc).__name__}: {exc}"
             await sock.close(CLOSE_NORMAL, "handshake failed")
             return False
@@ -402,7 +215,7 @@ class PeerBridge:
         return True
 
     # ------------------------------------------------------------------ an open link
-    async def _serve(self, link: _Link, sock: _Socket) -> None:
+    async def _serve(self, link: Link, sock: Socket) -> None:
         old = link.sock
         if old is not None:
             link.close_request = (CLOSE_NORMAL, "replaced by a newer connection")
@@ -419,7 +232,7 @@ class PeerBridge:
                     await sock.close(code, reason)
                     link.last_error = f"closed by this site: {reason}"
                     break
-        except _Closed as exc:
+        except Closed as exc:
             if link.sock is sock:
                 link.last_error = f"connection lost: {exc}"
         finally:
@@ -429,7 +242,7 @@ class PeerBridge:
             log.info("site %d: link to site %d down (%s)", self.site_id, link.peer_id,
                      link.last_error)
 
-    def _attach(self, link: _Link, sock: _Socket) -> None:
+    def _attach(self, link: Link, sock: Socket) -> None:
         if link.emulator is not None:
             link.emulator.close()
         link.sock = sock
@@ -446,7 +259,7 @@ class PeerBridge:
                          if link.outgoing is not None else None)
         self._hint_active(link.peer_id, True)
 
-    def _detach(self, link: _Link) -> None:
+    def _detach(self, link: Link) -> None:
         link.sock = None
         link.queue = None
         if link.emulator is not None:
@@ -454,19 +267,17 @@ class PeerBridge:
         self._hint_active(link.peer_id, False)
 
     def _hint_active(self, peer_id: int, active: bool) -> None:
-        hint = getattr(self.runtime, "set_link_active", None)
-        if hint is not None:
-            hint(peer_id, active)
+        self.runtime.set_link_active(peer_id, active)
 
     @staticmethod
-    async def _write(link: _Link, sock: _Socket, queue: asyncio.Queue[bytes | str] | None) -> None:
+    async def _write(link: Link, sock: Socket, queue: asyncio.Queue[bytes | str] | None) -> None:
         assert queue is not None
         try:
             while True:
                 item = await queue.get()
                 await sock.send(item)
                 link.tx_frames += 1
-        except _Closed:
+        except Closed:
             pass
 
     # ------------------------------------------------------------------ outgoing
@@ -496,19 +307,19 @@ class PeerBridge:
             link.enqueue(frame)
 
     # ------------------------------------------------------------------ incoming
-    def _count(self, link: _Link | None, reason: str) -> None:
+    def _count(self, link: Link | None, reason: str) -> None:
         self.runtime.rejected[f"peer:{reason}"] += 1
         if link is not None:
             link.rejected[reason] += 1
 
-    def _reject(self, link: _Link, reason: str, now_s: float) -> None:
+    def _reject(self, link: Link, reason: str, now_s: float) -> None:
         self._count(link, reason)
         if link.garbage.bad(now_s) and link.close_request is None:
             link.close_request = (CLOSE_POLICY_VIOLATION, "too many bad frames")
             log.warning("site %d: closing site %d's link: it keeps sending bad frames (%s)",
                         self.site_id, link.peer_id, dict(link.rejected))
 
-    def _on_message(self, link: _Link, data: bytes | str) -> None:
+    def _on_message(self, link: Link, data: bytes | str) -> None:
         now = time.monotonic()
         if isinstance(data, str):
             self._on_control(link, data, now)
@@ -535,7 +346,7 @@ class PeerBridge:
             link.echo_send_s, link.echo_arrival_s = header.send_time_s, now
         self.runtime.deliver_peer_packet(payload)
 
-    def _on_control(self, link: _Link, text: str, now_s: float) -> None:
+    def _on_control(self, link: Link, text: str, now_s: float) -> None:
         if len(text) > MAX_CONTROL_BYTES:
             self._reject(link, "oversized", now_s)
             return
@@ -552,43 +363,26 @@ class PeerBridge:
     # ------------------------------------------------------------------ session changes
     async def broadcast_session(self, session: Session) -> None:
         """Announce a validated change (already applied here) to every peer."""
-        self._announcements += 1
-        msg_id = f"{self.site_id}:{self._boot}:{self._announcements}"
-        self._seen.append(msg_id)
-        text = json.dumps({"type": "session", "id": msg_id, "origin": self.site_id,
-                           "fingerprint": session.fingerprint(), "session": session.to_dict()})
+        text = self._flood.announce(session)
         for link in self._links.values():
             if link.connected:
                 link.enqueue(text)
 
-    def _on_session_announcement(self, link: _Link, msg: dict[str, Any], now_s: float) -> None:
-        msg_id, doc, fp = msg.get("id"), msg.get("session"), msg.get("fingerprint")
-        if not isinstance(msg_id, str) or not isinstance(doc, dict) or not isinstance(fp, str):
-            self._reject(link, "malformed", now_s)
+    def _on_session_announcement(self, link: Link, msg: dict[str, Any], now_s: float) -> None:
+        verdict = self._flood.decide(msg, self.runtime.session)
+        if verdict.reject is not None:
+            self._reject(link, verdict.reject, now_s)
             return
-        if msg_id in self._seen:
-            return
-        self._seen.append(msg_id)
-        try:
-            new = parse_session(doc)
-        except (SessionError, TypeError, ValueError, KeyError):
-            self._reject(link, "session_invalid", now_s)
-            return
-        if new.fingerprint() != fp:
-            self._reject(link, "session_fingerprint", now_s)
-            return
-        current: Session = self.runtime.session
-        if (set(new.site_ids) != set(current.site_ids)
-                or set(new.peers(self.site_id)) != set(current.peers(self.site_id))):
-            self._reject(link, "session_structure", now_s)
+        if verdict.forward is None:
             return
         for other in self._links.values():   # flood once: every site sees every change
             if other is not link and other.connected:
-                other.enqueue(json.dumps(msg))
-        if fp == current.fingerprint():
+                other.enqueue(verdict.forward)
+        new = verdict.apply
+        if new is None:
             return
         log.info("site %d: session change from site %s (%s, fingerprint %s)",
-                 self.site_id, msg.get("origin"), new.scheme, fp)
+                 self.site_id, msg.get("origin"), new.scheme, new.fingerprint())
         apply = self.on_session_change or self.runtime.apply_session_change
         try:
             result = apply(new)
@@ -603,17 +397,15 @@ class PeerBridge:
 
     # ------------------------------------------------------------------ upkeep
     async def _maintain(self) -> None:
-        woke = time.monotonic()
-        hold_until = 0.0
+        stall = self._stall
+        stall.restart(time.monotonic())
         while not self._stopping:
             await asyncio.sleep(MAINTENANCE_PERIOD_S)
             now = time.monotonic()
-            dt, woke = now - woke, now
-            if dt > MAINTENANCE_PERIOD_S + STALL_S:
-                hold_until = now + STALL_HOLD_S
-                self.stalls += 1
+            dt, late = stall.wake(now)
+            if late > 0.0:
                 log.warning("site %d: event loop stalled %.0f ms; holding prediction horizons",
-                            self.site_id, (dt - MAINTENANCE_PERIOD_S) * 1e3)
+                            self.site_id, late * 1e3)
             for link in self._links.values():
                 if link.sock is None:
                     continue
@@ -624,72 +416,35 @@ class PeerBridge:
                     link.last_error = "idle: no frame for %.1f s" % (now - since)
                     await link.sock.close(CLOSE_GOING_AWAY, "idle")
                     continue
-                if now >= hold_until:
-                    self._update_horizon(link, min(dt, 2 * MAINTENANCE_PERIOD_S))
+                if not stall.holding(now):
+                    self._update_horizon(link, stall.step_dt_s(dt))
 
-    def _update_horizon(self, link: _Link, dt_s: float) -> None:
+    def _update_horizon(self, link: Link, dt_s: float) -> None:
         """Delay-aware prediction: the horizon follows the measured one-way delay."""
         st = link.stats
-        target = st.rtt_low_s / 2.0
-        if st.rtt_samples < MIN_RTT_SAMPLES or not math.isfinite(target) or target < 0.0:
-            return
-        current = link.horizon_s
-        if current is None:
-            current = self.runtime.session.one_way_delay_s(self.site_id, link.peer_id)
-        h = next_horizon_s(current, target, dt_s)
-        if link.horizon_s is None or abs(h - link.horizon_s) >= HORIZON_DEADBAND_S:
+        h = link.horizon.step(st.rtt_low_s, st.rtt_samples, self._configured_delay_s(link.peer_id),
+                              dt_s)
+        if h is not None:
             self.runtime.set_prediction_horizon(link.peer_id, h)
-            link.horizon_s = h
+
+    def _configured_delay_s(self, peer_id: int) -> float:
+        return self.runtime.session.one_way_delay_s(self.site_id, peer_id)
+
+    @property
+    def stalls(self) -> int:
+        """How often this process's event loop stalled (maintenance woke late)."""
+        return self._stall.stalls
 
     # ------------------------------------------------------------------ reads
     def peers_status(self) -> list[dict[str, Any]]:
         """One entry per session peer, for ``GET /api/peers`` (ms, Hz, fractions)."""
         now = time.monotonic()
-        out = []
-        for pid in self._peer_ids:
-            link = self._links[pid]
-            s = link.stats.summary(now) if link.connected else None
-
-            def ms(key: str) -> float | None:
-                v = s.get(key) if s else None
-                return None if v is None else float(v) * 1e3
-
-            horizon = link.horizon_s
-            if horizon is None:
-                horizon = self.runtime.session.one_way_delay_s(self.site_id, pid)
-            out.append({
-                "site": pid, "connected": link.connected,
-                "rtt_ms": ms("rtt_s"), "jitter_ms": ms("jitter_s"),
-                "loss": s["loss"] if s else None, "rx_hz": s["rx_hz"] if s else 0.0,
-                "one_way_delay_ms": ms("one_way_delay_s"),
-                "reordered": s["reordered"] if s else 0, "horizon_ms": horizon * 1e3,
-                "horizon_measured": link.horizon_s is not None,
-                "rtt_last_ms": ms("rtt_last_s"), "rtt_min_ms": ms("rtt_min_s"),
-                "rtt_median_ms": ms("rtt_median_s"), "rtt_low_ms": ms("rtt_low_s"),
-                "duplicates": s["duplicates"] if s else 0, "received": s["received"] if s else 0,
-                "role": "dial" if link.url else ("accept" if pid < self.site_id else "none"),
-                "url": link.url, "connects": link.connects, "last_error": link.last_error,
-                "emulated_rtt_ms": (link.emulated_rtt_s * 1e3
-                                    if link.emulated_rtt_s is not None else None),
-                "emulation": link.emulator.stats() if link.emulator else None,
-                "tx_frames": link.tx_frames, "tx_dropped": link.tx_unconnected + link.tx_queue_full,
-                "rejected": dict(link.rejected),
-            })
-        return out
+        return [peer_row(self._links[pid], site_id=self.site_id,
+                         configured_delay_s=self._configured_delay_s(pid), now_s=now)
+                for pid in self._peer_ids]
 
     def metrics(self) -> dict[str, Any]:
         """Bridge counters for ``GET /api/metrics``: per peer, what was sent, dropped,
         emulated and rejected; and how often this process's event loop stalled."""
-        return {"event_loop_stalls": self.stalls, "peers": {
-            str(pid): {
-                "connected": link.connected, "connects": link.connects,
-                "tx_frames": link.tx_frames, "tx_unconnected": link.tx_unconnected,
-                "tx_queue_full": link.tx_queue_full, "rejected": dict(link.rejected),
-                "emulation": link.emulator.stats() if link.emulator else None,
-                "emulated_rtt_ms": (link.emulated_rtt_s * 1e3
-                                    if link.emulated_rtt_s is not None else None),
-                "rtt_recent_ms": {k: (v * 1e3 if k != "n" else v) for k, v in
-                                  link.stats.rtt_percentiles_s((50.0, 99.0, 99.9)).items()},
-            }
-            for pid, link in self._links.items()
-        }}
+        return {"event_loop_stalls": self.stalls,
+                "peers": {str(pid): metrics_row(link) for pid, link in self._links.items()}}

@@ -1,0 +1,95 @@
+"""Socket adapters: one small interface over the two websocket libraries the bridge meets.
+
+The accepting side gets a Starlette/FastAPI websocket from the site's ASGI app; the dialing
+side opens a ``websockets`` client connection. Both are wrapped as a :class:`Socket`
+(send, recv, close) whose only failure is :class:`Closed`, so the link code in
+``bridge.py`` never sees either library's exception types.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+__all__ = ["Closed", "Socket", "ServerSocket", "ClientSocket"]
+
+
+class Closed(Exception):
+    """The websocket is gone (closed by either side, or the connection was lost)."""
+
+
+class Socket(Protocol):
+    """What the bridge needs of a connected websocket."""
+
+    async def send(self, data: bytes | str) -> None: ...
+    async def recv(self) -> bytes | str: ...
+    async def close(self, code: int, reason: str) -> None: ...
+
+
+class ServerSocket:
+    """A Starlette/FastAPI websocket accepted at ``/ws/peer``."""
+
+    def __init__(self, ws: Any) -> None:
+        self.ws = ws
+
+    async def send(self, data: bytes | str) -> None:
+        """Send one frame (binary for bytes, text for str); :class:`Closed` once gone."""
+        try:
+            if isinstance(data, bytes):
+                await self.ws.send_bytes(data)
+            else:
+                await self.ws.send_text(data)
+        except Exception as exc:  # the ASGI server raises various types once closed
+            raise Closed(str(exc)) from None
+
+    async def recv(self) -> bytes | str:
+        """The next frame; :class:`Closed` on a disconnect."""
+        try:
+            msg = await self.ws.receive()
+        except Exception as exc:
+            raise Closed(str(exc)) from None
+        if msg.get("type") == "websocket.disconnect":
+            raise Closed(f"closed by peer ({msg.get('code')})")
+        data = msg.get("bytes")
+        if data is not None:
+            return data
+        text = msg.get("text")
+        return text if text is not None else b""
+
+    async def close(self, code: int, reason: str) -> None:
+        """Close with ``code``; never raises (the socket may already be gone)."""
+        try:
+            await self.ws.close(code=code, reason=reason[:120])
+        except Exception:
+            pass
+
+
+class ClientSocket:
+    """A ``websockets`` client connection (the dialing side)."""
+
+    def __init__(self, ws: Any) -> None:
+        self.ws = ws
+
+    async def send(self, data: bytes | str) -> None:
+        """Send one frame; :class:`Closed` once the connection is closed."""
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            await self.ws.send(data)
+        except ConnectionClosed as exc:
+            raise Closed(str(exc)) from None
+
+    async def recv(self) -> bytes | str:
+        """The next frame; :class:`Closed` once the connection is closed."""
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            return await self.ws.recv()
+        except ConnectionClosed as exc:
+            raise Closed(str(exc)) from None
+
+    async def close(self, code: int, reason: str) -> None:
+        """Close with ``code``; never raises."""
+        try:
+            await self.ws.close(code=code, reason=reason[:120])
+        except Exception:
+            pass
