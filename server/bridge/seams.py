@@ -31,8 +31,5 @@ class BridgeRuntime(Protocol):
     def set_prediction_horizon(self, peer_id: int, horizon_s: float) -> None:
         """Set the predictor's look-ahead for ``peer_id`` (thesis eq. 5.5)."""
 
-    def set_link_active(self, peer_id: int, active: bool) -> None:
-        """A hint that the link to ``peer_id`` went up or down."""
-
     def apply_session_change(self, new_session: Session) -> Any:
         """Apply a validated session change received from a peer (may return an awaitable)."""

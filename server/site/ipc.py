@@ -1,159 +1,271 @@
-"""The channels between the haptic loop process and the main process; none can block the loop.
+"""Messages between the haptic loop process and the main process; none can block the loop.
 
-Two mechanisms, chosen for the two kinds of traffic:
-
-* **Messages** (peer packets, device samples, commands one way; outgoing packets, device
-  forces, log lines the other) go over a ``SOCK_SEQPACKET`` Unix socket pair: message
-  boundaries are kept, both ends are non-blocking, and a full buffer makes the *sender*
-  drop the message and count it (``drop-and-count``), never wait. Each message is one tag
-  byte and a fixed ``struct`` payload (a pickled :class:`Session` for a live change).
-* **State** (the newest :class:`SiteSnapshot` and the loop's timing statistics) is a
-  fixed-layout block of float64 in shared memory guarded by a **seqlock**: the loop
-  writes it every tick without waiting for anyone; a reader retries the rare copy that
-  overlapped a write. Recorded trace rows go into a shared ring the main process drains.
+Each message is a frozen dataclass declared once below with its tag byte; :func:`encode`
+and :func:`decode` work for all of them, from the field types (``int``, ``float``,
+``bool``, ``Vec3``, ``Vec3 | None`` packed by ``struct``; a last ``bytes``, ``str``,
+``dict`` (JSON) or ``Session`` (pickle) field takes the rest). They travel over a
+``SOCK_SEQPACKET`` Unix socket pair (:class:`Channel`): boundaries kept, both ends
+non-blocking, a full buffer makes the *sender* drop and count, never wait. The snapshot
+and trace shared memory are in :mod:`.shm` (re-exported here).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pickle
 import socket
 import struct
-from multiprocessing import shared_memory
-from typing import Any, Sequence
+import typing
+from dataclasses import dataclass
+from typing import Any, ClassVar, TypeVar
 
-from ..engine.packet import PACKET_SIZE
-from ..engine.session import SCHEMES, Session
-from ..engine.site import PeerSnapshot, SiteSnapshot, SiteVE
-from ..engine.trace import trace_columns
+from ..engine.errors import CohapticError
+from ..engine.session import Session
+from ..engine.vec import ZERO3, Vec3
+from .shm import STAT_NAMES, SeqlockBlock, SnapshotLayout, SnapshotReader, TraceRing
 
 __all__ = [
-    "Channel", "channel_pair", "SeqlockBlock", "SnapshotLayout", "TraceRing", "STAT_NAMES",
-    "encode_sample", "encode_horizon", "encode_link_active", "encode_browser_hand",
-    "encode_device", "encode_session", "encode_peer_packet", "encode_outgoing", "encode_force",
-    "encode_log", "decode_session",
-    "TAG_PEER", "TAG_SAMPLE", "TAG_HORIZON", "TAG_ACTIVE", "TAG_BROWSER", "TAG_DEVICE",
-    "TAG_SESSION", "TAG_REC_START", "TAG_REC_STOP", "TAG_QUIT", "TAG_OUT", "TAG_FORCE", "TAG_LOG",
-    "TAG_DEVICE_STATUS", "encode_device_status", "decode_device_status",
+    "Channel", "channel_pair", "IpcError", "Message", "MESSAGES", "encode", "decode",
+    "PeerPacketIn", "DeviceSample", "SetHorizon", "BrowserHand", "DeviceLink", "SessionChange",
+    "RecordStart", "RecordStop", "Quit", "PeerPacketOut", "DeviceForce", "LogLine",
+    "DeviceStatus", "SeqlockBlock", "SnapshotLayout", "SnapshotReader", "TraceRing",
+    "STAT_NAMES", "MAX_MESSAGE_BYTES", "MAX_TEXT_BYTES",
 ]
 
-# ---------------------------------------------------------------- message tags
-TAG_PEER = b"P"[0]        # main -> loop: 180 bytes of a validated PeerPacket
-TAG_SAMPLE = b"S"[0]      # main -> loop: a device sample
-TAG_HORIZON = b"H"[0]     # main -> loop: prediction horizon for one peer
-TAG_ACTIVE = b"A"[0]      # main -> loop: link up/down hint
-TAG_BROWSER = b"B"[0]     # main -> loop: the viewer's gizmo hand (or release)
-TAG_DEVICE = b"D"[0]      # main -> loop: a websocket device attached / detached
-TAG_SESSION = b"C"[0]     # main -> loop: a validated new session (scheme/gains)
-TAG_REC_START = b"R"[0]   # main -> loop: start writing trace rows to the ring
-TAG_REC_STOP = b"r"[0]    # main -> loop: stop
-TAG_QUIT = b"Q"[0]        # main -> loop: exit cleanly
-TAG_OUT = b"O"[0]         # loop -> main: (dest, packet bytes) to send to a peer
-TAG_FORCE = b"F"[0]       # loop -> main: force for the websocket device
-TAG_LOG = b"L"[0]         # loop -> main: a line for the site's log
-TAG_DEVICE_STATUS = b"V"[0]  # loop -> main: a serial device's status() as JSON (10 Hz)
-
-_SAMPLE = struct.Struct("<qd3d3dBd")    # seq, t_s, pos, vel, has_vel, received monotonic s
-_HORIZON = struct.Struct("<Hd")
-_ACTIVE = struct.Struct("<HB")
-_BROWSER = struct.Struct("<B3d")
-_DEVICE = struct.Struct("<Bd")          # attached, device max force (N)
-_OUT = struct.Struct("<H")
-_FORCE = struct.Struct("<qd3d")         # echoed seq, echoed t_s, force
-
 MAX_MESSAGE_BYTES = 65536
+MAX_TEXT_BYTES = 4000           # a log line is cut to this many UTF-8 bytes
 
 
-def encode_peer_packet(data: bytes) -> bytes:
-    return bytes((TAG_PEER,)) + data
+class IpcError(CohapticError, ValueError):
+    """A message that cannot be decoded (unknown tag, wrong size, bad payload)."""
 
 
-def encode_sample(seq: int, t_s: float, pos: Sequence[float], vel: Sequence[float] | None,
-                  received_s: float) -> bytes:
-    v = vel if vel is not None else (0.0, 0.0, 0.0)
-    return bytes((TAG_SAMPLE,)) + _SAMPLE.pack(seq, t_s, pos[0], pos[1], pos[2], v[0], v[1], v[2],
-                                               vel is not None, received_s)
+class Message:
+    """Base of every IPC message; ``TAG`` is its first byte on the wire."""
+
+    TAG: ClassVar[int]
 
 
-def decode_sample(msg: bytes) -> tuple[int, float, tuple, tuple | None, float]:
-    seq, t, px, py, pz, vx, vy, vz, has_v, rx = _SAMPLE.unpack_from(msg, 1)
-    return seq, t, (px, py, pz), ((vx, vy, vz) if has_v else None), rx
+_M = TypeVar("_M", bound=type)
+MESSAGES: dict[int, type] = {}        # tag -> message class
+_FIXED_FORMATS = {int: "q", float: "d", bool: "?", Vec3: "3d", Vec3 | None: "?3d"}
+_REST_TYPES = (bytes, str, dict, Session)
 
 
-def encode_horizon(peer_id: int, horizon_s: float) -> bytes:
-    return bytes((TAG_HORIZON,)) + _HORIZON.pack(peer_id, horizon_s)
+class _Codec:
+    """The packing plan of one message class, built once from its field types."""
+
+    def __init__(self, cls: type) -> None:
+        hints = typing.get_type_hints(cls)
+        names = [f.name for f in dataclasses.fields(cls)]
+        self.fixed: list[tuple[str, str]] = []        # (field, "vec" | "opt" | "one")
+        self.rest: tuple[str, Any] | None = None
+        fmt = "<"
+        for k, name in enumerate(names):
+            t = hints[name]
+            rest_type = typing.get_origin(t) or t
+            if rest_type in _REST_TYPES and k == len(names) - 1:
+                self.rest = (name, rest_type)
+            elif t in _FIXED_FORMATS:
+                self.fixed.append((name, "vec" if t == Vec3 else "opt" if t == Vec3 | None
+                                   else "one"))
+                fmt += _FIXED_FORMATS[t]
+            else:
+                raise TypeError(f"{cls.__name__}.{name}: no IPC encoding for {t!r}")
+        self.struct = struct.Struct(fmt)
+        self.cls = cls
+
+    def encode(self, msg: Any) -> bytes:
+        vals: list[Any] = []
+        for name, t in self.fixed:
+            v = getattr(msg, name)
+            if t == "vec":
+                vals += (v[0], v[1], v[2])
+            elif t == "one":
+                vals.append(v)
+            else:
+                p = ZERO3 if v is None else v
+                vals += (v is not None, p[0], p[1], p[2])
+        out = bytes((self.cls.TAG,)) + self.struct.pack(*vals)
+        if self.rest is None:
+            return out
+        v, t = getattr(msg, self.rest[0]), self.rest[1]
+        if t is bytes:
+            return out + bytes(v)
+        if t is str:
+            return out + v.encode("utf-8", "replace")[:MAX_TEXT_BYTES]
+        if t is dict:
+            return out + json.dumps(v, separators=(",", ":")).encode()
+        return out + pickle.dumps(v, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def decode(self, data: bytes) -> Any:
+        end = 1 + self.struct.size
+        if len(data) < end or (self.rest is None and len(data) != end):
+            raise IpcError(f"{self.cls.__name__}: {len(data)} bytes, expected "
+                           f"{'at least ' if self.rest else ''}{end}")
+        vals = iter(self.struct.unpack_from(data, 1))
+        fields: dict[str, Any] = {}
+        for name, t in self.fixed:
+            if t == "vec":
+                fields[name] = (next(vals), next(vals), next(vals))
+            elif t == "one":
+                fields[name] = next(vals)
+            else:
+                present, p = next(vals), (next(vals), next(vals), next(vals))
+                fields[name] = p if present else None
+        if self.rest is not None:
+            fields[self.rest[0]] = self._decode_rest(data[end:])
+        return self.cls(**fields)
+
+    def _decode_rest(self, raw: bytes) -> Any:
+        t = self.rest[1] if self.rest else bytes
+        if t is bytes:
+            return raw
+        if t is str:
+            return raw.decode("utf-8", "replace")
+        try:
+            doc = json.loads(raw) if t is dict else pickle.loads(raw)
+        except Exception as exc:          # json, pickle and unpickled-class errors alike
+            raise IpcError(f"{self.cls.__name__}: undecodable payload: {exc!r}") from None
+        if not isinstance(doc, t):
+            raise IpcError(f"{self.cls.__name__}: payload is a {type(doc).__name__}, "
+                           f"not a {t.__name__}")
+        return doc
 
 
-def decode_horizon(msg: bytes) -> tuple[int, float]:
-    return _HORIZON.unpack_from(msg, 1)
+_CODECS: dict[int, _Codec] = {}
 
 
-def encode_link_active(peer_id: int, active: bool) -> bytes:
-    return bytes((TAG_ACTIVE,)) + _ACTIVE.pack(peer_id, bool(active))
+def _message(tag: bytes):
+    """Declare a message class under a one-character tag."""
+    def register(cls: _M) -> _M:
+        t = tag[0]
+        if t in MESSAGES:
+            raise TypeError(f"IPC tag {tag!r} used twice ({MESSAGES[t].__name__}, {cls.__name__})")
+        cls.TAG = t
+        MESSAGES[t] = cls
+        _CODECS[t] = _Codec(cls)
+        return cls
+    return register
 
 
-def decode_link_active(msg: bytes) -> tuple[int, bool]:
-    j, a = _ACTIVE.unpack_from(msg, 1)
-    return j, bool(a)
+def encode(msg: Message) -> bytes:
+    """The wire form of ``msg``: its tag byte, then its fields."""
+    return _CODECS[msg.TAG].encode(msg)
 
 
-def encode_browser_hand(position_m: Sequence[float] | None) -> bytes:
-    p = position_m if position_m is not None else (0.0, 0.0, 0.0)
-    return bytes((TAG_BROWSER,)) + _BROWSER.pack(position_m is not None, p[0], p[1], p[2])
+def decode(data: bytes) -> Message:
+    """The message in ``data``; :class:`IpcError` if it is not a valid one."""
+    if not data:
+        raise IpcError("empty message")
+    codec = _CODECS.get(data[0])
+    if codec is None:
+        raise IpcError(f"unknown tag {data[:1]!r}")
+    try:
+        return codec.decode(data)
+    except struct.error as exc:
+        raise IpcError(f"{codec.cls.__name__}: {exc}") from None
 
 
-def decode_browser_hand(msg: bytes) -> tuple[float, float, float] | None:
-    on, x, y, z = _BROWSER.unpack_from(msg, 1)
-    return (x, y, z) if on else None
+# ---------------------------------------------------------------- main -> loop
+@_message(b"P")
+@dataclass(frozen=True, slots=True)
+class PeerPacketIn(Message):
+    """A peer packet validated by the main process (the 180 packet bytes)."""
+    data: bytes
 
 
-def encode_device(attached: bool, max_force_n: float) -> bytes:
-    return bytes((TAG_DEVICE,)) + _DEVICE.pack(bool(attached), max_force_n)
+@_message(b"S")
+@dataclass(frozen=True, slots=True)
+class DeviceSample(Message):
+    """A websocket device's sample; ``received_s`` is the main process's monotonic clock
+    at arrival, from which the loop ages the data (the stale-force rule)."""
+    seq: int
+    t_s: float
+    position_m: Vec3
+    velocity_m_per_s: Vec3 | None
+    received_s: float
 
 
-def decode_device(msg: bytes) -> tuple[bool, float]:
-    a, f = _DEVICE.unpack_from(msg, 1)
-    return bool(a), f
+@_message(b"H")
+@dataclass(frozen=True, slots=True)
+class SetHorizon(Message):
+    """The prediction horizon for one peer (thesis eq. 5.5), from the measured delay."""
+    peer_id: int
+    horizon_s: float
 
 
-def encode_session(session: Session) -> bytes:
-    return bytes((TAG_SESSION,)) + pickle.dumps(session, protocol=pickle.HIGHEST_PROTOCOL)
+@_message(b"B")
+@dataclass(frozen=True, slots=True)
+class BrowserHand(Message):
+    """The viewer's gizmo hand, or ``None`` when released."""
+    position_m: Vec3 | None
 
 
-def decode_session(msg: bytes) -> Session:
-    return pickle.loads(msg[1:])
+@_message(b"D")
+@dataclass(frozen=True, slots=True)
+class DeviceLink(Message):
+    """A websocket device attached (with its force limit) or detached."""
+    attached: bool
+    max_force_n: float
 
 
-def encode_outgoing(dest: int, data: bytes) -> bytes:
-    return bytes((TAG_OUT,)) + _OUT.pack(dest) + data
+@_message(b"C")
+@dataclass(frozen=True, slots=True)
+class SessionChange(Message):
+    """A validated new session (scheme or gains changed live)."""
+    session: Session
 
 
-def decode_outgoing(msg: bytes) -> tuple[int, bytes]:
-    return _OUT.unpack_from(msg, 1)[0], msg[1 + _OUT.size:1 + _OUT.size + PACKET_SIZE]
+@_message(b"R")
+@dataclass(frozen=True, slots=True)
+class RecordStart(Message):
+    """Start writing trace rows to the ring."""
 
 
-def encode_force(seq: int, t_s: float, force: Sequence[float]) -> bytes:
-    return bytes((TAG_FORCE,)) + _FORCE.pack(seq, t_s, force[0], force[1], force[2])
+@_message(b"r")
+@dataclass(frozen=True, slots=True)
+class RecordStop(Message):
+    """Stop writing trace rows."""
 
 
-def decode_force(msg: bytes) -> tuple[int, float, tuple[float, float, float]]:
-    seq, t, fx, fy, fz = _FORCE.unpack_from(msg, 1)
-    return seq, t, (fx, fy, fz)
+@_message(b"Q")
+@dataclass(frozen=True, slots=True)
+class Quit(Message):
+    """Exit the loop cleanly."""
 
 
-def encode_log(text: str) -> bytes:
-    return bytes((TAG_LOG,)) + text.encode("utf-8", "replace")[:4000]
+# ---------------------------------------------------------------- loop -> main
+@_message(b"O")
+@dataclass(frozen=True, slots=True)
+class PeerPacketOut(Message):
+    """A packet the loop built for peer ``dest``."""
+    dest: int
+    data: bytes
 
 
-def encode_device_status(status: dict[str, Any]) -> bytes:
-    return bytes((TAG_DEVICE_STATUS,)) + json.dumps(status, separators=(",", ":")).encode()
+@_message(b"F")
+@dataclass(frozen=True, slots=True)
+class DeviceForce(Message):
+    """The force for the websocket device, echoing the newest sample's seq and time."""
+    seq: int
+    t_s: float
+    force_n: Vec3
 
 
-def decode_device_status(msg: bytes) -> dict[str, Any]:
-    doc = json.loads(msg[1:])
-    if not isinstance(doc, dict):
-        raise ValueError("a device status must be a JSON object")
-    return doc
+@_message(b"L")
+@dataclass(frozen=True, slots=True)
+class LogLine(Message):
+    """A line for the site's log."""
+    text: str
+
+
+@_message(b"V")
+@dataclass(frozen=True, slots=True)
+class DeviceStatus(Message):
+    """A serial device's ``status()`` (sent at 10 Hz)."""
+    status: dict
 
 
 # ---------------------------------------------------------------- the socket channel
@@ -171,6 +283,7 @@ class Channel:
         self.closed = False      # the other end has gone (EOF or reset)
 
     def send(self, msg: bytes) -> bool:
+        """Send one encoded message; False (and counted in ``dropped``) if it would block."""
         try:
             self.sock.send(msg)
         except (BlockingIOError, InterruptedError):
@@ -182,7 +295,12 @@ class Channel:
         self.sent += 1
         return True
 
+    def post(self, msg: Message) -> bool:
+        """Encode and :meth:`send` one message."""
+        return self.send(encode(msg))
+
     def recv(self) -> bytes | None:
+        """The next raw message, or None when nothing is waiting (or the peer is gone)."""
         try:
             msg = self.sock.recv(MAX_MESSAGE_BYTES)
         except (BlockingIOError, InterruptedError):
@@ -196,9 +314,11 @@ class Channel:
         return msg
 
     def fileno(self) -> int:
+        """The socket's file descriptor (for an event loop's reader)."""
         return self.sock.fileno()
 
     def close(self) -> None:
+        """Close this end; the other end sees EOF."""
         self.sock.close()
 
 
@@ -212,208 +332,3 @@ def channel_pair() -> tuple[socket.socket, socket.socket]:
             except OSError:
                 pass
     return a, b
-
-
-# ---------------------------------------------------------------- seqlock shared block
-_SEQ = struct.Struct("<Q")
-
-
-class SeqlockBlock:
-    """A shared-memory block with one writer (the loop) and any number of readers.
-
-    Writer: seq ← seq + 1 (odd: writing), payload, seq ← seq + 1 (even: stable).
-    Reader: read seq, copy, read seq again; the copy is good if both are equal and even.
-    """
-
-    def __init__(self, size: int, *, name: str | None = None) -> None:
-        self.size = size
-        self.shm, self.owner = _open(_SEQ.size + size, name)
-        self.buf = self.shm.buf
-        self._seq = 0
-
-    @property
-    def name(self) -> str:
-        return self.shm.name
-
-    def write(self, pack_into: Any, *values: Any) -> None:
-        """``pack_into(buffer, offset, *values)`` between the two sequence bumps."""
-        buf = self.buf
-        self._seq += 1
-        _SEQ.pack_into(buf, 0, self._seq)
-        pack_into(buf, _SEQ.size, *values)
-        self._seq += 1
-        _SEQ.pack_into(buf, 0, self._seq)
-
-    def read(self, attempts: int = 100) -> bytes | None:
-        """A consistent copy of the payload, or None if never written / kept colliding."""
-        buf = self.buf
-        for _ in range(attempts):
-            s1 = _SEQ.unpack_from(buf, 0)[0]
-            if s1 == 0:
-                return None
-            if s1 & 1:
-                continue
-            data = bytes(buf[_SEQ.size:_SEQ.size + self.size])
-            if _SEQ.unpack_from(buf, 0)[0] == s1:
-                return data
-        return None
-
-    def close(self) -> None:
-        self.buf = None
-        _close(self.shm, self.owner)
-
-
-def _open(size: int, name: str | None) -> tuple[shared_memory.SharedMemory, bool]:
-    """(block, owner): a new zeroed-header block of ``size`` bytes, or the creator's
-    block ``name``.
-
-    Only the creator unregisters a block (its :func:`_close` unlinks it). A spawned child
-    shares its parent's resource tracker (``spawn_main(tracker_fd=...)``), whose registry
-    is a set: attaching registers the name again (a no-op). A child must never
-    unregister it: that empties the shared registry, and the creator's unlink then
-    unregisters a name the tracker no longer holds, which the tracker reports at
-    shutdown as a ``KeyError`` traceback per block (the cause of those tracebacks in
-    the site logs, from the first version of this module)."""
-    if name is not None:
-        return shared_memory.SharedMemory(name=name), False
-    shm = shared_memory.SharedMemory(create=True, size=size)
-    shm.buf[:_SEQ.size] = _SEQ.pack(0)
-    return shm, True
-
-
-def _close(shm: shared_memory.SharedMemory, owner: bool) -> None:
-    try:
-        shm.close()
-    except BufferError:          # a view is still alive somewhere; the OS frees it at exit
-        pass
-    if owner:
-        try:
-            shm.unlink()
-        except FileNotFoundError:
-            pass
-
-
-# ---------------------------------------------------------------- snapshot layout
-# Loop statistics published with every snapshot (all floats, in this order).
-STAT_NAMES = (
-    "wall_s", "rate_hz", "late_ticks", "resyncs",
-    "lateness_p50_ms", "lateness_p99_ms", "lateness_p999_ms", "lateness_max_ms",
-    "total_p50_ms", "total_p99_ms", "total_p999_ms", "total_max_ms", "total_late_ticks", "total_ticks",
-    "step_p99_ms", "realtime", "nice",
-    "device_attached", "device_age_s", "device_scale", "device_max_force_n",
-    "device_fx_n", "device_fy_n", "device_fz_n", "device_clamped", "device_samples",
-    "peer_packets", "peer_not_newer", "ipc_dropped", "ipc_bad", "session_errors",
-    "recording", "browser_hand", "sim_scenario",
-)
-_FIXED = 33
-_PER_PEER = 17
-
-
-class SnapshotLayout:
-    """The float64 layout of one site's snapshot + loop statistics, for its peer count."""
-
-    def __init__(self, site_id: int, peer_ids: Sequence[int]) -> None:
-        self.site_id = site_id
-        self.peer_ids = tuple(peer_ids)
-        self.n = _FIXED + _PER_PEER * len(self.peer_ids) + len(STAT_NAMES)
-        self.struct = struct.Struct(f"<{self.n}d")
-        self.size = self.struct.size
-
-    def values(self, site: SiteVE, stats: Sequence[float]) -> list[float]:
-        """The flat values of ``site`` after a tick (the fields of ``SiteVE.snapshot``)."""
-        now = site.time_s
-        v: list[float] = [float(site.tick), now, float(SCHEMES.index(site.session.scheme))]
-        v += site.box_pos
-        v += site.box_vel
-        v += site.hip_pos
-        v += site.hip_vel
-        v += site.user_force
-        v += site.local_force
-        v += site.sync_force
-        v += site.wall_force
-        v += (float(site.contact), float(site.wall_contact), float(site.force_clipped))
-        v += site.sent_pos
-        for j in self.peer_ids:
-            ln = site.links[j]
-            v.append(float(j))
-            v += ln.copy_pos
-            v += ln.copy_vel
-            v += ln.hip_pos
-            v += (ln.weight, ln.age_s(now) if ln.packet is not None else -1.0,
-                  float(ln.extrapolating), site.horizon_s[j])
-            v += site.peer_force[j]
-        v += stats
-        return v
-
-    def decode(self, data: bytes) -> tuple[SiteSnapshot, dict[str, float]]:
-        v = self.struct.unpack(data)
-
-        def t3(k: int) -> tuple[float, float, float]:
-            return (v[k], v[k + 1], v[k + 2])
-
-        peers = []
-        k = _FIXED
-        for _ in self.peer_ids:
-            peers.append(PeerSnapshot(
-                site_id=int(v[k]), copy_pos=t3(k + 1), copy_vel=t3(k + 4), hip_pos=t3(k + 7),
-                weight=v[k + 10], age_s=v[k + 11], extrapolating=bool(v[k + 12]),
-                prediction_horizon_s=v[k + 13], coupling_force=t3(k + 14)))
-            k += _PER_PEER
-        snap = SiteSnapshot(
-            site_id=self.site_id, tick=int(v[0]), time_s=v[1], scheme=SCHEMES[int(v[2])],
-            box_pos=t3(3), box_vel=t3(6), hip_pos=t3(9), hip_vel=t3(12), user_force=t3(15),
-            local_force=t3(18), sync_force=t3(21), wall_force=t3(24),
-            contact=bool(v[27]), wall_contact=bool(v[28]), force_clipped=bool(v[29]),
-            predicted_pos=t3(30), peers=tuple(peers))
-        stats = dict(zip(STAT_NAMES, v[k:]))
-        return snap, stats
-
-
-# ---------------------------------------------------------------- trace ring
-class TraceRing:
-    """Shared ring of trace rows (:mod:`cohaptic.engine.trace` columns for one site).
-
-    The loop appends one row per tick while recording; the main process copies out what
-    is new every few tens of milliseconds. Header: total rows ever written (u64).
-    """
-
-    def __init__(self, site_id: int, capacity: int = 16384, *, name: str | None = None) -> None:
-        self.columns = trace_columns([site_id])
-        self.width = len(self.columns)
-        self.capacity = capacity
-        self.row = struct.Struct(f"<{self.width}d")
-        size = _SEQ.size + capacity * self.row.size
-        self.shm, self.owner = _open(size, name)
-        self.buf = self.shm.buf
-        self.count = 0          # writer's count
-
-    @property
-    def name(self) -> str:
-        return self.shm.name
-
-    @staticmethod
-    def columns_for(site_id: int) -> list[str]:
-        return trace_columns([site_id])
-
-    def append(self, values: Sequence[float]) -> None:
-        self.row.pack_into(self.buf, _SEQ.size + (self.count % self.capacity) * self.row.size,
-                           *values)
-        self.count += 1
-        _SEQ.pack_into(self.buf, 0, self.count)
-
-    def written(self) -> int:
-        return _SEQ.unpack_from(self.buf, 0)[0]
-
-    def read_since(self, start: int) -> tuple[list[tuple[float, ...]], int, int]:
-        """(rows written since ``start``, new position, rows lost to overrun)."""
-        end = self.written()
-        lost = max(0, end - start - self.capacity)
-        first = start + lost
-        rows = [self.row.unpack_from(self.buf, _SEQ.size + (k % self.capacity) * self.row.size)
-                for k in range(first, end)]
-        return rows, end, lost
-
-    def close(self) -> None:
-        self.buf = None
-        _close(self.shm, self.owner)
-

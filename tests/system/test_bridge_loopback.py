@@ -46,7 +46,6 @@ class FakeRuntime:
         self.inbox: list[bytes] = []
         self.delivered = 0
         self.horizons: dict[int, float] = {}
-        self.active: dict[int, bool] = {}
         self.applied: list[Any] = []
         self._handler: Callable[[int, bytes], None] | None = None
         self._task: asyncio.Task | None = None
@@ -61,9 +60,6 @@ class FakeRuntime:
     def set_prediction_horizon(self, peer_id: int, horizon_s: float) -> None:
         self.horizons[peer_id] = horizon_s
         self.ve.set_prediction_horizon(peer_id, horizon_s)
-
-    def set_link_active(self, peer_id: int, active: bool) -> None:
-        self.active[peer_id] = active
 
     def apply_session_change(self, new_session) -> None:
         self.session = new_session
@@ -198,7 +194,6 @@ def test_full_mesh_comes_up_measures_and_predicts():
                     assert h >= SESSION.one_way_delay_s(i, j) - MAX_TIMER_LEAD_S - 1e-4
                     assert s.runtime.ve.horizon_s[j] == h
                     assert s.runtime.ve.links[j].accepted > 0
-                    assert s.runtime.active[j] is True
                 assert not s.runtime.rejected
         finally:
             for s in sites.values():
@@ -339,12 +334,11 @@ def test_a_restarted_peer_is_redialed():
             await until(lambda: site1.status(2)["connected"], 10.0, "the link")
             await site2.stop()
             await until(lambda: not site1.status(2)["connected"], 10.0, "the link to drop")
-            assert site1.runtime.active[2] is False
             site2 = Site(2, ports, emulate=False)
             await site2.start()
             await until(lambda: site1.status(2)["connected"] and site2.status(1)["connected"],
                         15.0, "the redial")
-            assert site1.status(2)["connects"] == 2 and site1.runtime.active[2] is True
+            assert site1.status(2)["connects"] == 2
             await until(lambda: site2.runtime.ve.links[1].accepted > 0, 10.0, "packets again")
         finally:
             await site1.stop()

@@ -137,8 +137,9 @@ def ws_loop():
 def _forces(ch: ipc.Channel) -> list[tuple]:
     out = []
     while (msg := ch.recv()) is not None:
-        if msg[0] == ipc.TAG_FORCE:
-            out.append(ipc.decode_force(msg))
+        m = ipc.decode(msg)
+        if isinstance(m, ipc.DeviceForce):
+            out.append((m.seq, m.t_s, m.force_n))
     return out
 
 
@@ -151,10 +152,11 @@ def test_device_force_is_clamped_then_ramped_by_data_age(ws_loop, age_s, scale):
     import time
     loop, main, session = ws_loop
     limit = 2.0
-    loop.handle(ipc.encode_device(True, limit))
+    loop.handle(ipc.encode(ipc.DeviceLink(True, limit)))
     hy = session.box.half_extents_m[1]
     now = time.monotonic()
-    loop.handle(ipc.encode_sample(7, 0.5, (0.0, -hy + 0.02, 0.0), (0.0, 0.0, 0.0), now - age_s))
+    loop.handle(ipc.encode(ipc.DeviceSample(7, 0.5, (0.0, -hy + 0.02, 0.0), (0.0, 0.0, 0.0),
+                                            now - age_s)))
     loop.site.set_hip((0.0, -hy + 0.02, 0.0), (0.0, 0.0, 0.0))
     loop.sample_rx_s = now - age_s
     loop.tick()
@@ -168,7 +170,7 @@ def test_device_force_is_clamped_then_ramped_by_data_age(ws_loop, age_s, scale):
 def test_device_velocity_is_differentiated_when_the_device_sends_none(ws_loop):
     loop, _, _ = ws_loop
     for k in range(200):                                   # 0.1 m/s along x, 1 kHz samples
-        loop.handle(ipc.encode_sample(k, k * 1e-3, (1e-4 * k, 0.0, 0.0), None, 0.0))
+        loop.handle(ipc.encode(ipc.DeviceSample(k, k * 1e-3, (1e-4 * k, 0.0, 0.0), None, 0.0)))
     assert loop.sample_vel[0] == pytest.approx(0.1, rel=1e-3)
     assert loop.sample_vel[1] == 0.0
 
@@ -185,7 +187,7 @@ def test_loop_survives_garbage_messages(ws_loop):
 def test_peer_packets_reach_the_engine(ws_loop):
     loop, main, session = ws_loop
     pkt = SiteVE(session, 2, hip_pos=(0.0, 0.05, 0.0)).initial_packet()
-    main.send(ipc.encode_peer_packet(dataclasses.replace(pkt, seq=1).to_bytes()))
+    main.post(ipc.PeerPacketIn(dataclasses.replace(pkt, seq=1).to_bytes()))
     loop.drain()
     assert loop.counters["peer_packets"] == 1
     assert loop.site.links[2].packet is not None and loop.site.links[2].packet.seq == 1

@@ -1,0 +1,56 @@
+"""The loop's IPC messages: every declared message survives encode/decode unchanged, and
+anything that is not a valid message is an ``IpcError`` (which the loop counts), never a
+crash or a silently wrong value."""
+
+from __future__ import annotations
+
+import pytest
+
+from cohaptic.engine import load_session
+from cohaptic.site import ipc
+
+SESSION = load_session("three-user")
+EXAMPLES = [
+    ipc.PeerPacketIn(bytes(range(180))),
+    ipc.DeviceSample(3, 0.5, (1.0, -2.0, 3.5), None, 7.25),
+    ipc.DeviceSample(4, 0.6, (1.0, -2.0, 3.5), (0.1, 0.2, -0.3), 7.5),
+    ipc.SetHorizon(2, 0.0815),
+    ipc.BrowserHand(None),
+    ipc.BrowserHand((0.01, 0.02, -0.03)),
+    ipc.DeviceLink(True, 3.3),
+    ipc.SessionChange(SESSION),
+    ipc.RecordStart(), ipc.RecordStop(), ipc.Quit(),
+    ipc.PeerPacketOut(3, bytes(180)),
+    ipc.DeviceForce(9, 0.125, (1.5, 0.0, -1.5)),
+    ipc.LogLine("loop: héllo"),
+    ipc.DeviceStatus({"connected": True, "rx_hz": 999.5}),
+]
+
+
+def test_every_message_kind_has_an_example():
+    assert {type(m) for m in EXAMPLES} == set(ipc.MESSAGES.values())
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip(msg):
+    raw = ipc.encode(msg)
+    assert raw[0] == msg.TAG
+    got = ipc.decode(raw)
+    assert got == msg and type(got) is type(msg)
+
+
+def test_a_released_hand_is_not_the_origin():
+    assert ipc.decode(ipc.encode(ipc.BrowserHand(None))).position_m is None
+    assert ipc.decode(ipc.encode(ipc.BrowserHand((0.0, 0.0, 0.0)))).position_m == (0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("raw", [b"", b"Z", b"S\x01", ipc.encode(ipc.SetHorizon(1, 0.1)) + b"x",
+                                 b"C not a pickle", b"V[1, 2]", b"V{not json"])
+def test_garbage_is_an_ipc_error(raw):
+    with pytest.raises(ipc.IpcError):
+        ipc.decode(raw)
+
+
+def test_long_log_lines_are_cut():
+    got = ipc.decode(ipc.encode(ipc.LogLine("x" * 10_000)))
+    assert got.text == "x" * ipc.MAX_TEXT_BYTES
