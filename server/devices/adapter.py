@@ -74,7 +74,8 @@ class AdapterCore:
     ``(position, velocity or None)`` in device units, or None when nothing new arrived)
     and ``_close()``. ``pace`` is ``"command"`` for devices whose exchange is driven by the
     loop's force commands (a request/answer board: one round trip per tick), or
-    ``"rate"`` for devices polled at ``config.rate_hz`` on absolute deadlines.
+    ``"rate"`` for devices polled at ``config.rate_hz`` on absolute deadlines, or
+    ``"device"`` for devices that push readings (the exchange blocks until one arrives).
     """
 
     kind = "device"
@@ -117,6 +118,7 @@ class AdapterCore:
 
     def stop(self) -> None:
         """Stop the thread; a connected device is sent a zero force before it is closed."""
+        self._command = (_ZERO, self._clock(), None)
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
@@ -317,7 +319,7 @@ class AdapterCore:
             if self.pace == "command":
                 self._wake.wait(period)
                 self._wake.clear()
-            else:
+            elif self.pace == "rate":
                 next_t += period
                 wait = next_t - self._clock()
                 if wait > 0:
