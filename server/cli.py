@@ -20,6 +20,7 @@ COMMANDS = {
     "simulate": "cohaptic.commands.simulate",
     "analyze": "cohaptic.commands.analyze",
     "optimize": "cohaptic.commands.optimize",
+    "compose": "cohaptic.commands.compose",
 }
 
 

@@ -19,14 +19,14 @@ import math
 import random
 import secrets
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 from ..engine.backoff import backoff_delay_s
 from ..engine.errors import CohapticError, PacketError
 from ..engine.packet import PACKET_SIZE, PeerPacket
 from ..engine.session import Session
 from .announcements import AnnouncementFlood
-from .emulation import LinkEmulator, impairment_for
+from .emulation import LinkEmulator, LinkImpairment, impairment_for
 from .frames import MAX_CONTROL_BYTES, MAX_ECHO_HOLD_S, PACKET_FRAME_SIZE, decode_packet_frame, \
     encode_packet_frame
 from .handshake import CLOSE_POLICY_VIOLATION, Refusal, check_accept, check_hello, \
@@ -67,6 +67,8 @@ class PeerBridge:
 
     def __init__(self, runtime: BridgeRuntime, *, peers: dict[int, str], token: str,
                  emulate_links: bool, profile: str | None = None,
+                 impairments: Mapping[int, tuple[LinkImpairment, LinkImpairment]] | None = None,
+                 shaped_by: str | None = None,
                  on_session_change: Callable[[Session], Any] | None = None,
                  seed: int | None = None) -> None:
         if not token:
@@ -76,6 +78,12 @@ class PeerBridge:
         self.site_id: int = runtime.site_id
         self.emulate_links = emulate_links
         self.profile = profile
+        # Who shapes the links when this site does not: "netem" when the kernel delays
+        # the packets (the compose entrypoint says so); only reported, in /api/peers.
+        self.shaped_by = None if emulate_links else shaped_by
+        impairments = dict(impairments or {})
+        if impairments and not emulate_links:
+            raise BridgeConfigError("per-link impairments need link emulation (--emulate-links)")
         self.on_session_change = on_session_change
         self._rng = random.Random(seed)
         session: Session = runtime.session
@@ -91,12 +99,17 @@ class PeerBridge:
             out = rtt = None
             if emulate_links:
                 try:
-                    out = impairment_for(session, self.site_id, pid, profile)
-                    back = impairment_for(session, pid, self.site_id, profile)
+                    out, back = impairments.pop(pid, None) or (
+                        impairment_for(session, self.site_id, pid, profile),
+                        impairment_for(session, pid, self.site_id, profile))
                 except ValueError as exc:
                     raise BridgeConfigError(str(exc)) from None
                 rtt = out.one_way_delay_s + back.one_way_delay_s
             self._links[pid] = Link(pid, url, out, rtt)
+        if impairments:
+            raise BridgeConfigError(f"link impairments for site(s) {sorted(impairments)}, which "
+                                    f"are not peers of site {self.site_id} (peers: "
+                                    f"{list(self._peer_ids)})")
         self._tasks: list[asyncio.Task[None]] = []
         self._serving: set[asyncio.Task[Any]] = set()
         self._stopping = False
@@ -440,7 +453,8 @@ class PeerBridge:
         """One entry per session peer, for ``GET /api/peers`` (ms, Hz, fractions)."""
         now = time.monotonic()
         return [peer_row(self._links[pid], site_id=self.site_id,
-                         configured_delay_s=self._configured_delay_s(pid), now_s=now)
+                         configured_delay_s=self._configured_delay_s(pid), now_s=now,
+                         shaped_by=self.shaped_by)
                 for pid in self._peer_ids]
 
     def metrics(self) -> dict[str, Any]:

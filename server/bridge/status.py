@@ -17,9 +17,11 @@ def _emulated_rtt_ms(link: Link) -> float | None:
 
 
 def peer_row(link: Link, *, site_id: int, configured_delay_s: float,
-             now_s: float) -> dict[str, Any]:
+             now_s: float, shaped_by: str | None = None) -> dict[str, Any]:
     """One ``/api/peers`` entry for ``link`` seen from site ``site_id``; the horizon shown
-    is the measured one once it drives the predictor, else ``configured_delay_s``."""
+    is the measured one once it drives the predictor, else ``configured_delay_s``.
+    ``emulation`` says who delays the link: ``"app"`` (this site's emulator),
+    ``shaped_by`` (e.g. ``"netem"``, the kernel) or None (the network alone)."""
     pid = link.peer_id
     s = link.stats.summary(now_s) if link.connected else None
 
@@ -41,7 +43,8 @@ def peer_row(link: Link, *, site_id: int, configured_delay_s: float,
         "role": "dial" if link.url else ("accept" if pid < site_id else "none"),
         "url": link.url, "connects": link.connects, "last_error": link.last_error,
         "emulated_rtt_ms": _emulated_rtt_ms(link),
-        "emulation": link.emulator.stats() if link.emulator else None,
+        "emulation": "app" if link.outgoing is not None else shaped_by,
+        "emulator": link.emulator.stats() if link.emulator else None,
         "tx_frames": link.tx_frames, "tx_dropped": link.tx_unconnected + link.tx_queue_full,
         "rejected": dict(link.rejected),
     }

@@ -20,6 +20,7 @@ import sys
 from typing import Any
 
 from ..engine.errors import CohapticError
+from ..site import link_shaping
 
 __all__ = ["register", "parse_peers", "parse_device"]
 
@@ -55,6 +56,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--link-profile", default=None, choices=LINK_PROFILES, metavar="NAME",
                    help="with --emulate-links: every link gets this network profile's delay "
                         f"and jitter (thesis Table 2.1) instead of the session's ({', '.join(LINK_PROFILES)})")
+    link_shaping.add_arguments(p)
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO for the haptic loop")
     p.add_argument("--viewer-host", default="127.0.0.1", metavar="H")
     p.add_argument("--viewer-port", type=int, default=None, metavar="P", help="default 8080 + site id")
@@ -131,7 +133,8 @@ def _spin_s() -> float:
 
 
 def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
-                 profile: str | None, on_session_change: Any) -> Any:
+                 profile: str | None, on_session_change: Any,
+                 shaping: tuple[dict[int, Any], str | None] = ({}, None)) -> Any:
     try:
         from ..bridge import PeerBridge
     except ImportError as exc:
@@ -142,7 +145,8 @@ def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
         return None
     try:
         return PeerBridge(runtime, peers=peers, token=token, emulate_links=emulate,
-                          profile=profile, on_session_change=on_session_change)
+                          profile=profile, impairments=shaping[0], shaped_by=shaping[1],
+                          on_session_change=on_session_change)
     except ValueError as exc:
         raise CohapticError(str(exc)) from None
 
@@ -177,6 +181,7 @@ def run(args: argparse.Namespace) -> int:
     device = parse_device(args.device)
     device_config = _device_config(args.device_file, device)
     peers = parse_peers(args.peer, session, args.site)
+    shaping = link_shaping.link_shaping(args, session, args.site)
     token, generated = load_token(args.token_file)
     api_port = args.api_port if args.api_port is not None else 8000 + args.site
     viewer_port = args.viewer_port if args.viewer_port is not None else 8080 + args.site
@@ -189,7 +194,8 @@ def run(args: argparse.Namespace) -> int:
     ctx = SiteContext(runtime=runtime, token=token)
     ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
     ctx.bridge = runtime.bridge = _make_bridge(runtime, peers, token, args.emulate_links,
-                                               args.link_profile, ctx.session_control.apply_remote)
+                                               args.link_profile, ctx.session_control.apply_remote,
+                                               shaping)
     if not args.no_viewer:
         ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control)
     app = create_app(ctx)

@@ -31,6 +31,16 @@ SYNC_GUARD_FADE_S = 0.05         # a tripped link fades out this fast (a divergi
 RUNAWAY_SPEED_M_PER_S = 2.0      # a box faster than any desktop device's hand: the couplers
 RUNAWAY_RADIUS_M = 0.5           # (or beyond this from its start) are driving it; trip all links
 
+# Plausible ranges (safety): what a packet or a device sample may carry before it is
+# refused, and how a copy that left them comes back (engine/limits.py, engine/recovery.py).
+WORKSPACE_HALF_EXTENT_M = 0.5    # the VE's workspace: the box's start +- this on each axis
+PLAUSIBLE_SPEED_M_PER_S = 5.0    # no hand or box moves faster (a fast human reach is ~2 m/s)
+PLAUSIBLE_FORCE_N = 200.0        # no interaction force is larger (a penalty coupler of
+                                 # 2000 N/m pressed a whole box width deep: 80 N)
+RECOVERY_SPEED_M_PER_S = 0.5     # a re-synchronising copy moves at most this fast ...
+RECOVERY_MIN_S = 0.5             # ... over at least this long (minimum-jerk path)
+SPLIT_AFTER_S = 1.0              # every live peer beyond the engage limit this long: split
+
 # Simulated human arm (hand impedance toward the user's intended position).
 # Relaxed-grasp values of the order reported for the human arm/hand in haptics
 # (e.g. Hogan 1989; Kuchenbecker et al. 2003: damping a few N*s/m, stiffness 1e2 N/m).

@@ -24,6 +24,8 @@ from .packet import PeerPacket
 
 __all__ = ["PeerLink", "smoothstep"]
 
+_STALE_RESET_PACKETS = 8     # a silence's worth of older-numbered packets, at least this many
+
 
 def smoothstep(u: float) -> float:
     """C¹ ramp from 0 to 1 on [0, 1]: fades start and end with zero slope."""
@@ -43,6 +45,7 @@ class PeerLink:
         "hip_pos", "hip_vel", "copy_pos", "copy_vel", "interaction_force", "user_force",
         "received", "accepted", "stale", "duplicates", "lost", "extrapolating",
         "guard_m", "guard_hold_s", "guard_fade_s", "engage_limit_m", "guard_trips", "_hold_until_s", "_engaged_ref_m",
+        "order_resets", "_stale_run", "_reorder",
     )
 
     def __init__(self, remote_id: int, packet_period_s: float, *,
@@ -77,6 +80,12 @@ class PeerLink:
         self.guard_trips = 0
         self._hold_until_s = -1.0
         self._engaged_ref_m: float | None = None
+        # ordering (safety): a held packet that nothing newer follows for a silence while
+        # older-numbered ones keep coming is not the peer's stream any more (it
+        # restarted, or the number was forged): forget it (see :meth:`accept`)
+        self.order_resets = 0
+        self._stale_run = 0
+        self._reorder = False
 
     def seed(self, packet: PeerPacket, now_s: float) -> None:
         """Start as if ``packet`` had just arrived and the link were fully faded in (a
@@ -89,18 +98,37 @@ class PeerLink:
         """Offer a packet; keep it only if it is newer than what we hold."""
         self.received += 1
         held = self.packet
-        if held is not None:
-            if packet.seq == held.seq:
-                self.duplicates += 1
+        if held is not None and not self._reorder:
+            if packet.seq <= held.seq and not self._stream_lost(now_s):
+                if packet.seq == held.seq:
+                    self.duplicates += 1
+                else:
+                    self.stale += 1
                 return False
-            if packet.seq < held.seq:
-                self.stale += 1
-                return False
-            self.lost += max(0, packet.seq - held.seq - 1)
+            if packet.seq > held.seq:
+                self.lost += packet.seq - held.seq - 1
+        self._reorder = False
+        self._stale_run = 0
         self.accepted += 1
         self.packet, self.arrival_s = packet, now_s
         self._hold(packet)
         return True
+
+    def _stream_lost(self, now_s: float) -> bool:
+        """One more packet not newer than the held one: True (and counted as a reset)
+        when only such packets have come for longer than a silence, at least
+        ``_STALE_RESET_PACKETS`` of them: the sender's numbering has started again."""
+        self._stale_run += 1
+        if self._stale_run >= _STALE_RESET_PACKETS and now_s - self.arrival_s > self.silent_after_s:
+            self.order_resets += 1
+            return True
+        return False
+
+    def reset_order(self) -> None:
+        """The peer is a new instance: accept its next packet whatever its number (the
+        held state stays, so nothing jumps; the fade rules apply as always)."""
+        self._reorder = True
+        self.order_resets += 1
 
     def _hold(self, p: PeerPacket) -> None:
         for a in range(3):
@@ -173,4 +201,5 @@ class PeerLink:
             "received": self.received, "accepted": self.accepted, "stale": self.stale,
             "duplicates": self.duplicates, "lost": self.lost, "weight": self.weight,
             "extrapolating": self.extrapolating, "guard_trips": self.guard_trips,
+            "order_resets": self.order_resets,
         }

@@ -30,9 +30,11 @@ from typing import Any, Mapping, Sequence
 from . import defaults as D
 from .contact import FaceContact, OnsetImpulse, box_face_force, grasp_force, wall_force
 from .integrator import zoh_step
+from .limits import clamp_into, in_box, limits_for, packet_violation
 from .packet import PeerPacket
 from .peer import PeerLink
 from .predictor import predict
+from .recovery import Resync, consensus
 from .session import PairGains, Session
 
 __all__ = ["SiteVE", "SiteSnapshot", "PeerSnapshot"]
@@ -164,6 +166,12 @@ class SiteVE:
         self._damp = (self.box_damping, self.box_damping, self.box_damping)
         self._tmp = [0.0, 0.0, 0.0]
         self._hub_user_force: dict[int, list[float]] = {j: [0.0, 0.0, 0.0] for j in self.peer_ids}
+        # safety: plausible ranges and the re-synchronisation of a lost copy (limits.py,
+        # recovery.py); neither acts in a nominal run
+        self.limits = limits_for(session)
+        self.range_rejections = 0
+        self.resync = Resync()
+        self._away_since_s: float | None = None
         for j, pkt in (seed_peers or {}).items():
             if j in self.links:
                 self.links[j].seed(pkt, 0.0)
@@ -180,11 +188,22 @@ class SiteVE:
         hv[0], hv[1], hv[2] = vel[0], vel[1], vel[2]
 
     def receive(self, packet: PeerPacket) -> bool:
-        """Offer a packet from a peer; False if it is from no peer of ours or not newer."""
+        """Offer a packet from a peer; False if it is from no peer of ours, not newer, or
+        implausible (outside the session's limits: counted in ``range_rejections``)."""
         link = self.links.get(packet.site_id)
         if link is None:
             return False
+        if packet_violation(packet, self.limits) is not None:
+            self.range_rejections += 1
+            return False
         return link.accept(packet, self.time_s)
+
+    def reset_peer_order(self, peer_id: int) -> None:
+        """``peer_id`` restarted (a new instance): take its next packet whatever its
+        sequence number (the old instance's numbering means nothing any more)."""
+        link = self.links.get(peer_id)
+        if link is not None:
+            link.reset_order()
 
     def set_prediction_horizon(self, peer_id: int, horizon_s: float) -> None:
         """Predict what we send to ``peer_id`` this far ahead (its measured one-way delay)."""
@@ -222,9 +241,14 @@ class SiteVE:
         for link in self.links.values():
             link.refresh(now, self.dt)
         if self.has_box:
+            self._watch_recovery(now)
             self._box_forces()
-            out = self._packets(now)
-            self._integrate_box()
+            if self.resync.active:      # silent while re-synchronising: peers must not
+                out = []                # follow a copy that is on its way back
+                self._resync_step(now)
+            else:
+                out = self._packets(now)
+                self._integrate_box()
         else:
             self._client_view()
             out = self._packets(now)
@@ -320,6 +344,90 @@ class SiteVE:
                     link.trip(now)
                     self.guard_trips += 1
 
+    # ------------------------------------------------------------------ recovery (safety)
+    def _in_reach(self, p: Sequence[float]) -> bool:
+        """Inside the workspace and within the engage radius of the start."""
+        lim, x0 = self.limits, self._start
+        if not in_box(p, lim.workspace_min_m, lim.workspace_max_m):
+            return False
+        dx, dy, dz = p[0] - x0[0], p[1] - x0[1], p[2] - x0[2]
+        return dx * dx + dy * dy + dz * dz <= D.RUNAWAY_RADIUS_M ** 2
+
+    def _usable_peers(self, now: float) -> list[PeerLink]:
+        """Peers heard from recently whose copy is within reach."""
+        return [ln for ln in self.links.values()
+                if ln.packet is not None and now - ln.arrival_s <= ln.silent_after_s
+                and self._in_reach(ln.copy_pos)]
+
+    def _split(self, now: float) -> bool:
+        """Every usable peer's copy is too far from ours for its link to engage."""
+        bp = self.box_pos
+        usable = self._usable_peers(now)
+        if not usable:
+            return False
+        for ln in usable:
+            cp = ln.copy_pos
+            d2 = (cp[0] - bp[0]) ** 2 + (cp[1] - bp[1]) ** 2 + (cp[2] - bp[2]) ** 2
+            if d2 <= ln.engage_limit_m ** 2:
+                return False
+        return True
+
+    def _watch_recovery(self, now: float) -> None:
+        """Start re-synchronising when the box left the workspace (at once), or has been
+        out of reach of its start or split from every live peer for SPLIT_AFTER_S
+        (checked once per 8 ticks: a split is a state of seconds, not of one tick)."""
+        if self.resync.active:
+            return
+        bp, lim = self.box_pos, self.limits
+        outside = not in_box(bp, lim.workspace_min_m, lim.workspace_max_m)
+        far = False
+        if not outside:
+            if self.tick % 8:
+                return
+            x0 = self._start
+            dx, dy, dz = bp[0] - x0[0], bp[1] - x0[1], bp[2] - x0[2]
+            far = dx * dx + dy * dy + dz * dz > D.RUNAWAY_RADIUS_M ** 2
+            if not far and not self._split(now):
+                self._away_since_s = None
+                return
+            if self._away_since_s is None:
+                self._away_since_s = now
+            if now - self._away_since_s < D.SPLIT_AFTER_S:
+                return
+        self._away_since_s = None
+        start = clamp_into(bp, lim.workspace_min_m, lim.workspace_max_m)
+        anchor = start if not (outside or far) else None     # split: our copy votes too
+        target, _ = self._recovery_target(now, anchor)
+        self.resync.begin(start, target, now, anchor)
+        bp[:] = start
+        self.box_vel[:] = [0.0, 0.0, 0.0]
+
+    def _recovery_target(self, now: float, anchor: list[float] | None) -> tuple[list[float], list[float]]:
+        """The consensus to re-synchronise to: the median of the usable peers' copies
+        (and our own vote when split), else the start; its velocity the peers' median."""
+        usable = self._usable_peers(now)
+        points = [ln.copy_pos for ln in usable]
+        if not points:
+            return list(self._start), [0.0, 0.0, 0.0]
+        vel = consensus([ln.copy_vel for ln in usable])
+        if anchor is not None:
+            points.append(anchor)
+        if self.planar:
+            vel[2] = 0.0
+        return consensus(points), vel
+
+    def _resync_step(self, now: float) -> None:
+        """One period along the re-synchronisation path (replaces the ZOH step)."""
+        target, vel = self._recovery_target(now, self.resync.anchor)
+        self.resync.pose(now + self.dt, target, vel, self.box_pos, self.box_vel)
+        if self.planar:
+            self.box_vel[2] = 0.0
+
+    @property
+    def recoveries(self) -> int:
+        """How many re-synchronisations this site has started."""
+        return self.resync.count
+
     def _integrate_box(self) -> None:
         zoh_step(self.box_pos, self.box_vel, self.net_force, self.mass, self.dt)
         if self.planar:
@@ -372,7 +480,7 @@ class SiteVE:
         """The packet for ``dest`` from the state and forces of the current tick."""
         pos, vel = self.box_pos, self.box_vel
         predicted = False
-        if self.predictive and self.has_box:
+        if self.predictive and self.has_box and not self.resync.active:
             predict(pos, vel, self._f_ex, mass_kg=self.mass, damping_n_s_per_m=self._damp,
                     horizon_s=self.horizon_s[dest], out_pos=self.sent_pos, out_vel=self.sent_vel)
             pos, vel, predicted = self.sent_pos, self.sent_vel, True
