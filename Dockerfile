@@ -3,14 +3,22 @@
 # The container starts as root because changing qdiscs needs CAP_NET_ADMIN in the effective
 # set, which a non-root process does not get from `cap_add`; the entrypoint applies netem
 # and then runs the site as the unprivileged user `cohaptic` (COHAPTIC_RUN_AS).
-FROM python:3.11-slim-bookworm
+#
+# BASE_IMAGE: any Debian bookworm image whose `python` and `pip` are a Python 3.11 that
+# may install packages (python:3.11-slim-bookworm, or the stand-in that
+# docker/compose-test.sh builds with debootstrap where the registry cannot be reached).
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+FROM ${BASE_IMAGE}
 
-# iproute2: tc and ip for the netem entrypoint (setpriv comes with the base's util-linux).
-# Unpinned on purpose: the base's Debian release fixes the version.
+# iproute2: tc and ip for the netem entrypoint (setpriv comes with the base's util-linux);
+# skipped when the base already has them. Unpinned on purpose: the base's Debian release
+# fixes the version.
 # hadolint ignore=DL3008
-RUN apt-get update \
- && apt-get install -y --no-install-recommends iproute2 \
- && rm -rf /var/lib/apt/lists/*
+RUN if ! command -v tc >/dev/null || ! command -v ip >/dev/null; then \
+      apt-get update \
+      && apt-get install -y --no-install-recommends iproute2 \
+      && rm -rf /var/lib/apt/lists/*; \
+    fi
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
 WORKDIR /opt/cohaptic

@@ -1,21 +1,27 @@
 # The multi-site demo as it runs across real networks (docs/docker.md).
+# Written by `cohaptic compose --session three-user`: change the session, then
+# write this file again, rather than editing it.
 #
-# Three containers, one site each, with the in-process simulated user (--device sim).
-# Each pair of sites has a network of its own (link12, link13, link23) with fixed
-# addresses, and each site's entrypoint (docker/netem-entrypoint.sh) delays its packets to
-# each peer by half that link's round trip with `tc netem`, so a round trip is the
-# three-user session's: 176 ms for 1-2, 80 ms for 1-3, 112 ms for 2-3. The sites run
-# without --emulate-links: the kernel, not the application, delays the packets.
+# 3 containers, one site each, with the in-process simulated user (--device sim).
+# Each pair of linked sites has a network of its own (link12, link13, link23)
+# with fixed addresses, and each site's entrypoint (docker/netem-entrypoint.sh) delays
+# its packets to each peer by half that link's round trip: with `tc netem` where the
+# kernel has it, else in the site itself (COHAPTIC_NETEM=auto). Round trips of the
+# three-user session: 176 ms for 1-2, 80 ms for 1-3, 112 ms for 2-3.
 #
 #   mkdir -p docker/secrets && (umask 022; python3 -c 'import secrets; print(secrets.token_urlsafe(32))' > docker/secrets/token.txt)
 #   docker compose up --build
-#   docker compose -f docker-compose.yml -f docker/profiles/bristol.yml up   # another network
 #   docker compose down --rmi local
 #
 # Site n serves its API on host port 800n and its viewer on 808n.
 
 x-site: &site
-  build: .                   # no fixed image name: `down --rmi local` removes the image too
+  build:
+    context: .
+    network: host            # the build reaches the package index as the host does
+    args:
+      BASE_IMAGE: ${COHAPTIC_BASE_IMAGE:-python:3.11-slim-bookworm}
+  # no fixed image name: `down --rmi local` removes the image too
   init: true                 # a real PID 1 reaps and forwards signals: `down` is quick
   cap_add: [NET_ADMIN]       # tc needs it; the entrypoint then drops to an unprivileged user
   secrets: [cohaptic_token]  # mounted at /run/secrets/cohaptic_token, never in the image
@@ -28,6 +34,8 @@ x-site: &site
     COHAPTIC_NETEM_JITTER_S: ${COHAPTIC_NETEM_JITTER_S:-0}
     COHAPTIC_NETEM_LOSS: ${COHAPTIC_NETEM_LOSS:-0}
     COHAPTIC_NETEM_RATE_BIT_S: ${COHAPTIC_NETEM_RATE_BIT_S:-0}
+    # Who delays the links: auto (netem, else the site itself), netem, app or off.
+    COHAPTIC_NETEM: ${COHAPTIC_NETEM:-auto}
   healthcheck:
     test: ["CMD", "python", "-c", "import json, sys, urllib.request as u; r = json.load(u.urlopen('http://127.0.0.1:8000/api/health', timeout=3)); sys.exit(r.get('status') != 'ok')"]
     interval: 5s
@@ -75,8 +83,8 @@ services:
       - "${COHAPTIC_PUBLISH_HOST:-127.0.0.1}:8003:8000"
       - "${COHAPTIC_PUBLISH_HOST:-127.0.0.1}:8083:8080"
 
-# One network per pair of sites; site n is .1n on each of its networks. No volumes and
-# no external networks: `docker compose down` removes everything `up` made.
+# One network per linked pair of sites; site n is .1n on each of its networks. No
+# volumes and no external networks: `docker compose down` removes everything `up` made.
 networks:
   link12:
     ipam:

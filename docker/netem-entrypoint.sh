@@ -7,7 +7,8 @@
 # `--site ID` and `--peer ID=ws://HOST:PORT` arguments, so the compose file names each
 # peer once. Each peer's interface is found by asking the kernel how it routes to the
 # peer's address (`ip route get`), never by its name: docker does not keep eth0/eth1 in
-# network order.
+# network order. Where netem cannot be had (COHAPTIC_NETEM=auto on a kernel without it)
+# the site is told to emulate the same links itself (--emulate-links --link-rtt ...).
 #
 # Only packets *to the peer* are delayed (a prio qdisc, one band per peer, a u32 filter
 # on the destination address): the host's browser and API calls, which docker may route
@@ -18,7 +19,11 @@
 #   COHAPTIC_NETEM_JITTER_S      jitter (normal, std dev) of each one-way delay, s     [0]
 #   COHAPTIC_NETEM_LOSS          loss probability of each direction, 0..1              [0]
 #   COHAPTIC_NETEM_RATE_BIT_S    rate limit of each direction, bit/s; 0 = none         [0]
-#   COHAPTIC_NETEM               "off" skips shaping (sites on real, distinct networks) [on]
+#   COHAPTIC_NETEM               who delays the links                               [auto]
+#                                  netem: the kernel, or fail saying why
+#                                  auto:  netem where it works, else the site itself
+#                                  app:   the site itself (--emulate-links --link-rtt ...)
+#                                  off:   nobody (sites on real, distinct networks)
 #   COHAPTIC_RUN_AS              user the command runs as once shaping is done; empty
 #                                keeps the current user (changing qdiscs needs root
 #                                with CAP_NET_ADMIN, the command does not)           [empty]
@@ -60,38 +65,41 @@ if [[ -n $token_file && ( ! -f $token_file || ! -s $token_file ) ]]; then
 fi
 
 # ---------------------------------------------------------------- shaping
-shaping=${COHAPTIC_NETEM:-on}
-case $shaping in
-  on | off) ;;
-  *) die "COHAPTIC_NETEM must be 'on' or 'off', got '$shaping'" ;;
+mode=${COHAPTIC_NETEM:-auto}
+case $mode in
+  auto | netem | app | off) ;;
+  *) die "COHAPTIC_NETEM must be auto, netem, app or off, got '$mode'" ;;
 esac
+# Only a `cohaptic site` command can be told who shapes its links (--netem-links,
+# --emulate-links --link-rtt ...); any other command runs as given.
+is_site=0
+[[ ${2:-} == site ]] && is_site=1
 
-# Runs tc; turns the kernel's terse refusals into what to do about them.
+no_netem=""  # why netem cannot shape the links here (auto mode); empty: it can
+
+# Runs tc; turns the kernel's terse refusals into what to do about them. In auto mode a
+# refusal meaning "no netem here" is kept in no_netem and the call returns 1.
 tc_do() {
-  local out
-  if ! out=$(tc "$@" 2>&1); then
-    case $out in
-      *"Operation not permitted"*)
-        die "not permitted to change qdiscs (tc $*): the container needs CAP_NET_ADMIN" \
-          "(compose: cap_add: [NET_ADMIN]) and this entrypoint must run as root" ;;
-      *"kind is unknown"* | *"kind does not exist"* | *"Unknown filter"*)
-        die "the kernel lacks netem, prio or u32 (tc $*: $out); on a Linux host:" \
-          "sudo modprobe -a sch_netem sch_prio cls_u32" ;;
-      *) die "tc $* failed: $out" ;;
-    esac
-  fi
+  local out why
+  out=$(tc "$@" 2>&1) && return 0
+  case $out in
+    *"Operation not permitted"*)
+      why="not permitted to change qdiscs (tc $*): the container needs CAP_NET_ADMIN (compose: cap_add: [NET_ADMIN]) and this entrypoint must run as root" ;;
+    *"kind is unknown"* | *"kind does not exist"* | *"Unknown filter"*)
+      why="the kernel lacks netem, prio or u32 (tc $*: $out); on a Linux host: sudo modprobe -a sch_netem sch_prio cls_u32" ;;
+    *) die "tc $* failed: $out" ;;
+  esac
+  [[ $mode == auto ]] || die "$why"
+  no_netem=$why
+  return 1
 }
 
-if [[ $shaping == off ]]; then
-  say "COHAPTIC_NETEM=off: no kernel link emulation; the network's own delay applies"
+if [[ $mode == off ]]; then
+  say "COHAPTIC_NETEM=off: no link emulation; the network's own delay applies"
 elif [[ ${#peers[@]} -eq 0 ]]; then
   say "no --peer in the command: no links to shape"
 else
-  command -v tc >/dev/null || die "tc not found on PATH: the image needs iproute2" \
-    "(or set COHAPTIC_NETEM=off to run without kernel link emulation)"
-  command -v ip >/dev/null || die "ip not found on PATH: the image needs iproute2"
   [[ $site =~ ^[0-9]+$ ]] || die "the command needs --site ID (a number) to name its links, got '$site'"
-
   jitter_s=${COHAPTIC_NETEM_JITTER_S:-0}
   loss=${COHAPTIC_NETEM_LOSS:-0}
   rate_bit_s=${COHAPTIC_NETEM_RATE_BIT_S:-0}
@@ -99,61 +107,106 @@ else
   number COHAPTIC_NETEM_LOSS "$loss"
   number COHAPTIC_NETEM_RATE_BIT_S "$rate_bit_s"
   [[ $(calc "$loss" 'x <= 1') == 1 ]] || die "COHAPTIC_NETEM_LOSS is a probability (0..1), got '$loss'"
-  # Impairments shared by every link, appended to each link's delay.
-  extra=()
-  [[ $(calc "$jitter_s" 'x > 0') == 1 ]] && extra+=("$(calc "$jitter_s" 'x * 1000')ms" distribution normal)
-  [[ $(calc "$loss" 'x > 0') == 1 ]] && extra+=(loss "$(calc "$loss" 'x * 100')%")
-  [[ $(calc "$rate_bit_s" 'x > 0') == 1 ]] && extra+=(rate "$(calc "$rate_bit_s" 'x' '%.0f')bit")
 
-  # Pass 1: each peer's address, interface and one-way delay.
-  dev_of=() addr_of=() delay_of=() label_of=()
+  # Pass 1: each peer's id, host and round trip (netem and the application alike).
+  id_of=() host_of=() rtt_of=()
   for spec in "${peers[@]}"; do
     peer=${spec%%=*} url=${spec#*=}
     [[ $spec == *=* && $peer =~ ^[0-9]+$ ]] || die "--peer must be ID=ws://HOST:PORT, got '$spec'"
     [[ $peer != "$site" ]] || die "site $site lists itself as a peer"
     host=${url#*://} host=${host%%/*}
     [[ $host != \[* ]] || die "peer $peer: IPv6 addresses are not supported here ($url)"
-    host=${host%:*}
-    if [[ $host =~ ^[0-9]+\.[0-9]+\.[0-9]+\.[0-9]+$ ]]; then
-      addr=$host
-    else
-      addr=$(getent ahostsv4 "$host" | awk 'NR == 1 { print $1 }') || true
-      [[ -n $addr ]] || die "peer $peer: cannot resolve '$host' to an IPv4 address"
-    fi
-    route=$(ip -o route get "$addr" 2>&1) || die "peer $peer: no route to $addr: $route"
-    [[ $route != local* ]] || die "peer $peer: $addr is this container's own address"
-    dev=$(awk '{ for (i = 1; i < NF; i++) if ($i == "dev") { print $(i + 1); exit } }' <<<"$route")
-    [[ -n $dev ]] || die "peer $peer: cannot find the interface in 'ip route get $addr': $route"
-
     lo=$((site < peer ? site : peer)) hi=$((site < peer ? peer : site))
     var=COHAPTIC_LINK_${lo}_${hi}_RTT_S
     rtt_s=${!var:-}
     [[ -n $rtt_s ]] || die "$var is not set: the round trip of link $lo-$hi in seconds (e.g. 0.176)"
     number "$var" "$rtt_s"
-    dev_of+=("$dev") addr_of+=("$addr") delay_of+=("$(calc "$rtt_s" 'x * 500')ms")
-    label_of+=("site $site -> site $peer ($addr) on $dev: half of the $rtt_s s round trip")
+    id_of+=("$peer") host_of+=("${host%:*}") rtt_of+=("$rtt_s")
   done
 
-  # Pass 2: per interface, a prio qdisc whose bands 1-3 carry everything else as usual
-  # (the default priomap uses only those) and one extra band per peer, holding netem.
-  declare -A done_dev=()
-  for ((k = 0; k < ${#dev_of[@]}; k++)); do
-    dev=${dev_of[k]}
-    [[ -z ${done_dev[$dev]:-} ]] || continue
-    done_dev[$dev]=1
-    on_dev=()
-    for ((m = 0; m < ${#dev_of[@]}; m++)); do [[ ${dev_of[m]} == "$dev" ]] && on_dev+=("$m"); done
-    tc qdisc del dev "$dev" root >/dev/null 2>&1 || true  # a restart may find ours; none is fine
-    tc_do qdisc add dev "$dev" root handle 1: prio bands $((3 + ${#on_dev[@]}))
-    band=3
-    for m in "${on_dev[@]}"; do
-      band=$((band + 1))
-      hex=$(printf '%x' "$band")  # tc reads class and handle numbers as hex
-      tc_do qdisc add dev "$dev" parent "1:$hex" handle "${hex}0:" netem delay "${delay_of[m]}" "${extra[@]}"
-      tc_do filter add dev "$dev" parent 1: protocol ip prio 1 u32 match ip dst "${addr_of[m]}/32" flowid "1:$hex"
-      say "${label_of[m]}: netem delay ${delay_of[m]} ${extra[*]}"
+  if [[ $mode != app ]]; then
+    for tool in tc ip; do
+      command -v $tool >/dev/null && continue
+      why="$tool not found on PATH: the image needs iproute2"
+      [[ $mode == auto ]] || die "$why (or set COHAPTIC_NETEM=app or off to run without kernel link emulation)"
+      no_netem=$why
     done
-  done
+  fi
+
+  if [[ $mode != app && -z $no_netem ]]; then
+    # Impairments shared by every link, appended to each link's delay.
+    extra=()
+    [[ $(calc "$jitter_s" 'x > 0') == 1 ]] && extra+=("$(calc "$jitter_s" 'x * 1000')ms" distribution normal)
+    [[ $(calc "$loss" 'x > 0') == 1 ]] && extra+=(loss "$(calc "$loss" 'x * 100')%")
+    [[ $(calc "$rate_bit_s" 'x > 0') == 1 ]] && extra+=(rate "$(calc "$rate_bit_s" 'x' '%.0f')bit")
+
+    # Pass 2: each peer's address, interface and one-way delay.
+    dev_of=() addr_of=() delay_of=() label_of=()
+    for ((k = 0; k < ${#id_of[@]}; k++)); do
+      peer=${id_of[k]} host=${host_of[k]} rtt_s=${rtt_of[k]}
+      if [[ $host =~ ^[0-9]+\.[0-9]+\.[0-9]+\.[0-9]+$ ]]; then
+        addr=$host
+      else
+        addr=$(getent ahostsv4 "$host" | awk 'NR == 1 { print $1 }') || true
+        [[ -n $addr ]] || die "peer $peer: cannot resolve '$host' to an IPv4 address"
+      fi
+      route=$(ip -o route get "$addr" 2>&1) || die "peer $peer: no route to $addr: $route"
+      [[ $route != local* ]] || die "peer $peer: $addr is this container's own address"
+      dev=$(awk '{ for (i = 1; i < NF; i++) if ($i == "dev") { print $(i + 1); exit } }' <<<"$route")
+      [[ -n $dev ]] || die "peer $peer: cannot find the interface in 'ip route get $addr': $route"
+      dev_of+=("$dev") addr_of+=("$addr") delay_of+=("$(calc "$rtt_s" 'x * 500')ms")
+      label_of+=("site $site -> site $peer ($addr) on $dev: half of the $rtt_s s round trip")
+    done
+
+    # Pass 3: per interface, a prio qdisc whose bands 1-3 carry everything else as usual
+    # (the default priomap uses only those) and one extra band per peer, holding netem.
+    declare -A done_dev=()
+    shaped=()  # what to log once every link is shaped
+    for ((k = 0; k < ${#dev_of[@]}; k++)); do
+      dev=${dev_of[k]}
+      [[ -z ${done_dev[$dev]:-} ]] || continue
+      done_dev[$dev]=1
+      on_dev=()
+      for ((m = 0; m < ${#dev_of[@]}; m++)); do [[ ${dev_of[m]} == "$dev" ]] && on_dev+=("$m"); done
+      tc qdisc del dev "$dev" root >/dev/null 2>&1 || true  # a restart may find ours; none is fine
+      tc_do qdisc add dev "$dev" root handle 1: prio bands $((3 + ${#on_dev[@]})) || break
+      band=3
+      for m in "${on_dev[@]}"; do
+        band=$((band + 1))
+        hex=$(printf '%x' "$band")  # tc reads class and handle numbers as hex
+        tc_do qdisc add dev "$dev" parent "1:$hex" handle "${hex}0:" netem delay "${delay_of[m]}" "${extra[@]}" || break 2
+        tc_do filter add dev "$dev" parent 1: protocol ip prio 1 u32 match ip dst "${addr_of[m]}/32" flowid "1:$hex" || break 2
+        shaped+=("${label_of[m]}: netem delay ${delay_of[m]} ${extra[*]}")
+      done
+    done
+    if [[ -n $no_netem ]]; then  # auto: take back what was set before the refusal
+      for dev in "${!done_dev[@]}"; do tc qdisc del dev "$dev" root >/dev/null 2>&1 || true; done
+    else
+      for line in "${shaped[@]}"; do say "$line"; done
+      [[ $is_site == 1 ]] && set -- "$@" --netem-links
+    fi
+  fi
+
+  if [[ $mode == app || -n $no_netem ]]; then
+    # The site delays its own outgoing packets instead (its --emulate-links), by the same
+    # round trips, jitter and loss; the peer's site does the same on its side.
+    [[ $is_site == 1 ]] || die "application-level link emulation needs a 'cohaptic site' command"
+    links=() flags=(--emulate-links)
+    for ((k = 0; k < ${#id_of[@]}; k++)); do
+      links+=("${id_of[k]}=${rtt_of[k]}")
+      flags+=(--link-rtt "${id_of[k]}=${rtt_of[k]}")
+    done
+    flags+=(--link-jitter-s "$jitter_s" --link-loss "$loss")
+    norate=""
+    [[ $(calc "$rate_bit_s" 'x > 0') == 1 ]] && norate="; COHAPTIC_NETEM_RATE_BIT_S is not emulated there"
+    if [[ $mode == app ]]; then
+      why="COHAPTIC_NETEM=app"
+    else
+      why="COHAPTIC_NETEM=auto: no netem here ($no_netem), so"
+    fi
+    say "$why the site emulates its links in the application: round trips ${links[*]} s, jitter $jitter_s s, loss $loss$norate"
+    set -- "$@" "${flags[@]}"
+  fi
 fi
 
 # ---------------------------------------------------------------- run the command

@@ -21,6 +21,7 @@ COMMANDS = {
     "analyze": "cohaptic.commands.analyze",
     "optimize": "cohaptic.commands.optimize",
     "compose": "cohaptic.commands.compose",
+    "certs": "cohaptic.commands.certs",
 }
 
 

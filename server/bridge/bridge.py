@@ -270,17 +270,12 @@ class PeerBridge:
         link.emulator = (LinkEmulator(link.outgoing, link.enqueue,
                                       rng=random.Random(self._rng.random()))
                          if link.outgoing is not None else None)
-        self._hint_active(link.peer_id, True)
 
     def _detach(self, link: Link) -> None:
         link.sock = None
         link.queue = None
         if link.emulator is not None:
             link.emulator.close()
-        self._hint_active(link.peer_id, False)
-
-    def _hint_active(self, peer_id: int, active: bool) -> None:
-        self.runtime.set_link_active(peer_id, active)
 
     @staticmethod
     async def _write(link: Link, sock: Socket, queue: asyncio.Queue[bytes | str] | None) -> None:

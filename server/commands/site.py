@@ -3,7 +3,8 @@ websockets, viewer) until Ctrl-C or SIGTERM.
 
 Composition only: the session is loaded, a :class:`SiteRuntime` (the loop process) is
 wrapped by the FastAPI app, the peer bridge and the viewer are attached when their
-packages are present, and uvicorn serves it on 127.0.0.1 unless told otherwise. On
+packages are present (the viewer in a process of its own), and uvicorn serves it on
+127.0.0.1 unless told otherwise. On
 SIGINT/SIGTERM uvicorn shuts down gracefully and the app's lifespan stops the viewer,
 the bridge and the loop process, in that order.
 """
@@ -61,6 +62,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--viewer-host", default="127.0.0.1", metavar="H")
     p.add_argument("--viewer-port", type=int, default=None, metavar="P", help="default 8080 + site id")
     p.add_argument("--no-viewer", action="store_true", help="do not start the 3-D viewer")
+    p.add_argument("--tls-cert", default=None, metavar="F",
+                   help="this site's certificate (PEM, from cohaptic certs): serve the API, "
+                        "/ws/peer and /ws/device over TLS")
+    p.add_argument("--tls-key", default=None, metavar="F", help="the key of --tls-cert")
+    p.add_argument("--tls-ca", default=None, metavar="F",
+                   help="the session CA (ca.pem): wss:// peers and peer clients must have "
+                        "certificates it signed")
     p.set_defaults(func=run)
 
 
@@ -151,13 +159,18 @@ def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
         raise CohapticError(str(exc)) from None
 
 
-def _make_viewer(runtime: Any, host: str, port: int, control: Any) -> Any:
-    try:
-        from ..viewer import SiteViewer
-    except ImportError as exc:
-        log.warning("site %d: viewer unavailable (%s); running without it", runtime.site_id, exc)
+def _make_viewer(runtime: Any, host: str, port: int, control: Any, token: str) -> Any:
+    """The viewer in its own process (:class:`cohaptic.viewer.process.ViewerProcess`);
+    this process never imports viser, it only checks that the viewer process can."""
+    import importlib.util
+
+    if importlib.util.find_spec("viser") is None:
+        log.warning("site %d: viewer unavailable (viser is not installed); running without it",
+                    runtime.site_id)
         return None
-    return SiteViewer(runtime, host=host, port=port, session_control=control)
+    from ..viewer.process import ViewerProcess
+
+    return ViewerProcess(runtime, host=host, port=port, session_control=control, token=token)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -169,6 +182,7 @@ def run(args: argparse.Namespace) -> int:
     from ..site.app import SiteContext, create_app
     from ..site.runtime import SiteRuntime
     from ..site.session_control import SessionControl
+    from ..site.tls import TlsFiles, uvicorn_tls_options
     from ..site.tokens import load_token
 
     session = load_session(args.session)
@@ -183,6 +197,10 @@ def run(args: argparse.Namespace) -> int:
     peers = parse_peers(args.peer, session, args.site)
     shaping = link_shaping.link_shaping(args, session, args.site)
     token, generated = load_token(args.token_file)
+    tls = TlsFiles.from_args(args.tls_cert, args.tls_key, args.tls_ca)
+    if tls is None and any(u.startswith("wss://") for u in peers.values()):
+        raise CohapticError("a wss:// --peer needs --tls-cert/--tls-key/--tls-ca (the "
+                            "session's certificates: cohaptic certs)")
     api_port = args.api_port if args.api_port is not None else 8000 + args.site
     viewer_port = args.viewer_port if args.viewer_port is not None else 8080 + args.site
     _check_port(args.api_host, api_port, "--api-port")
@@ -192,26 +210,33 @@ def run(args: argparse.Namespace) -> int:
     runtime = SiteRuntime(session, args.site, device=device, realtime=args.realtime,
                           spin_s=_spin_s(), device_config=device_config)
     ctx = SiteContext(runtime=runtime, token=token)
+    ctx.extra["peer_cert_required"] = tls is not None and tls.ca is not None
     ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
     ctx.bridge = runtime.bridge = _make_bridge(runtime, peers, token, args.emulate_links,
                                                args.link_profile, ctx.session_control.apply_remote,
                                                shaping)
     if not args.no_viewer:
-        ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control)
+        ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control,
+                                  token)
     app = create_app(ctx)
 
     print(f"cohaptic site {args.site} of session {session.name!r} ({session.scheme}, "
           f"fingerprint {session.fingerprint()})")
-    print(f"  api:    http://{args.api_host}:{api_port}/api/health   (docs: /docs)")
+    scheme = "https" if tls is not None else "http"
+    print(f"  api:    {scheme}://{args.api_host}:{api_port}/api/health   (docs: /docs)"
+          + (f"   TLS: {tls.cert}" + (f", peers checked against {tls.ca}" if tls.ca else "")
+             if tls is not None else ""))
     if ctx.viewer is not None:
-        print(f"  viewer: http://{args.viewer_host}:{viewer_port}/")
+        from ..viewer.access import viewer_key
+        print(f"  viewer: http://{args.viewer_host}:{viewer_port}/   (read-only until unlocked "
+              f"with the token or the viewer key {viewer_key(token)})")
     print(f"  device: {device}; peers: "
           + (", ".join(f"{j}={u}" for j, u in peers.items()) or "none"))
     if generated:
         print(f"  token:  {token}")
     sys.stdout.flush()
     config = uvicorn.Config(app, host=args.api_host, port=api_port, log_level="warning",
-                            ws_max_size=64 * 1024, lifespan="on")
+                            ws_max_size=64 * 1024, lifespan="on", **uvicorn_tls_options(tls))
     server = _server_class()(config)
     server.run()
     return 0

@@ -256,7 +256,11 @@ def test_down_leaves_nothing_behind(compose):
     for svc in compose["services"].values():
         assert "volumes" not in svc and "container_name" not in svc
         # No fixed image name either, so `down --rmi local` removes the built image.
-        assert "image" not in svc and svc["build"] == "."
+        assert "image" not in svc and svc["build"]["context"] == "."
+        # Built with the host's network (the daemon may have no default bridge), from a
+        # base image that a stand-in can replace.
+        assert svc["build"]["network"] == "host"
+        assert resolve(svc["build"]["args"]["BASE_IMAGE"]) == "python:3.11-slim-bookworm"
 
 
 def test_the_image_runs_the_entrypoint_from_the_source_tree():
@@ -266,7 +270,9 @@ def test_the_image_runs_the_entrypoint_from_the_source_tree():
     for words in lines:
         if words[0].isupper() and len(words) == 2:
             instr.setdefault(words[0], []).append(words[1])
-    assert instr["FROM"][0].startswith("python:3.11-slim")
+    # The base is a build argument defaulting to the slim Python image.
+    assert instr["ARG"][0] == "BASE_IMAGE=python:3.11-slim-bookworm"
+    assert instr["FROM"] == ["${BASE_IMAGE}"]
     assert "iproute2" in dockerfile
     (workdir,) = instr["WORKDIR"]
     (entrypoint,) = json.loads(instr["ENTRYPOINT"][0])
@@ -289,7 +295,9 @@ def test_compose_delays_equal_the_sessions(compose, session):
             rtt_s = float(env[link_rtt_var(ln.a, ln.b)])
             assert rtt_s == pytest.approx(ln.rtt_s, abs=1e-12), (name, ln.a, ln.b)
             assert rtt_s / 2 == pytest.approx(ln.forward.one_way_delay_s, abs=1e-12)
-        # Impairments default to none, like the session's channels.
+        # Impairments default to none, like the session's channels; the entrypoint picks
+        # netem or the site's own emulation.
+        assert env["COHAPTIC_NETEM"] == "auto"
         assert float(env["COHAPTIC_NETEM_JITTER_S"]) == 0.0
         assert float(env["COHAPTIC_NETEM_LOSS"]) == 0.0
         assert float(env["COHAPTIC_NETEM_RATE_BIT_S"]) == 0.0
@@ -368,3 +376,75 @@ def test_docker_compose_rejects_an_invalid_file(tmp_path):
     result = _config(where, COMPOSE.name)
     assert result.returncode != 0
     assert "cap_add" in result.stderr
+
+
+# --------------------------------------------------------------------------- the generator
+def test_the_bundled_file_is_cohaptic_compose_for_three_user(tmp_path):
+    out = tmp_path / "compose.yml"
+    result = subprocess.run([sys.executable, "-m", "cohaptic.cli", "compose", "--session",
+                             SESSION, "--out", str(out)], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert out.read_text() == COMPOSE.read_text(), (
+        "docker-compose.yml drifted: cohaptic compose --session three-user --out docker-compose.yml")
+
+
+def _mesh_session(tmp_path: Path, n: int):
+    """An n-site full mesh derived from three-user: link a-b at (100 + 10 a + b) ms RTT."""
+    import dataclasses
+
+    base = load_session(SESSION)
+    site, link = base.sites[0], base.links[0]
+    sites = tuple(dataclasses.replace(site, site_id=i) for i in range(1, n + 1))
+    links = tuple(
+        dataclasses.replace(link, a=a, b=b,
+                            forward=dataclasses.replace(link.forward, one_way_delay_s=(100 + 10 * a + b) / 2e3),
+                            reverse=dataclasses.replace(link.reverse, one_way_delay_s=(100 + 10 * a + b) / 2e3))
+        for a, b in itertools.combinations(range(1, n + 1), 2))
+    return dataclasses.replace(base, name=f"mesh{n}", sites=sites, links=links)
+
+
+@pytest.mark.parametrize("n", [4, 8])
+def test_compose_writes_any_mesh_with_one_network_per_link(tmp_path, n):
+    """What the three-user tests above check of the bundled file, for a generated one."""
+    from cohaptic.commands.compose import compose_text
+
+    session = _mesh_session(tmp_path, n)
+    doc = yaml.safe_load(compose_text(session, "sessions/mesh.toml"))
+    services = doc["services"]
+    assert sorted(services) == [f"site{i}" for i in range(1, n + 1)]
+    assert len(doc["networks"]) == n * (n - 1) // 2
+    test_every_pair_of_sites_shares_exactly_its_own_network(doc, session)
+    test_fixed_addresses_lie_in_their_network_and_are_distinct(doc)
+    test_every_site_reaches_the_other_two_over_their_shared_network(doc)
+    for name, svc in services.items():
+        env = {k: resolve(v) for k, v in svc["environment"].items()}
+        for ln in session.links:
+            assert float(env[link_rtt_var(ln.a, ln.b)]) == pytest.approx(ln.rtt_s, abs=1e-12)
+        assert option(svc["command"], "--session") == "sessions/mesh.toml"
+        published = sorted(resolve(p).split(":", 1)[1] for p in svc["ports"])
+        assert published == [f"{8000 + site_id(name)}:{API_PORT}", f"{8080 + site_id(name)}:{VIEWER_PORT}"]
+
+
+@needs_compose
+def test_docker_compose_accepts_a_generated_eight_site_file(tmp_path):
+    from cohaptic.commands.compose import compose_text
+
+    (tmp_path / COMPOSE.name).write_text(compose_text(_mesh_session(tmp_path, 8), "mesh8.toml"))
+    result = _config(tmp_path, COMPOSE.name)
+    assert result.returncode == 0, result.stderr
+    assert len(yaml.safe_load(result.stdout)["networks"]) == 28
+
+
+def test_compose_refuses_site_ids_it_cannot_number(tmp_path):
+    import dataclasses
+
+    from cohaptic.commands.compose import compose_text
+    from cohaptic.engine.errors import CohapticError
+
+    session = _mesh_session(tmp_path, 3)
+    sites = tuple(dataclasses.replace(s, site_id=s.site_id + 9 if s.site_id == 3 else s.site_id)
+                  for s in session.sites)
+    links = tuple(dataclasses.replace(ln, b=12 if ln.b == 3 else ln.b) for ln in session.links)
+    with pytest.raises(CohapticError, match="1 to 9"):
+        compose_text(dataclasses.replace(session, sites=sites, links=links), "x.toml")

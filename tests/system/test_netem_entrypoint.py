@@ -33,10 +33,14 @@ SESSION = load_session("three-user")
 # real tc elsewhere on the machine cannot stand in for a missing one.
 TOOLS = ("bash", "awk", "id", "getent", "test")
 
-# Stand-ins. Each logs its argv (one call a line) to $FAKE_LOG.
+# Stand-ins. Each logs its argv (one call a line) to $FAKE_LOG. The stand-in tc fails with
+# $FAKE_TC_ERROR every call containing $FAKE_TC_FAIL_ON (all calls when that is empty),
+# as this machine's kernel refuses `prio` and `netem`.
 FAKE_TC = r"""#!/bin/sh
 echo "tc $*" >> "$FAKE_LOG"
-if [ -n "$FAKE_TC_ERROR" ]; then echo "$FAKE_TC_ERROR" >&2; exit 2; fi
+case "$*" in
+  *"$FAKE_TC_FAIL_ON"*) if [ -n "$FAKE_TC_ERROR" ]; then echo "$FAKE_TC_ERROR" >&2; exit 2; fi ;;
+esac
 """
 # `ip -o route get ADDR`: the device for ADDR comes from $FAKE_ROUTES ("ADDR DEV" lines).
 FAKE_IP = r"""#!/bin/sh
@@ -90,7 +94,8 @@ class Box:
     def run(self, args: list[str], **env: str) -> subprocess.CompletedProcess:
         self.log.write_text("")
         full_env = {"PATH": str(self.bin), "FAKE_LOG": str(self.log),
-                    "FAKE_ROUTES": str(self.routes), "FAKE_TC_ERROR": "", **env}
+                    "FAKE_ROUTES": str(self.routes), "FAKE_TC_ERROR": "", "FAKE_TC_FAIL_ON": "",
+                    **env}
         return subprocess.run(["/usr/bin/env", "bash", str(ENTRYPOINT), *args], env=full_env,
                               capture_output=True, text=True, timeout=30)
 
@@ -151,8 +156,8 @@ def test_each_site_delays_each_peer_by_half_the_links_round_trip(box, name):
         one_way_s = SESSION.link(me, peer).rtt_s / 2
         expected += shaping(devs[peer], addr, f"delay {ms(one_way_s)}")
     assert box.calls("tc") == expected
-    # ...and then the site command itself, arguments untouched.
-    assert box.calls("ran") == [f"ran uid={os.getuid()} " + " ".join(command[1:])]
+    # ...and then the site command itself, told that netem shapes its links.
+    assert box.calls("ran") == [f"ran uid={os.getuid()} " + " ".join(command[1:]) + " --netem-links"]
 
 
 def test_both_ends_of_every_link_add_up_to_the_sessions_round_trip(box):
@@ -208,20 +213,22 @@ def _fails(result: subprocess.CompletedProcess, box: Box, *words: str) -> None:
 def test_no_tc_on_path_is_a_clear_error(box):
     (box.bin / "tc").unlink()
     command, env = compose_site("site1", box)
-    _fails(box.run(command, **env), box, "tc not found", "iproute2")
+    _fails(box.run(command, **{**env, "COHAPTIC_NETEM": "netem"}), box, "tc not found", "iproute2")
 
 
 def test_operation_not_permitted_asks_for_net_admin(box):
     command, env = compose_site("site2", box)
     route_peers(box, command)
-    result = box.run(command, FAKE_TC_ERROR="RTNETLINK answers: Operation not permitted", **env)
+    result = box.run(command, FAKE_TC_ERROR="RTNETLINK answers: Operation not permitted",
+                     **{**env, "COHAPTIC_NETEM": "netem"})
     _fails(result, box, "CAP_NET_ADMIN", "cap_add: [NET_ADMIN]")
 
 
 def test_a_kernel_without_netem_says_which_modules(box):
     command, env = compose_site("site2", box)
     route_peers(box, command)
-    result = box.run(command, FAKE_TC_ERROR="Error: Specified qdisc kind is unknown.", **env)
+    result = box.run(command, FAKE_TC_ERROR="Error: Specified qdisc kind is unknown.",
+                     **{**env, "COHAPTIC_NETEM": "netem"})
     _fails(result, box, "sch_netem")
 
 
@@ -241,7 +248,7 @@ def test_a_peer_without_a_route_is_named(box):
     ("COHAPTIC_NETEM_LOSS", "1.5", "probability"),
     ("COHAPTIC_NETEM_JITTER_S", "-0.001", "must be a number >= 0"),
     ("COHAPTIC_NETEM_RATE_BIT_S", "fast", "must be a number >= 0"),
-    ("COHAPTIC_NETEM", "maybe", "'on' or 'off'"),
+    ("COHAPTIC_NETEM", "on", "auto, netem, app or off"),
 ])
 def test_bad_settings_name_the_variable(box, var, value, words):
     command, env = compose_site("site1", box)
@@ -281,7 +288,7 @@ def test_as_root_the_site_runs_as_the_unprivileged_user(box):
             f"--bounding-set=-all --")
     # First the token's readability as that user, then the site itself.
     assert box.calls("setpriv") == [f"{drop} test -r {box.token}",
-                                    f"{drop} {' '.join(command)}"]
+                                    f"{drop} {' '.join(command)} --netem-links"]
     assert len(box.calls("ran")) == 1 and len(box.calls("tc")) == 8
 
 
@@ -291,3 +298,84 @@ def test_an_unknown_run_as_user_is_an_error(box):
     command, env = compose_site("site1", box)
     route_peers(box, command)
     _fails(box.run(command, COHAPTIC_RUN_AS="no-such-user-here", **env), box, "no user")
+
+
+# --------------------------------------------------------------------------- fallback
+def site_args_of(ran_line: str) -> list[str]:
+    """The `cohaptic site` arguments the entrypoint ran (after the fake's 'ran uid=N')."""
+    return ran_line.split()[2:]
+
+
+def emulated_links(argv: list[str]) -> dict[int, tuple[float, float, float, float]]:
+    """What the real site makes of ``argv``: per peer (out delay, back delay, jitter, loss)."""
+    from cohaptic.cli import build_parser
+    from cohaptic.site.link_shaping import link_shaping
+
+    args = build_parser().parse_args(argv)
+    assert args.emulate_links and not args.netem_links
+    shaping, shaped_by = link_shaping(args, SESSION, args.site)
+    assert shaped_by is None
+    return {peer: (out.one_way_delay_s, back.one_way_delay_s, out.jitter_s, out.loss)
+            for peer, (out, back) in shaping.items()}
+
+
+@pytest.mark.parametrize("name", ["site1", "site2", "site3"])
+def test_auto_without_netem_falls_back_to_the_site_at_the_same_delays(box, name):
+    """This machine's kernel: `prio` is there in the stand-in, `netem` is refused. The
+    prio qdisc already set is taken back, and the site emulates the session's delays."""
+    command, env = compose_site(name, box)
+    route_peers(box, command)
+    result = box.run(command, FAKE_TC_FAIL_ON="netem",
+                     FAKE_TC_ERROR="Error: Specified qdisc kind is unknown.", **env)
+    assert result.returncode == 0, result.stderr
+    tc = box.calls("tc")
+    assert any(" netem " in c for c in tc) and tc[-1] == "tc qdisc del dev eth0 root"
+    lines = [ln for ln in result.stderr.splitlines() if "emulates its links" in ln]
+    assert len(lines) == 1 and "COHAPTIC_NETEM=auto" in lines[0] and "netem" in lines[0]
+    (ran,) = box.calls("ran")
+    me = site_id(name)
+    links = emulated_links(site_args_of(ran))
+    assert sorted(links) == sorted(SESSION.peers(me))
+    for peer, (out_s, back_s, jitter_s, loss) in links.items():
+        ln = SESSION.link(me, peer)
+        assert out_s == pytest.approx(ln.channel_from(me).one_way_delay_s)
+        assert back_s == pytest.approx(ln.channel_from(peer).one_way_delay_s)
+        assert out_s + back_s == pytest.approx(ln.rtt_s) and jitter_s == loss == 0.0
+
+
+def test_auto_without_tc_falls_back_too(box):
+    (box.bin / "tc").unlink()
+    command, env = compose_site("site2", box)
+    result = box.run(command, **env)
+    assert result.returncode == 0, result.stderr
+    assert "tc not found" in result.stderr and "emulates its links" in result.stderr
+    assert "--emulate-links" in box.calls("ran")[0]
+
+
+def test_app_mode_needs_no_tc_and_carries_jitter_and_loss(box):
+    for tool in ("tc", "ip"):
+        (box.bin / tool).unlink()
+    command, env = compose_site("site3", box)
+    env.update(COHAPTIC_NETEM="app", COHAPTIC_LINK_1_3_RTT_S="0.3",
+               COHAPTIC_NETEM_JITTER_S="0.002", COHAPTIC_NETEM_LOSS="0.01",
+               COHAPTIC_NETEM_RATE_BIT_S="1e6")
+    result = box.run(command, **env)
+    assert result.returncode == 0, result.stderr
+    assert "COHAPTIC_NETEM=app" in result.stderr and "RATE_BIT_S is not emulated" in result.stderr
+    links = emulated_links(site_args_of(box.calls("ran")[0]))
+    assert links[1] == pytest.approx((0.15, 0.15, 0.002, 0.01))
+    assert links[2] == pytest.approx((0.056, 0.056, 0.002, 0.01))
+
+
+def test_off_mode_leaves_the_command_as_it_is(box):
+    command, env = compose_site("site2", box)
+    route_peers(box, command)
+    result = box.run(command, **{**env, "COHAPTIC_NETEM": "off"})
+    assert result.returncode == 0, result.stderr
+    assert box.calls("ran") == [f"ran uid={os.getuid()} " + " ".join(command[1:])]
+
+
+def test_app_mode_needs_a_site_command(box):
+    result = box.run(["fake-site", "simulate", "--site", "1", "--peer", "2=ws://10.0.0.2:8000"],
+                     COHAPTIC_NETEM="app", COHAPTIC_LINK_1_2_RTT_S="0.1")
+    _fails(result, box, "needs a 'cohaptic site' command")
