@@ -228,7 +228,7 @@ class HapticLoop:
                  f"max {cfg.max_force_n:g} N): waiting for it to connect")
 
     def log(self, text: str) -> None:
-        self.channel.send(ipc.encode_log(text))
+        self.channel.post(ipc.LogLine(text))
 
     # ---------------------------------------------------------- inbound messages
     def drain(self) -> None:
@@ -245,50 +245,52 @@ class HapticLoop:
                 self.counters["ipc_bad"] += 1
                 self.log(f"loop: dropped a {chr(msg[0]) if msg else '?'} message: {exc!r}")
 
-    def handle(self, msg: bytes) -> None:
-        tag = msg[0]
-        if tag == ipc.TAG_PEER:
-            try:
-                pkt = PeerPacket.from_bytes(msg[1:])
-            except PacketError:
-                self.counters["ipc_bad"] += 1
-                return
-            self.counters["peer_packets"] += 1
-            if not self.site.receive(pkt):
-                self.counters["peer_not_newer"] += 1
-        elif tag == ipc.TAG_SAMPLE:
-            self._sample(*ipc.decode_sample(msg))
-        elif tag == ipc.TAG_HORIZON:
-            j, h = ipc.decode_horizon(msg)
-            if j in self.site.links:
-                self.site.set_prediction_horizon(j, h)
-        elif tag == ipc.TAG_ACTIVE:
-            pass        # a hint only: the engine fades silent links by itself
-        elif tag == ipc.TAG_BROWSER:
-            self._browser(ipc.decode_browser_hand(msg))
-        elif tag == ipc.TAG_DEVICE:
-            attached, fmax = ipc.decode_device(msg)
-            self.device_attached = attached
-            self.device_max_force_n = min(fmax, self.config.session.site(self.config.site_id).max_force_n)
-            self.sample_rx_s = -math.inf
-            self._prev_sample = None
-        elif tag == ipc.TAG_SESSION:
-            new = ipc.decode_session(msg)
-            try:
-                self.site.apply_session(new)
-            except ValueError as exc:
-                self.counters["session_errors"] += 1
-                self.log(f"loop: session change refused by the engine: {exc}")
-            else:
-                self.log(f"loop: session applied (scheme {new.scheme}, fingerprint {new.fingerprint()})")
-        elif tag == ipc.TAG_REC_START:
-            self.recording = True
-        elif tag == ipc.TAG_REC_STOP:
-            self.recording = False
-        elif tag == ipc.TAG_QUIT:
-            self.running = False
-        else:
+    def handle(self, raw: bytes) -> None:
+        """Act on one inbound message; an undecodable one is counted in ``ipc_bad``."""
+        try:
+            msg = ipc.decode(raw)
+        except ipc.IpcError:
             self.counters["ipc_bad"] += 1
+            return
+        match msg:
+            case ipc.PeerPacketIn(data=data):
+                try:
+                    pkt = PeerPacket.from_bytes(data)
+                except PacketError:
+                    self.counters["ipc_bad"] += 1
+                    return
+                self.counters["peer_packets"] += 1
+                if not self.site.receive(pkt):
+                    self.counters["peer_not_newer"] += 1
+            case ipc.DeviceSample():
+                self._sample(msg.seq, msg.t_s, msg.position_m, msg.velocity_m_per_s,
+                             msg.received_s)
+            case ipc.SetHorizon(peer_id=j, horizon_s=h):
+                if j in self.site.links:
+                    self.site.set_prediction_horizon(j, h)
+            case ipc.BrowserHand(position_m=target):
+                self._browser(target)
+            case ipc.DeviceLink(attached=attached, max_force_n=fmax):
+                self.device_attached = attached
+                self.device_max_force_n = min(fmax, self.config.session.site(self.config.site_id).max_force_n)
+                self.sample_rx_s = -math.inf
+                self._prev_sample = None
+            case ipc.SessionChange(session=new):
+                try:
+                    self.site.apply_session(new)
+                except ValueError as exc:
+                    self.counters["session_errors"] += 1
+                    self.log(f"loop: session change refused by the engine: {exc}")
+                else:
+                    self.log(f"loop: session applied (scheme {new.scheme}, fingerprint {new.fingerprint()})")
+            case ipc.RecordStart():
+                self.recording = True
+            case ipc.RecordStop():
+                self.recording = False
+            case ipc.Quit():
+                self.running = False
+            case _:                                   # a loop -> main message sent the wrong way
+                self.counters["ipc_bad"] += 1
 
     def _sample(self, seq: int, t_s: float, pos: tuple, vel: tuple | None, rx_s: float) -> None:
         if seq <= self.sample_seq and self.sample_rx_s > -math.inf:
@@ -360,7 +362,7 @@ class HapticLoop:
             site.set_hip(self.sample_pos, (0.0, 0.0, 0.0))
         ch = self.channel
         for dest, pkt in site.step():
-            ch.send(ipc.encode_outgoing(dest, pkt.to_bytes()))
+            ch.post(ipc.PeerPacketOut(dest, pkt.to_bytes()))
         f = site.user_force
         if self.sim is not None:
             self.sim.step(self._prev_force if src == "sim" else (0.0, 0.0, 0.0), self._shared_box())
@@ -415,7 +417,7 @@ class HapticLoop:
         self.device_scale = scale
         self.device_force[:] = f
         if self.mode == "ws":
-            self.channel.send(ipc.encode_force(self.sample_seq, self.sample_t_s, f))
+            self.channel.post(ipc.DeviceForce(self.sample_seq, self.sample_t_s, f))
 
     def stat_values(self, now_wall: float) -> list[float]:
         """The loop's statistics in :data:`ipc.STAT_NAMES` order: the window summary is
@@ -448,7 +450,7 @@ class HapticLoop:
         rejections by reason) to the main process; dropped and counted if the socket is
         full, like every loop message."""
         try:
-            msg = ipc.encode_device_status(self.serial.status())
+            msg = ipc.encode(ipc.DeviceStatus(self.serial.status()))
         except Exception as exc:          # a status bug must not stop the loop
             self.counters["ipc_bad"] += 1
             self.log(f"loop: serial status not sent: {exc!r}")

@@ -26,6 +26,7 @@ from ..engine.packet import PeerPacket
 from ..engine.session import Session
 from ..engine.site import SiteSnapshot
 from ..engine.trace import write_csv
+from ..engine.vec import vec3
 from . import ipc
 from .loop import DEFAULT_SPIN_S, LoopConfig, run_loop
 
@@ -128,7 +129,7 @@ class SiteRuntime:
             except Exception as exc:            # pragma: no cover - best effort at shutdown
                 log.warning("site %d: recording lost at shutdown: %s", self.site_id, exc)
         if self._channel is not None:
-            self._channel.send(bytes((ipc.TAG_QUIT,)))
+            self._channel.post(ipc.Quit())
         deadline = time.monotonic() + STOP_TIMEOUT_S
         while proc.is_alive() and time.monotonic() < deadline:
             await asyncio.sleep(0.02)
@@ -244,9 +245,9 @@ class SiteRuntime:
         return {k: int(s[k]) for k in ("peer_packets", "peer_not_newer", "ipc_bad", "session_errors")}
 
     # ------------------------------------------------------------------ to the loop
-    def _send(self, msg: bytes, what: str) -> bool:
+    def _send(self, msg: ipc.Message, what: str) -> bool:
         ch = self._channel
-        if ch is None or not ch.send(msg):
+        if ch is None or not ch.post(msg):
             self.rejected[f"{what}:ipc_full"] += 1
             return False
         return True
@@ -258,7 +259,7 @@ class SiteRuntime:
         except PacketError as exc:
             self.rejected[f"peer:{exc.reason}"] += 1
             return
-        self._send(ipc.encode_peer_packet(data), "peer")
+        self._send(ipc.PeerPacketIn(data), "peer")
 
     def set_outgoing_handler(self, handler: Callable[[int, bytes], None]) -> None:
         self._outgoing = handler
@@ -271,10 +272,7 @@ class SiteRuntime:
         if not math.isfinite(horizon_s) or horizon_s < 0.0 or horizon_s > 10.0:
             self.rejected["api:horizon"] += 1
             return
-        self._send(ipc.encode_horizon(peer_id, horizon_s), "command")
-
-    def set_link_active(self, peer_id: int, active: bool) -> None:
-        self._send(ipc.encode_link_active(peer_id, active), "command")
+        self._send(ipc.SetHorizon(peer_id, horizon_s), "command")
 
     def set_browser_hand(self, position_m: tuple[float, float, float] | None) -> None:
         if position_m is not None:
@@ -283,24 +281,25 @@ class SiteRuntime:
                     for c in position_m):
                 self.rejected["api:browser_hand"] += 1
                 return
-        self._send(ipc.encode_browser_hand(position_m), "command")
+        self._send(ipc.BrowserHand(None if position_m is None else vec3(position_m)), "command")
 
     def apply_session_change(self, new_session: Session) -> None:
         """Post an already validated scheme/gain change; the loop swaps it in."""
         self.session = new_session
-        self._send(ipc.encode_session(new_session), "command")
+        self._send(ipc.SessionChange(new_session), "command")
 
     # ---- websocket device
     def device_attached(self, max_force_n: float) -> None:
-        self._send(ipc.encode_device(True, max_force_n), "device")
+        self._send(ipc.DeviceLink(True, max_force_n), "device")
 
     def device_detached(self) -> None:
-        self._send(ipc.encode_device(False, 0.0), "device")
+        self._send(ipc.DeviceLink(False, 0.0), "device")
 
     def deliver_device_sample(self, seq: int, t_s: float, position_m: Any,
                               velocity_m_per_s: Any | None) -> None:
-        self._send(ipc.encode_sample(seq, t_s, position_m, velocity_m_per_s, time.monotonic()),
-                   "device")
+        self._send(ipc.DeviceSample(seq, t_s, vec3(position_m),
+                                     None if velocity_m_per_s is None else vec3(velocity_m_per_s),
+                                     time.monotonic()), "device")
 
     # ------------------------------------------------------------------ from the loop
     def _on_readable(self) -> None:
@@ -315,26 +314,26 @@ class SiteRuntime:
                     if self._process is not None:
                         log.warning("site %d: the loop process closed its channel", self.site_id)
                 return
-            tag = msg[0]
-            if tag == ipc.TAG_OUT:
-                if self._outgoing is not None:
-                    dest, data = ipc.decode_outgoing(msg)
-                    try:
-                        self._outgoing(dest, data)
-                    except Exception:          # a bridge bug must not stop the reader
-                        log.exception("site %d: outgoing handler failed", self.site_id)
-            elif tag == ipc.TAG_FORCE:
-                if self._force_handler is not None:
-                    self._force_handler(*ipc.decode_force(msg))
-            elif tag == ipc.TAG_DEVICE_STATUS:
-                try:
-                    self._serial_status = (time.monotonic(), ipc.decode_device_status(msg))
-                except ValueError:             # json errors are ValueErrors
-                    self.rejected["loop:device_status"] += 1
-            elif tag == ipc.TAG_LOG:
-                text = msg[1:].decode("utf-8", "replace")
-                self.logs.append(text)
-                log.warning("site %d: %s", self.site_id, text)
+            try:
+                m = ipc.decode(msg)
+            except ipc.IpcError:
+                self.rejected["loop:ipc_bad"] += 1
+                continue
+            match m:
+                case ipc.PeerPacketOut(dest=dest, data=data):
+                    if self._outgoing is not None:
+                        try:
+                            self._outgoing(dest, data)
+                        except Exception:      # a bridge bug must not stop the reader
+                            log.exception("site %d: outgoing handler failed", self.site_id)
+                case ipc.DeviceForce(seq=seq, t_s=t_s, force_n=force):
+                    if self._force_handler is not None:
+                        self._force_handler(seq, t_s, force)
+                case ipc.DeviceStatus(status=status):
+                    self._serial_status = (time.monotonic(), status)
+                case ipc.LogLine(text=text):
+                    self.logs.append(text)
+                    log.warning("site %d: %s", self.site_id, text)
 
     # ------------------------------------------------------------------ recording
     @property
@@ -356,7 +355,7 @@ class SiteRuntime:
             self._rec_rows = []
             self._rec_lost = 0
             self._rec_pos = self._trace.written()
-            self._send(bytes((ipc.TAG_REC_START,)), "command")
+            self._send(ipc.RecordStart(), "command")
         self._loop.call_soon_threadsafe(self._loop.call_later, TRACE_DRAIN_S, self._drain_tick)
 
     def _drain_tick(self) -> None:
@@ -382,7 +381,7 @@ class SiteRuntime:
         with self._rec_lock:
             if self._rec_path is None:
                 raise RuntimeError_("not recording")
-            self._send(bytes((ipc.TAG_REC_STOP,)), "command")
+            self._send(ipc.RecordStop(), "command")
             time.sleep(0.003)                   # the loop sees the stop on its next tick
             self._drain_trace()
             path, rows, lost = self._rec_path, self._rec_rows, self._rec_lost
