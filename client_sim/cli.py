@@ -2,6 +2,7 @@
 
     cohaptic-client --site ws://HOST:PORT --token-file F [--behavior NAME] [--rate-hz R] [--dof 2|3]
     cohaptic-client --serial-emulator [--protocol binary|text] [--device-file F] [--link PATH]
+    cohaptic-client --emulate haply-2diy|inverse3 [--session S --site-id N] [--device-file F]
 
 Both run until Ctrl-C (or ``--duration-s``) and end with a one-line summary.
 """
@@ -49,6 +50,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="comma-separated faults to inject periodically: garbage, bad-crc, truncated, "
                           "nan, out-of-range")
     emu.add_argument("--inject-every-s", type=float, default=1.0, help="period of --inject (s)")
+    emu.add_argument("--emulate", choices=("haply-2diy", "inverse3"), default=None,
+                     help="emulate a maker's device instead: haply-2diy (a 2DIY board on a "
+                          "pseudo-terminal, prints its path) or inverse3 (a stand-in Inverse "
+                          "Service, prints its ws:// URL)")
+    emu.add_argument("--port", type=int, default=0, help="--emulate inverse3: port to serve on (0: free)")
     emu.add_argument("--site-id", type=int, default=None, help="site the emulated user belongs to "
                      "(for scenario behaviours and the rest position)")
     both = p.add_argument_group("both")
@@ -172,10 +178,53 @@ def run_emulator(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_vendor_emulator(args: argparse.Namespace) -> int:
+    """``--emulate KIND``: a maker's device in software, mapped like the site maps it."""
+    from cohaptic.devices.device_config import load_device_config
+    from cohaptic.devices.registry import default_config
+    from cohaptic.engine.scenarios import rest_position
+    from cohaptic.engine.users import SimulatedHand
+
+    from .behaviours import make_behaviour
+
+    session = _session(args.session)
+    site_id = args.site_id if args.site_id is not None else (session.site_ids[0] if session else None)
+    rest = rest_position(session, site_id) if session is not None else (0.0, 0.0, 0.0)
+    cfg = load_device_config(args.device_file) if args.device_file else default_config(args.emulate, rest)
+    behaviour = make_behaviour(args.behaviour, session=session, site_id=site_id,
+                               trace=args.trace, script=args.script)
+    rate = args.rate_hz or 1000.0
+    mass = session.site(site_id).hand_mass_kg if session and site_id in session.site_ids else None
+    hand = SimulatedHand(position_m=behaviour.command(0.0).intent_position_m, control_period_s=1.0 / rate,
+                         **({"mass_kg": mass} if mass else {}))
+    if args.emulate == "haply-2diy":
+        from .haply_emulator import HaplyBoardEmulator
+        emu = HaplyBoardEmulator(config=cfg, behaviour=behaviour, hand=hand, link=args.link, rate_hz=rate)
+        where = emu.path
+    else:
+        from .inverse_service_standin import InverseServiceStandIn
+        emu = InverseServiceStandIn(config=cfg, behaviour=behaviour, hand=hand, port=args.port, rate_hz=rate)
+        where = emu.url
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    emu.start()
+    print(where, flush=True)
+    print(f"cohaptic-client: emulated {args.emulate} on {where} ({rate:g} Hz); Ctrl-C to unplug",
+          file=sys.stderr, flush=True)
+    done.wait(args.duration_s)
+    emu.stop()
+    counts = {k: v for k, v in vars(emu.stats).items() if not isinstance(v, list)}
+    print(f"cohaptic-client: {args.emulate} emulator: {counts}", file=sys.stderr, flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
+        if args.emulate:
+            return run_vendor_emulator(args)
         if args.serial_emulator:
             return run_emulator(args)
         if not args.site:

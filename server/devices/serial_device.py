@@ -22,11 +22,11 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import serial
 
+from .adapter import DeviceSample
 from .device_config import DeviceConfig
 from .force_safety import safe_force
 from .serial_protocol import SEQ_MODULUS, Frame, encode_frame, make_decoder
@@ -43,23 +43,15 @@ RATE_WINDOW_S = 0.5          # rx_hz is measured over windows of this length
 REJECT_LOG_INTERVAL_S = 2.0  # rejected frames are summarised in the log at most this often
 
 
-@dataclass(frozen=True, slots=True)
-class DeviceSample:
-    """One position reading in the VE frame, with the monotonic time it was received."""
-
-    seq: int
-    position_m: Vec3
-    velocity_m_per_s: Vec3
-    received_s: float
-
-
 class SerialDevice:
     """A haptic device on a serial port, speaking ``config.protocol``.
 
     ``path`` is the port (``/dev/ttyACM0``, ``/dev/serial/by-id/...``, or the pty an
     emulator printed). Opening is retried every ``reopen_interval_s`` until :meth:`stop`,
-    so the device may be plugged in after :meth:`start`.
+    so the device may be plugged in after :meth:`start`. A :class:`~.adapter.DeviceAdapter`.
     """
+
+    kind = "serial"
 
     def __init__(self, path: str, config: DeviceConfig, *, reopen_interval_s: float = 0.25,
                  clock: Callable[[], float] = time.monotonic) -> None:
