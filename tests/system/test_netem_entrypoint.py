@@ -270,7 +270,7 @@ def test_a_missing_or_empty_token_file_says_how_to_make_one(box, content):
 def test_netem_off_runs_the_site_without_touching_qdiscs(box):
     (box.bin / "tc").unlink()  # not even needed
     command, env = compose_site("site1", box)
-    result = box.run(command, COHAPTIC_NETEM="off", **env)
+    result = box.run(command, **{**env, "COHAPTIC_NETEM": "off"})
     assert result.returncode == 0, result.stderr
     assert box.calls("tc") == [] and len(box.calls("ran")) == 1
 
