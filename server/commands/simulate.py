@@ -30,6 +30,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--loss-model", choices=("bernoulli", "gilbert"), default=None,
                    help="independent losses or Gilbert-Elliott bursts (default bernoulli)")
     p.add_argument("--burst-packets", type=float, default=None, help="mean loss burst length")
+    p.add_argument("--delay-scale", type=float, metavar="K",
+                   help="every link's one-way delay times K, gains unchanged")
+    p.add_argument("--passivity", choices=("on", "off"),
+                   help="time-domain passivity backstop on every coupler (docs/beyond.md)")
+    p.add_argument("--deadband", type=float, metavar="FRACTION",
+                   help="perceptual deadband on the peer links, Weber fraction in [0, 1)")
+    p.add_argument("--force-predictor", choices=("constant", "linear", "coupled"),
+                   help="the predictor's force over the horizon: held (eq 5.5), extrapolated, or the couplers' following the copy")
     p.add_argument("--users", choices=("impedance", "linear"), default="impedance",
                    help="simulated hands with arm impedance, or the thesis's pure masses")
     p.add_argument("--duration-s", type=float, help="simulated time (default per scenario)")
@@ -47,6 +55,7 @@ def _apply_overrides(session, args: argparse.Namespace):
             raise SessionError("--rtt-ms", f"must be a finite round trip >= 0, got {args.rtt_ms}")
         one_way_ticks = round(args.rtt_ms / 2e3 / session.control_period_s)
         session = session.with_rtt(2 * one_way_ticks * session.control_period_s)
+    session = apply_beyond_options(session, args)
     channel: dict[str, Any] = {}
     if args.jitter_ms is not None:
         if not math.isfinite(args.jitter_ms) or args.jitter_ms < 0:
@@ -63,6 +72,24 @@ def _apply_overrides(session, args: argparse.Namespace):
             raise SessionError("--burst-packets", f"must be >= 1, got {args.burst_packets}")
         channel["mean_burst_packets"] = args.burst_packets
     return session.with_channel(**channel) if channel else session
+
+
+def apply_beyond_options(session, args: argparse.Namespace):
+    """``--delay-scale``, ``--passivity``, ``--deadband``, ``--force-predictor`` (docs/beyond.md)."""
+    import dataclasses
+
+    if getattr(args, "delay_scale", None) is not None:
+        session = session.with_delay_scale(args.delay_scale)
+    if getattr(args, "passivity", None) is not None:
+        session = session.replace(passivity=dataclasses.replace(
+            session.passivity, enabled=args.passivity == "on"))
+    if getattr(args, "deadband", None) is not None:
+        if not 0.0 <= args.deadband < 1.0:
+            raise SessionError("--deadband", f"must be a fraction in [0, 1), got {args.deadband}")
+        session = session.replace(deadband=dataclasses.replace(session.deadband, fraction=args.deadband))
+    if getattr(args, "force_predictor", None) is not None:
+        session = session.replace(force_predictor=args.force_predictor)
+    return session
 
 
 def run(args: argparse.Namespace) -> int:

@@ -7,12 +7,14 @@ term, §5.2.2), its contact flag, and the timestamps needed to measure the link:
 time on the sender's clock and an echo of the newest packet received from the
 destination (RTT by timestamp echo, like NTP: rtt = now − echo_time − echo_hold).
 Under the centralized scheme the server's packet also carries the force the client
-must render (``user_force``).
+must render (``user_force``). With the passivity backstop on (``passivity.py``), it also
+carries the sender's cumulative port energies for this link (zero otherwise).
 
-Wire format (little-endian, fixed 180 bytes; see ``docs/engine.md``):
+Wire format (little-endian, fixed 212 bytes; see ``docs/engine.md``):
 magic ``b"CHP1"``, version u8, flags u8 (bit0 contact, bit1 predicted), site_id u16,
 seq u32, send_time_s f64, echo_time_s f64, echo_hold_s f64, then 6 × 3 f64 vectors:
-hip_pos, hip_vel, copy_pos, copy_vel, interaction_force, user_force.
+hip_pos, hip_vel, copy_pos, copy_vel, interaction_force, user_force, then 4 f64 energies
+(J): copy coupler in, out; hand in, out.
 """
 
 from __future__ import annotations
@@ -25,14 +27,16 @@ from .errors import PacketError
 
 __all__ = ["PeerPacket", "PROTOCOL_VERSION", "PACKET_SIZE"]
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 _MAGIC = b"CHP1"
-_STRUCT = struct.Struct("<4sBBHIddd18d")
+_STRUCT = struct.Struct("<4sBBHIddd22d")
 PACKET_SIZE = _STRUCT.size
 _F_CONTACT, _F_PREDICTED = 1, 2
 
 Vec3 = tuple[float, float, float]
+Energy4 = tuple[float, float, float, float]
 _Z: Vec3 = (0.0, 0.0, 0.0)
+_Z4: Energy4 = (0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,6 +54,7 @@ class PeerPacket:
     user_force: Vec3 = _Z
     echo_time_s: float = -1.0       # send_time_s of the newest packet from the destination; < 0: none yet
     echo_hold_s: float = 0.0        # how long the sender held that packet before this send
+    energy: Energy4 = _Z4           # sender's port energies for this link (passivity.py), J
 
     def to_bytes(self) -> bytes:
         flags = (_F_CONTACT if self.contact else 0) | (_F_PREDICTED if self.predicted else 0)
@@ -57,7 +62,7 @@ class PeerPacket:
             _MAGIC, PROTOCOL_VERSION, flags, self.site_id, self.seq & 0xFFFFFFFF,
             self.send_time_s, self.echo_time_s, self.echo_hold_s,
             *self.hip_pos, *self.hip_vel, *self.copy_pos, *self.copy_vel,
-            *self.interaction_force, *self.user_force,
+            *self.interaction_force, *self.user_force, *self.energy,
         )
 
     @staticmethod
@@ -78,5 +83,5 @@ class PeerPacket:
             copy_pos=(v[6], v[7], v[8]), copy_vel=(v[9], v[10], v[11]),
             interaction_force=(v[12], v[13], v[14]), user_force=(v[15], v[16], v[17]),
             contact=bool(flags & _F_CONTACT), predicted=bool(flags & _F_PREDICTED),
-            echo_time_s=echo_t, echo_hold_s=hold,
+            echo_time_s=echo_t, echo_hold_s=hold, energy=(v[18], v[19], v[20], v[21]),
         )

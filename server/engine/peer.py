@@ -20,6 +20,7 @@ passive VE: box, wall, local user), and the copies re-converge when it re-engage
 from __future__ import annotations
 
 from . import defaults as D
+from .deadband import reconstruct
 from .packet import PeerPacket
 
 __all__ = ["PeerLink", "smoothstep"]
@@ -45,6 +46,7 @@ class PeerLink:
         "hip_pos", "hip_vel", "copy_pos", "copy_vel", "interaction_force", "user_force",
         "received", "accepted", "stale", "duplicates", "lost", "extrapolating",
         "guard_m", "guard_hold_s", "guard_fade_s", "engage_limit_m", "guard_trips", "_hold_until_s", "_engaged_ref_m",
+        "reconstruction",
         "order_resets", "_stale_run", "_reorder",
     )
 
@@ -86,6 +88,9 @@ class PeerLink:
         self.order_resets = 0
         self._stale_run = 0
         self._reorder = False
+        # A sender's deadband (deadband.py) leaves gaps on purpose: then its data are
+        # reconstructed by its rule (hold, or extrapolate from arrival), which it mirrors.
+        self.reconstruction = None
 
     def seed(self, packet: PeerPacket, now_s: float) -> None:
         """Start as if ``packet`` had just arrived and the link were fully faded in (a
@@ -151,7 +156,13 @@ class PeerLink:
         age = now_s - self.arrival_s
         overdue = age - self.packet_period_s
         self.extrapolating = overdue > 0.5 * self.packet_period_s
-        if self.extrapolating:
+        db = self.reconstruction
+        if db is not None:
+            self.extrapolating = db.receiver == "extrapolate" and age > 0.0
+            if self.extrapolating:
+                self.hip_pos[:] = reconstruct(p.hip_pos, p.hip_vel, age, db)
+                self.copy_pos[:] = reconstruct(p.copy_pos, p.copy_vel, age, db)
+        elif self.extrapolating:
             extra = min(overdue, self.max_extrapolation_s)
             for a in range(3):
                 self.hip_pos[a] = p.hip_pos[a] + p.hip_vel[a] * extra

@@ -23,7 +23,9 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from . import defaults as D
+from .deadband import RECEIVERS, DeadbandConfig
 from .errors import SessionError
+from .passivity import PassivityConfig
 
 __all__ = [
     "SCHEMES",
@@ -46,6 +48,7 @@ SCHEMES = ("distributed", "predictive", "ff-predictive", "centralized")
 TOPOLOGIES = ("full", "star")
 INTERACTIONS = ("push", "grasp")
 LOSS_MODELS = ("bernoulli", "gilbert")
+FORCE_PREDICTORS = ("constant", "linear", "coupled")
 PRESETS = ("two-user-no-prediction", "two-user-prediction", "two-user-ff-prediction", "three-user")
 MIN_SITES, MAX_SITES = 2, 8
 
@@ -191,6 +194,10 @@ class Session:
     box: BoxConfig = field(default_factory=BoxConfig)
     wall: WallConfig = field(default_factory=WallConfig)
     description: str = ""
+    # Beyond the thesis (docs/beyond.md); the defaults leave its scheme exactly as it is.
+    passivity: PassivityConfig = field(default_factory=PassivityConfig)
+    deadband: DeadbandConfig = field(default_factory=DeadbandConfig)
+    force_predictor: str = "constant"   # eq 5.5's force over the horizon: held, or "linear"
 
     # ---- lookups
     @property
@@ -259,6 +266,19 @@ class Session:
         )
         return _validated(dataclasses.replace(self, links=links))
 
+    def with_delay_scale(self, factor: float) -> "Session":
+        """Every link's one-way delays times ``factor`` (whole control periods), gains kept."""
+        if not (math.isfinite(factor) and factor >= 0.0):
+            raise SessionError("delay_scale", f"must be a finite factor >= 0, got {factor!r}")
+        tc = self.control_period_s
+
+        def scaled(c: ChannelConfig) -> ChannelConfig:
+            return dataclasses.replace(c, one_way_delay_s=round(c.one_way_delay_s * factor / tc) * tc)
+
+        links = tuple(dataclasses.replace(ln, forward=scaled(ln.forward), reverse=scaled(ln.reverse))
+                      for ln in self.links)
+        return _validated(dataclasses.replace(self, links=links))
+
     def with_channel(self, **changes: Any) -> "Session":
         """The same impairments (``jitter_s``, ``loss``, ``loss_model``...) on every direction."""
         links = tuple(
@@ -302,6 +322,7 @@ class Session:
                 for ln in self.links
             ],
         }
+        doc.update(_extension_doc(self))
         blob = json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
@@ -313,7 +334,7 @@ class Session:
 _TOP_KEYS = {
     "name", "description", "scheme", "topology", "hub", "control_period_s", "interaction",
     "feedback_gain", "feedforward_gain", "contact_impulse_samples", "planar",
-    "box", "wall", "sites", "links",
+    "box", "wall", "sites", "links", "passivity", "deadband", "force_predictor",
 }
 _SITE_KEYS = {"id", "name", "hand_mass_kg", "local_stiffness_n_per_m", "local_damping_n_s_per_m",
               "max_force_n"}
@@ -488,8 +509,63 @@ def parse_session(doc: Mapping[str, Any], *, default_name: str = "session") -> S
         wall=wall,
         sites=sites,
         links=links,
+        **_parse_extensions(doc),
     )
     return _validated(session)
+
+
+def _parse_extensions(doc: Mapping[str, Any]) -> dict[str, Any]:
+    """``[passivity]``, ``[deadband]`` and ``force_predictor`` (docs/beyond.md)."""
+    pas_t = doc.get("passivity", {})
+    _reject_unknown("passivity.", pas_t, {f.name for f in dataclasses.fields(PassivityConfig)})
+    enabled = pas_t.get("enabled", False)
+    if not isinstance(enabled, bool):
+        raise SessionError("passivity.enabled", f"must be true or false, got {enabled!r}")
+    passivity = PassivityConfig(
+        enabled=enabled,
+        max_damping_n_s_per_m=_num(
+            "passivity.max_damping_n_s_per_m",
+            pas_t.get("max_damping_n_s_per_m", PassivityConfig.max_damping_n_s_per_m), positive=True),
+        initial_energy_j=_num("passivity.initial_energy_j",
+                              pas_t.get("initial_energy_j", PassivityConfig.initial_energy_j)))
+    db_t = doc.get("deadband", {})
+    _reject_unknown("deadband.", db_t, {f.name for f in dataclasses.fields(DeadbandConfig)})
+    d0 = DeadbandConfig()
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(DeadbandConfig):
+        if f.name not in db_t:
+            continue
+        v = db_t[f.name]
+        if f.name == "receiver":
+            if v not in RECEIVERS:
+                raise SessionError("deadband.receiver", f"unknown receiver {v!r}; "
+                                   f"choose one of {', '.join(RECEIVERS)}")
+        elif f.name == "velocity_adaptive":
+            if not isinstance(v, bool):
+                raise SessionError("deadband.velocity_adaptive", f"must be true or false, got {v!r}")
+        else:
+            v = _num(f"deadband.{f.name}", v, positive=f.name == "max_interval_s")
+        values[f.name] = v
+    deadband = dataclasses.replace(d0, **values)
+    if deadband.fraction >= 1.0:
+        raise SessionError("deadband.fraction", f"must be in [0, 1), got {deadband.fraction!r}")
+    fp = doc.get("force_predictor", "constant")
+    if fp not in FORCE_PREDICTORS:
+        raise SessionError("force_predictor", f"unknown force predictor {fp!r}; "
+                           f"choose one of {', '.join(FORCE_PREDICTORS)}")
+    return {"passivity": passivity, "deadband": deadband, "force_predictor": fp}
+
+
+def _extension_doc(s: Session) -> dict[str, Any]:
+    """The non-default extension settings only, so default sessions read and hash as before."""
+    doc: dict[str, Any] = {}
+    if s.passivity != PassivityConfig():
+        doc["passivity"] = dataclasses.asdict(s.passivity)
+    if s.deadband != DeadbandConfig():
+        doc["deadband"] = dataclasses.asdict(s.deadband)
+    if s.force_predictor != "constant":
+        doc["force_predictor"] = s.force_predictor
+    return doc
 
 
 def _validated(s: Session) -> Session:
@@ -509,6 +585,9 @@ def _validated(s: Session) -> Session:
         raise SessionError("sites", f"a session has {MIN_SITES} to {MAX_SITES} sites, got {len(ids)}")
     if s.hub is not None and s.hub not in ids:
         raise SessionError("hub", f"site {s.hub} does not exist")
+    if s.force_predictor not in FORCE_PREDICTORS:
+        raise SessionError("force_predictor", f"unknown force predictor {s.force_predictor!r}; "
+                           f"choose one of {', '.join(FORCE_PREDICTORS)}")
     pairs = [frozenset((ln.a, ln.b)) for ln in s.links]
     if len(set(pairs)) != len(pairs):
         raise SessionError("links", "two links join the same pair of sites")
@@ -586,6 +665,7 @@ def _session_to_doc(s: Session) -> dict[str, Any]:
     }
     if s.hub is not None:
         doc["hub"] = s.hub
+    doc.update(_extension_doc(s))
     for ln in s.links:
         t: dict[str, Any] = {
             "sites": [ln.a, ln.b],

@@ -42,6 +42,7 @@ class SimulationResult:
     wall_seconds: float
     channel_stats: dict[str, dict[str, int]] = field(default_factory=dict)
     guard_trips: dict[int, int] = field(default_factory=dict)   # sync guard trips per site
+    passivity_dissipated_j: float | None = None   # passivity backstop on: energy it took out
 
     def summary(self) -> dict:
         """The ``cohaptic simulate --json`` object (finite numbers only)."""
@@ -64,6 +65,9 @@ class SimulationResult:
             "realtime_factor": self.sim_seconds / self.wall_seconds if self.wall_seconds > 0 else 0.0,
             "channels": self.channel_stats,
             "guard_trips": {str(i): n for i, n in self.guard_trips.items()},
+            "packets_sent": sum(c["sent"] for c in self.channel_stats.values()),
+            **({"passivity_dissipated_j": self.passivity_dissipated_j}
+               if self.passivity_dissipated_j is not None else {}),
         }
 
 
@@ -194,5 +198,7 @@ def run_scenario(session: Session, scenario: str, *, duration_s: float | None = 
                               [trace.positions("force", i) for i in ids],
                               mass_kg=session.box.mass_kg, dt_s=session.control_period_s,
                               aborted=sim.aborted, guard_trips=sum(trips.values()))
+    dissipated = (sum(s.passivity.dissipated_j for s in sim.sites.values() if s.passivity)
+                  if session.passivity.enabled else None)
     return SimulationResult(session, scenario, seed, trace, metrics, trace.rows * sim.dt, 0.0,
-                            sim.channel_stats(), trips)
+                            sim.channel_stats(), trips, dissipated)

@@ -30,8 +30,11 @@ from typing import Any, Mapping, Sequence
 from . import defaults as D
 from .contact import FaceContact, OnsetImpulse, box_face_force, grasp_force, wall_force
 from .integrator import zoh_step
+from .deadband import DeadbandSender
+from .force_predictor import ForceTrend, predict_coupled, predict_ramp
 from .limits import clamp_into, in_box, limits_for, packet_violation
 from .packet import PeerPacket
+from .passivity import SitePassivity
 from .peer import PeerLink
 from .predictor import predict
 from .recovery import Resync, consensus
@@ -175,6 +178,30 @@ class SiteVE:
         for j, pkt in (seed_peers or {}).items():
             if j in self.links:
                 self.links[j].seed(pkt, 0.0)
+        self._init_extensions(session)
+
+    def _init_extensions(self, session: Session) -> None:
+        """Beyond the thesis (docs/beyond.md): passivity backstop, deadband, force trend.
+        All None by default, so the default tick is exactly the thesis's."""
+        on = not self.centralized
+        self.passivity = (SitePassivity(session.passivity, self.peer_ids, self.dt)
+                          if on and session.passivity.enabled else None)
+        self._pf = [0.0, 0.0, 0.0]
+        self._cf = [0.0, 0.0, 0.0]
+        db = session.deadband
+        self.deadband: dict[int, DeadbandSender] | None = None
+        if on and db.enabled:
+            self.deadband = {}
+            for j in self.peer_ids:
+                g = session.gains(j, self.site_id)     # what the receiver multiplies errors by
+                self.deadband[j] = DeadbandSender(
+                    db, copy_k=g.copy_stiffness_n_per_m, copy_b=g.copy_damping_n_s_per_m,
+                    user_k=g.user_stiffness_n_per_m, user_b=g.user_damping_n_s_per_m,
+                    kfb=self.kfb, kff=self.kff)
+                self.links[j].reconstruction = db
+        self.force_trend = (ForceTrend(min(self.period_ticks.values(), default=8), self.dt)
+                            if on and self.predictive and session.force_predictor == "linear"
+                            else None)
 
     # ------------------------------------------------------------------ inputs
     @property
@@ -275,6 +302,9 @@ class SiteVE:
         sf = self.sync_force
         sf[0] = sf[1] = sf[2] = 0.0
         tmp = self._tmp
+        tdpa = self.passivity
+        if tdpa is not None:
+            tdpa.observe_hand(lf, hv)
         self._runaway_guard(bp, bv)
         for j, link in self.links.items():
             pf = self.peer_force[j]
@@ -301,9 +331,17 @@ class SiteVE:
             kff, ff = self.kff, link.interaction_force
             ko, bo = g.copy_stiffness_n_per_m, g.copy_damping_n_s_per_m
             cv = link.copy_vel
-            f0 = w * (kfb * tmp[0] + kff * ff[0] + ko * (cp[0] - bp[0]) + bo * (cv[0] - bv[0]))
-            f1 = w * (kfb * tmp[1] + kff * ff[1] + ko * (cp[1] - bp[1]) + bo * (cv[1] - bv[1]))
-            f2 = w * (kfb * tmp[2] + kff * ff[2] + ko * (cp[2] - bp[2]) + bo * (cv[2] - bv[2]))
+            if tdpa is None:
+                f0 = w * (kfb * tmp[0] + kff * ff[0] + ko * (cp[0] - bp[0]) + bo * (cv[0] - bv[0]))
+                f1 = w * (kfb * tmp[1] + kff * ff[1] + ko * (cp[1] - bp[1]) + bo * (cv[1] - bv[1]))
+                f2 = w * (kfb * tmp[2] + kff * ff[2] + ko * (cp[2] - bp[2]) + bo * (cv[2] - bv[2]))
+            else:
+                uf, cf = self._pf, self._cf
+                for a in range(3):
+                    uf[a] = w * (kfb * tmp[a] + kff * ff[a])
+                    cf[a] = w * (ko * (cp[a] - bp[a]) + bo * (cv[a] - bv[a]))
+                tdpa.couple(j, uf, cf, bv, link.packet.energy, pf)
+                f0, f1, f2 = pf[0], pf[1], pf[2]
             pf[0], pf[1], pf[2] = f0, f1, f2
             sf[0] += f0
             sf[1] += f1
@@ -323,12 +361,22 @@ class SiteVE:
         if self.wall_contact:
             fx[1] += self.wall.stiffness_n_per_m * depth
             by = b0 + self.wall.damping_n_s_per_m
-        self._damp = (b0, by, b0)
-        nf[0] = fx[0] - b0 * bv[0]
+        bx = bz = b0
+        if tdpa is not None:
+            # the variable dampers are damping in eq 5.5's model, not a force to hold
+            beta = tdpa.damping_n_s_per_m()
+            bx, by, bz = bx + beta, by + beta, bz + beta
+            fx[0] += beta * bv[0]
+            fx[1] += beta * bv[1]
+            fx[2] += beta * bv[2]
+        self._damp = (bx, by, bz)
+        nf[0] = fx[0] - bx * bv[0]
         nf[1] = fx[1] - by * bv[1]
-        nf[2] = fx[2] - b0 * bv[2]
+        nf[2] = fx[2] - bz * bv[2]
         if self.planar:
             nf[2] = fx[2] = 0.0
+        if self.force_trend is not None:
+            self.force_trend.push(fx)
 
     def _runaway_guard(self, bp: list[float], bv: list[float]) -> None:
         """The couplers must never drive the box away: if it moves faster than any hand
@@ -473,16 +521,39 @@ class SiteVE:
         for j in self.peer_ids:
             if self.tick % self.period_ticks[j]:
                 continue
-            out.append((j, self.make_packet(j, now)))
+            pkt = self.make_packet(j, now)
+            if self.deadband is not None and not self._deadband_passes(j, pkt, now):
+                self._seq[j] -= 1      # not sent: the receiver must see no gap
+                continue
+            out.append((j, pkt))
         return out
+
+    def _deadband_passes(self, j: int, p: PeerPacket, now: float) -> bool:
+        """The perceptual deadband's verdict on a due packet (deadband.py)."""
+        uf = self.user_force
+        felt = math.sqrt(uf[0] * uf[0] + uf[1] * uf[1] + uf[2] * uf[2])
+        return self.deadband[j].should_send(now, p.hip_pos, p.hip_vel, p.copy_pos, p.copy_vel,
+                                            p.interaction_force, felt)
 
     def make_packet(self, dest: int, now: float) -> PeerPacket:
         """The packet for ``dest`` from the state and forces of the current tick."""
         pos, vel = self.box_pos, self.box_vel
         predicted = False
         if self.predictive and self.has_box and not self.resync.active:
-            predict(pos, vel, self._f_ex, mass_kg=self.mass, damping_n_s_per_m=self._damp,
-                    horizon_s=self.horizon_s[dest], out_pos=self.sent_pos, out_vel=self.sent_vel)
+            if self.session.force_predictor == "coupled":
+                kc = sum(ln.weight * self.gains[j].copy_stiffness_n_per_m for j, ln in self.links.items())
+                bc = sum(ln.weight * self.gains[j].copy_damping_n_s_per_m for j, ln in self.links.items())
+                predict_coupled(pos, vel, self._f_ex, mass_kg=self.mass, damping_n_s_per_m=self._damp,
+                                coupler_stiffness_n_per_m=kc, coupler_damping_n_s_per_m=bc,
+                                horizon_s=self.horizon_s[dest], out_pos=self.sent_pos,
+                                out_vel=self.sent_vel)
+            elif self.force_trend is None:
+                predict(pos, vel, self._f_ex, mass_kg=self.mass, damping_n_s_per_m=self._damp,
+                        horizon_s=self.horizon_s[dest], out_pos=self.sent_pos, out_vel=self.sent_vel)
+            else:
+                predict_ramp(pos, vel, self._f_ex, self.force_trend.slope(), mass_kg=self.mass,
+                             damping_n_s_per_m=self._damp, horizon_s=self.horizon_s[dest],
+                             out_pos=self.sent_pos, out_vel=self.sent_vel)
             pos, vel, predicted = self.sent_pos, self.sent_vel, True
         else:
             self.sent_pos[:] = pos
@@ -499,6 +570,7 @@ class SiteVE:
             copy_pos=_t(pos), copy_vel=_t(vel),
             interaction_force=_t(self.local_force), contact=self.contact, predicted=predicted,
             user_force=user_force, echo_time_s=echo_t, echo_hold_s=hold,
+            **({"energy": self.passivity.report(dest)} if self.passivity is not None else {}),
         )
 
     def initial_packet(self) -> PeerPacket:
