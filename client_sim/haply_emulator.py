@@ -88,6 +88,7 @@ class BoardStats:
     requests: int = 0                  # torque messages (each answered with a reading)
     replies: int = 0
     bad_bytes: int = 0
+    out_of_reach: int = 0              # ticks the simulated hand was beyond the linkage's reach
     watchdog_zeroed: int = 0
     max_force_n: float = 0.0           # largest end-effector force the torques asked for
     reply_to_torque_s: list[float] = field(default_factory=list)   # reading sent -> next torques
@@ -130,6 +131,7 @@ class HaplyBoardEmulator:
         self.torques_n_m = [0.0, 0.0]           # per arm (θ1, θ2)
         self.force_n: tuple[float, float, float] = (0.0, 0.0, 0.0)   # VE newtons on the hand
         self._buf = bytearray()
+        self._last_th = pantograph_ik(0.0, 0.1, pantograph_d_m)
         self._last_torque_s = -math.inf
         self._last_reply_s: float | None = None
         self._stop = threading.Event()
@@ -176,8 +178,14 @@ class HaplyBoardEmulator:
         return d[0], d[1]
 
     def angles_deg(self) -> tuple[float, float]:
-        """Encoder angles as the board reports them: quantised to whole counts."""
-        th = pantograph_ik(*self.device_xy(), self.d_m)
+        """Encoder angles as the board reports them: quantised to whole counts. A hand
+        pulled beyond the linkage's reach leaves the handle where it last was."""
+        try:
+            th = pantograph_ik(*self.device_xy(), self.d_m)
+        except ValueError:
+            self.stats.out_of_reach += 1
+            th = self._last_th
+        self._last_th = th
         out = []
         w = self.wiring
         for arm in (0, 1):

@@ -23,13 +23,12 @@ FORCEDIMENSION_HOME_M = (0.0, 0.0, 0.0)     # the SDK's origin is the workspace 
 
 def import_dhd() -> Any:
     """``forcedimension_core.dhd``, or one line naming what to install."""
-    try:
-        import forcedimension_core  # noqa: F401
-    except ImportError:
+    import importlib.util
+    if importlib.util.find_spec("forcedimension_core") is None:
         raise MissingDeviceSupport("forcedimension needs the forcedimension-core package: "
                                    "pip install 'cohaptic[forcedimension]'") from None
     try:
-        from forcedimension_core import dhd
+        from forcedimension_core import dhd    # loads libdrd on import
     except (ImportError, OSError, AttributeError) as exc:
         raise MissingDeviceSupport(
             "forcedimension needs the Force Dimension SDK's libdrd (>= 3.16): install the SDK "
