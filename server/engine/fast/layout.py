@@ -1,0 +1,263 @@
+"""One run laid out as flat arrays for the kernel: parameters, commands, packet fates.
+
+Everything is read from a freshly built reference :class:`Simulator` (its sites, links,
+hands and channels), so both engines start from one object graph and one Session. What
+does not depend on the state is computed here, once, in order: the simulated people's
+commands (scenarios.py's minimum-jerk keyframes, vectorised over ticks with numpy in the
+reference's operation order) and every packet's fate (the reference's own seeded
+:class:`Channel` objects, called in send order: loss, jitter, duplicates; thesis 9.2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import defaults as D
+from ..metrics import WORKSPACE_LIMIT_M
+from ..peer import _STALE_RESET_PACKETS
+from ..scenarios import Keyframes, ScriptedBehaviour
+from ..simulator import Simulator
+from . import kernel as K
+
+__all__ = ["Params", "Schedule", "params_of", "commands_of", "schedule_of"]
+
+
+@dataclass
+class Params:
+    """The state-independent parameters of one session's sites and links."""
+
+    glob: np.ndarray
+    site_f: np.ndarray
+    npeer: np.ndarray
+    link_f: np.ndarray
+    link_i: np.ndarray
+    seeds: np.ndarray
+    streams: list[tuple[int, int]]      # (sender id, receiver id) per stream, -1 if unused
+
+
+@dataclass
+class Schedule:
+    """Every packet's deliveries, per stream, in the reference heap's order."""
+
+    ev_off: np.ndarray
+    ev_tick: np.ndarray
+    ev_seq: np.ndarray
+    ring_slots: int
+    send_ticks: list[np.ndarray]        # per stream
+    dropped: list[np.ndarray]           # per stream, per send: bool
+    duplicated: list[np.ndarray]
+
+
+def params_of(sim: Simulator) -> Params:
+    """Read every constant of ``sim`` into the kernel's arrays."""
+    session = sim.session
+    ids = list(session.site_ids)
+    index = {sid: n for n, sid in enumerate(ids)}
+    S = len(ids)
+    P = max(1, max(len(sim.sites[i].peer_ids) for i in ids))
+    first = sim.sites[ids[0]]
+    kfbs = {(s.kfb if s.use_fb else 1.0) for s in sim.sites.values()}
+    kffs = {s.kff for s in sim.sites.values()}
+    if len(kfbs) != 1 or len(kffs) != 1:
+        raise ValueError("the fast engine needs one kfb and one kff for all sites")
+    g = np.zeros(K.N_G)
+    g[K.G_DT] = sim.dt
+    g[K.G_MASS] = first.mass
+    g[K.G_HX], g[K.G_HY], g[K.G_HZ] = first.half
+    g[K.G_BOX_B] = first.box_damping
+    g[K.G_WALL_Y] = first.wall.surface_y_m
+    g[K.G_WALL_K] = first.wall.stiffness_n_per_m
+    g[K.G_WALL_B] = first.wall.damping_n_s_per_m
+    g[K.G_KFB] = kfbs.pop()
+    g[K.G_KFF] = kffs.pop()
+    g[K.G_PUSH] = 1.0 if first.push else 0.0
+    g[K.G_PREDICTIVE] = 1.0 if first.predictive else 0.0
+    g[K.G_PLANAR] = 1.0 if first.planar else 0.0
+    g[K.G_NC] = first._impulse.samples
+    g[K.G_RUN_SPEED] = D.RUNAWAY_SPEED_M_PER_S
+    g[K.G_RUN_RADIUS] = D.RUNAWAY_RADIUS_M
+    g[K.G_X0], g[K.G_Y0], g[K.G_Z0] = first._start
+    g[K.G_WORKSPACE] = 10 * WORKSPACE_LIMIT_M
+    lim = first.limits
+    if any(sim.sites[i].limits != lim for i in ids):
+        raise ValueError("the fast engine needs one set of limits for all sites")
+    g[K.G_VMAX] = lim.max_speed_m_per_s
+    g[K.G_FMAX] = lim.max_force_n
+    g[K.G_LO:K.G_LO + 3] = lim.workspace_min_m
+    g[K.G_HI:K.G_HI + 3] = lim.workspace_max_m
+    g[K.G_STALE_RESET] = _STALE_RESET_PACKETS
+    g[K.G_SPLIT_AFTER] = D.SPLIT_AFTER_S
+    site_f = np.zeros((S, K.N_SF))
+    npeer = np.zeros(S, dtype=np.int64)
+    link_f = np.zeros((S, P, K.N_LF))
+    link_i = np.zeros((S, P, K.N_LI), dtype=np.int64)
+    seeds = np.zeros((S, K.N_P))
+    streams: list[tuple[int, int]] = [(-1, -1)] * (S * P)
+    for s, i in enumerate(ids):
+        site, hand = sim.sites[i], sim.hands[i]
+        if site._impulse.period_s != sim.dt or site.mass != first.mass:
+            raise ValueError("the fast engine needs one control period and box mass")
+        row = site_f[s]
+        row[K.SF_HAS_BOX] = 1.0 if site.has_box else 0.0
+        row[K.SF_IS_HUB] = 1.0 if site.is_hub else 0.0
+        row[K.SF_KII] = site.config.local_stiffness_n_per_m
+        row[K.SF_BII] = site.config.local_damping_n_s_per_m
+        row[K.SF_HAND_MASS] = hand.mass_kg
+        row[K.SF_ARM_K] = hand.stiffness_n_per_m
+        row[K.SF_ARM_B] = hand.damping_n_s_per_m
+        row[K.SF_FMAX] = site.config.max_force_n
+        row[K.SF_IMP_MASS] = site._impulse.mass_kg
+        row[K.SF_OFF:K.SF_OFF + 3] = site._offset[i]
+        init = site.initial_packet()
+        seeds[s, K.P_HIP:K.P_HIP + 3] = init.hip_pos
+        seeds[s, K.P_HIPV:K.P_HIPV + 3] = init.hip_vel
+        seeds[s, K.P_COPY:K.P_COPY + 3] = init.copy_pos
+        seeds[s, K.P_COPYV:K.P_COPYV + 3] = init.copy_vel
+        seeds[s, K.P_IF:K.P_IF + 3] = init.interaction_force
+        seeds[s, K.P_UF:K.P_UF + 3] = init.user_force
+        seeds[s, K.P_CONTACT] = 1.0 if init.contact else 0.0
+        npeer[s] = len(site.peer_ids)
+        for p, j in enumerate(site.peer_ids):
+            link, gains = site.links[j], site.gains[j]
+            lf = link_f[s, p]
+            lf[K.LF_PERIOD_S] = link.packet_period_s
+            lf[K.LF_HORIZON_S] = site.horizon_s[j]
+            lf[K.LF_KU] = gains.user_stiffness_n_per_m
+            lf[K.LF_BU] = gains.user_damping_n_s_per_m
+            lf[K.LF_KO] = gains.copy_stiffness_n_per_m
+            lf[K.LF_BO] = gains.copy_damping_n_s_per_m
+            lf[K.LF_MAX_EXTRAP] = link.max_extrapolation_s
+            lf[K.LF_SILENT] = link.silent_after_s
+            lf[K.LF_FADE] = link.fade_s
+            lf[K.LF_GUARD_M] = link.guard_m
+            lf[K.LF_GUARD_HOLD] = link.guard_hold_s
+            lf[K.LF_GUARD_FADE] = link.guard_fade_s
+            lf[K.LF_ENGAGE] = link.engage_limit_m
+            li = link_i[s, p]
+            li[K.LI_PEER] = index[j]
+            li[K.LI_PERIOD_TICKS] = site.period_ticks[j]
+            li[K.LI_OUT_STREAM] = s * P + p
+            streams[s * P + p] = (i, j)
+    for s, i in enumerate(ids):                 # where each receiver's packets come from
+        for p, j in enumerate(sim.sites[i].peer_ids):
+            back = sim.sites[j].peer_ids.index(i)
+            link_i[s, p, K.LI_IN_STREAM] = index[j] * P + back
+    return Params(g, site_f, npeer, link_f, link_i, seeds, streams)
+
+
+def _keyframes(kf: Keyframes, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`Keyframes.at` for every element of ``t``, in its operation order."""
+    ts, vs = np.asarray(kf.times_s), np.asarray(kf.values)
+    if len(ts) == 1:
+        return np.full_like(t, vs[0]), np.zeros_like(t)
+    if kf.period_s:
+        t = np.fmod(t, kf.period_s)
+    value = np.where(t <= ts[0], vs[0], vs[-1]).astype(float)
+    rate = np.zeros_like(t)
+    inside = (t > ts[0]) & (t < ts[-1])
+    ti = t[inside]
+    k = np.searchsorted(ts, ti, side="right")
+    t_a, v_a = ts[k - 1], vs[k - 1]
+    dv = vs[k] - v_a
+    span = ts[k] - t_a
+    tau = (ti - t_a) / span
+    tau_c = np.clip(tau, 0.0, 1.0)
+    t2 = tau_c * tau_c
+    s = np.where(tau <= 0.0, 0.0, np.where(tau >= 1.0, 1.0, t2 * tau_c * (10.0 - 15.0 * tau_c + 6.0 * t2)))
+    ds = np.where((tau <= 0.0) | (tau >= 1.0), 0.0, 30.0 * t2 * (1.0 - 2.0 * tau_c + t2))
+    flat = dv == 0.0
+    value[inside] = np.where(flat, v_a, v_a + s * dv)
+    rate[inside] = np.where(flat, 0.0, ds * dv / span)
+    return value, rate
+
+
+def _scripted(b: ScriptedBehaviour, t: np.ndarray, out: np.ndarray) -> None:
+    """:meth:`ScriptedBehaviour.command` for every element of ``t`` into out[:, 0:9]."""
+    d, dd = _keyframes(b.box_path, t)
+    push, _ = _keyframes(b.push_n, t)
+    s, ds = _keyframes(b.standoff_m, t)
+    n, c, x0 = b.contact.normal, b.contact.offset_m, b.start_m
+    for a in range(3):
+        out[:, a] = x0[a] + c[a] - n[a] * s
+        out[:, 3 + a] = -n[a] * ds
+        out[:, 6 + a] = n[a] * push
+    out[:, b.axis] += d
+    out[:, 3 + b.axis] += dd
+
+
+def commands_of(sim: Simulator, n_ticks: int) -> np.ndarray:
+    """cmd[k, s] = the command hand s steps under at tick k: its start at k = 0, then the
+    person's command at (k − 1)·Tc (the simulator's one-tick lag, eq A.6–A.7)."""
+    ids = list(sim.session.site_ids)
+    cmd = np.zeros((max(n_ticks, 1), len(ids), 9))
+    t = np.arange(max(n_ticks - 1, 0), dtype=float) * sim.dt
+    for s, i in enumerate(ids):
+        start = sim._prev_cmd[i]
+        cmd[0, s, 0:3] = start.intent_position_m
+        cmd[0, s, 3:6] = start.intent_velocity_m_per_s
+        cmd[0, s, 6:9] = start.exogenous_force_n
+        if n_ticks <= 1:
+            continue
+        b = sim.behaviours[i]
+        if type(b) is ScriptedBehaviour:
+            _scripted(b, t, cmd[1:, s])
+        else:                                    # any other plan: ask it, tick by tick
+            for k, tk in enumerate(t):
+                c = b.command(float(tk))
+                cmd[k + 1, s, 0:3] = c.intent_position_m
+                cmd[k + 1, s, 3:6] = c.intent_velocity_m_per_s
+                cmd[k + 1, s, 6:9] = c.exogenous_force_n
+    return cmd
+
+
+def schedule_of(sim: Simulator, params: Params, n_ticks: int) -> Schedule:
+    """Every packet's arrival ticks, drawn by the reference's channels in send order."""
+    P = params.link_f.shape[1]
+    ticks_all, seqs_all, offs = [], [], [0]
+    send_ticks, dropped, duplicated = [], [], []
+    ring = 2
+    for st, (i, j) in enumerate(params.streams):
+        if i < 0:
+            empty = np.zeros(0, dtype=np.int64)
+            ticks_all.append(empty), seqs_all.append(empty), offs.append(offs[-1])
+            send_ticks.append(empty), dropped.append(np.zeros(0, bool)), duplicated.append(np.zeros(0, bool))
+            continue
+        period = int(params.link_i[st // P, st % P, K.LI_PERIOD_TICKS])
+        sends = np.arange(0, n_ticks, period, dtype=np.int64)
+        seq = np.arange(1, len(sends) + 1, dtype=np.int64)
+        ch = sim.channels[(i, j)]
+        cfg = ch.config
+        if cfg.jitter_s <= 0.0 and cfg.loss <= 0.0 and cfg.duplicate <= 0.0:
+            arr, aseq = sends + max(1, ch.base_ticks), seq       # no draw at all
+            drop = dup = np.zeros(len(sends), bool)
+        else:
+            arr_l, seq_l = [], []
+            drop = np.zeros(len(sends), bool)
+            dup = np.zeros(len(sends), bool)
+            transmit = ch.transmit
+            for m, k in enumerate(sends.tolist()):
+                got = transmit(k)
+                if not got:
+                    drop[m] = True
+                elif len(got) == 2:
+                    dup[m] = True
+                for a in got:
+                    arr_l.append(a)
+                    seq_l.append(m + 1)
+            arr = np.asarray(arr_l, dtype=np.int64)
+            aseq = np.asarray(seq_l, dtype=np.int64)
+            order = np.lexsort((np.arange(len(arr)), arr))     # (arrival, push order)
+            arr, aseq = arr[order], aseq[order]
+        keep = arr < n_ticks
+        arr, aseq = arr[keep], aseq[keep]
+        if len(arr):                       # packets sent before the read that still fly
+            written = -(-arr // period)    # sends at ticks < arrival: ceil(arrival / period)
+            ring = max(ring, int((written - aseq).max()) + 2)
+        ticks_all.append(arr), seqs_all.append(aseq), offs.append(offs[-1] + len(arr))
+        send_ticks.append(sends), dropped.append(drop), duplicated.append(dup)
+    return Schedule(np.asarray(offs, dtype=np.int64),
+                    np.concatenate(ticks_all).astype(np.int64),
+                    np.concatenate(seqs_all).astype(np.int64), ring,
+                    send_ticks, dropped, duplicated)

@@ -1,0 +1,151 @@
+"""The fast engine against the reference engine: whole traces, tick by tick, to 1e-9.
+
+Every scheme, scenario and interaction mode, both user models, impaired channels (jitter,
+bursty loss, duplicates), the sync guard tripping, implausible packets refused, eight
+sites; and the cases the fast kernel does not model (re-synchronisation, beyond-thesis
+options) must come back from the reference engine, equal, with a note. Runs are short
+(1.5-3 s simulated) so that the reference side stays within seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cohaptic.engine import load_session
+from cohaptic.engine.fast import run_batch, run_scenario
+from cohaptic.engine.fast.meshes import mesh_session
+from cohaptic.engine.scenarios import face_contact, make_behaviours
+from cohaptic.engine.session import SCHEMES, Session
+from cohaptic.engine.simulator import Simulator
+from cohaptic.engine.simulator import run_scenario as reference_run
+
+SCENARIO_S = {"push-together": 2.0, "push-to-wall": 3.0, "single-push": 2.2, "hands-off": 1.5}
+TOL = 1e-9
+
+
+def reference(session: Session, scenario: str, duration_s: float, *, seed: int = 0,
+              users: str = "impedance") -> Simulator:
+    """The reference simulator, run as run_scenario runs it, kept for its internals."""
+    sim = Simulator(session, make_behaviours(scenario, session), user_model=users, seed=seed,
+                    grasp_offsets={i: face_contact(session, i).offset_m for i in session.site_ids})
+    sim.run(duration_s)
+    return sim
+
+
+def assert_same(session: Session, scenario: str, duration_s: float, *, seed: int = 0,
+                users: str = "impedance", expect_fast: bool = True) -> tuple:
+    fast, note = run_scenario(session, scenario, duration_s=duration_s, seed=seed, user_model=users)
+    ref = reference_run(session, scenario, duration_s=duration_s, seed=seed, user_model=users)
+    if expect_fast:
+        assert note == "", note
+    a, b = fast.trace.table, ref.trace.table
+    assert fast.trace.columns == ref.trace.columns
+    assert a.shape == b.shape and a.shape[0] > 0
+    bad = np.abs(a - b) > TOL
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        pytest.fail(f"first difference at row {row} ({ref.trace.columns[col]}): "
+                    f"fast {a[row, col]!r}, reference {b[row, col]!r}")
+    fs, rs = fast.summary(), ref.summary()
+    for key in ("rms_discrepancy_m", "peak_discrepancy_m", "final_discrepancy_m", "rms_user_force_n"):
+        assert fs[key] == pytest.approx(rs[key], abs=TOL), key
+    for key in ("stable", "stability_reason", "sim_seconds", "channels", "guard_trips"):
+        assert fs[key] == rs[key], key
+    return fast, note
+
+
+@pytest.mark.parametrize("interaction", ["push", "grasp"])
+@pytest.mark.parametrize("scheme", SCHEMES)
+@pytest.mark.parametrize("scenario", list(SCENARIO_S))
+def test_three_sites_agree_tick_by_tick_for_every_scheme_scenario_and_interaction(
+        scheme, scenario, interaction):
+    session = load_session("three-user").with_scheme(scheme).replace(interaction=interaction)
+    assert_same(session, scenario, SCENARIO_S[scenario])
+
+
+@pytest.mark.parametrize("preset", ["two-user-no-prediction", "two-user-prediction",
+                                    "two-user-ff-prediction"])
+@pytest.mark.parametrize("scenario", ["push-together", "push-to-wall"])
+def test_two_user_presets_agree(preset, scenario):
+    assert_same(load_session(preset), scenario, SCENARIO_S[scenario])
+
+
+def test_linear_users_agree():
+    assert_same(load_session("three-user"), "push-together", 2.0, users="linear")
+
+
+@pytest.mark.parametrize("seed", [1, 7])
+def test_jitter_bursty_loss_and_duplicates_agree_seed_by_seed(seed):
+    session = load_session("three-user").with_channel(
+        jitter_s=0.012, loss=0.08, loss_model="gilbert", mean_burst_packets=4.0, duplicate=0.05)
+    fast, _ = assert_same(session, "push-together", 2.5, seed=seed)
+    ch = fast.channel_stats
+    assert sum(c["dropped"] for c in ch.values()) > 0
+    assert sum(c["duplicated"] for c in ch.values()) > 0
+
+
+def test_bernoulli_loss_and_jitter_reorder_packets_and_agree():
+    session = load_session("two-user-ff-prediction").with_channel(jitter_s=0.02, loss=0.1)
+    assert_same(session, "push-to-wall", 3.0, seed=3)
+
+
+def test_sync_guard_trips_and_refused_packets_agree():
+    # Grasp under centralized: the hub couples delayed hands bilaterally; the couplers
+    # diverge, the guard trips and the copies' packets leave the plausible ranges.
+    session = load_session("three-user").with_scheme("centralized").replace(interaction="grasp")
+    sim = reference(session, "push-together", 3.0)
+    assert sum(ln.guard_trips for s in sim.sites.values() for ln in s.links.values()) > 0
+    assert sum(s.range_rejections for s in sim.sites.values()) > 0
+    fast, _ = assert_same(session, "push-together", 3.0)
+    assert sum(fast.guard_trips.values()) > 0
+
+
+def test_eight_sites_agree():
+    assert_same(mesh_session(8), "push-together", 1.5)
+
+
+def test_a_recovery_goes_to_the_reference_engine_with_a_note():
+    # Pure-mass users do not follow the plan: the pushed box leaves the workspace and
+    # the reference re-synchronises it (recovery.py), which the kernel does not model.
+    session = load_session("two-user-no-prediction")
+    sim = reference(session, "single-push", 6.0, users="linear")
+    assert sum(s.recoveries for s in sim.sites.values()) > 0
+    _, note = assert_same(session, "single-push", 6.0, users="linear", expect_fast=False)
+    assert "re-synchronises" in note and "reference" in note
+
+
+def test_an_option_the_kernel_lacks_falls_back_with_a_note():
+    session = load_session("two-user-ff-prediction")
+    if not hasattr(session, "passivity"):
+        pytest.skip("this tree has no passivity option")
+    on = session.replace(passivity=dataclasses.replace(session.passivity, enabled=True))
+    fast, note = run_scenario(on, "push-together", duration_s=1.0)
+    assert "passivity" in note
+    ref = reference_run(on, "push-together", duration_s=1.0)
+    np.testing.assert_array_equal(fast.trace.table, ref.trace.table)
+    # switched off, it is the thesis's scheme and the kernel runs it
+    _, note = run_scenario(session.replace(passivity=dataclasses.replace(session.passivity)),
+                           "push-together", duration_s=0.2)
+    assert note == ""
+
+
+def test_batch_run_r_is_the_single_run_with_seed_s_plus_r():
+    session = load_session("three-user").with_channel(jitter_s=0.01, loss=0.05)
+    runs, note = run_batch(session, "push-together", seeds=[5, 6, 7], duration_s=1.5)
+    assert note == ""
+    tables = [r.trace.table for r in runs]
+    assert not np.array_equal(tables[0], tables[1])          # jitter and loss drawn per run
+    ref = reference_run(session, "push-together", duration_s=1.5, seed=6)
+    np.testing.assert_allclose(tables[1], ref.trace.table, rtol=0, atol=TOL)
+    assert runs[1].channel_stats == ref.channel_stats
+
+
+def test_unknown_engine_and_scenario_are_errors():
+    session = load_session("three-user")
+    with pytest.raises(ValueError, match="engine"):
+        run_scenario(session, "push-together", engine="warp")
+    with pytest.raises(ValueError, match="scenario"):
+        run_scenario(session, "no-such-thing")
