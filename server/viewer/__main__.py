@@ -41,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     viewer = SiteViewer(runtime, host=args.host, port=args.port or 8080 + args.site)
     runtime.start()
     viewer.start()
-    print(f"viewer of site {args.site} ({args.scenario}, {session.name}): {viewer.url}", flush=True)
+    print(f"viewer of site {args.site} ({args.scenario}, {session.name}): {viewer.url}   "
+          f"(read-only until unlocked with the viewer key {viewer.key})", flush=True)
     try:
         end = time.monotonic() + args.seconds if args.seconds > 0 else float("inf")
         while time.monotonic() < end:

@@ -1,7 +1,8 @@
 """The viewer's control panel: scheme and gains, links, live plots, recording, cameras.
 
 * **Session**: the scheme selector and this site's gain sliders (k_ii, b_ii, and per peer
-  k_ij, b_ij, ko_ij, bo_ij: Ch 3.3, eq 5.6). A change goes through
+  k_ij, b_ij, ko_ij, bo_ij: Ch 3.3, eq 5.6), one set per browser tab, locked until that
+  tab is unlocked (:mod:`~cohaptic.viewer.client_controls`). A change goes through
   :class:`~cohaptic.viewer.session_changes.SessionChanges`, the same validated path as
   ``PUT /api/session/…``: an unstable set of gains is refused with its spectral radius,
   and the refusal is shown here.
@@ -15,6 +16,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any, Callable
 
@@ -24,6 +26,8 @@ import viser.uplot as uplot
 
 from ..engine.session import SCHEMES, Session
 from ..engine.site import SiteSnapshot
+from .access import ViewerAccess
+from .client_controls import ClientControls
 from .history import SnapshotHistory
 from .palette import site_css
 from .session_changes import GAIN_FIELDS, LOCAL_FIELDS, SessionChanges
@@ -89,59 +93,85 @@ def camera_pose(preset: str, snap: SiteSnapshot | None) -> tuple[Vec3, Vec3]:
 
 
 class ControlPanel:
-    """All GUI elements of one site's viewer (shared by every connected browser)."""
+    """The viewer's panel: shared read-outs (session, links, plots, cameras) for every
+    browser, and one :class:`~cohaptic.viewer.client_controls.ClientControls` per
+    connected client for everything that changes the session, locked until unlocked."""
 
     def __init__(self, server: viser.ViserServer, runtime: Any, changes: SessionChanges,
                  *, status: Callable[[], list[dict[str, Any]]],
                  on_show_predicted: Callable[[bool], None],
-                 on_release_hand: Callable[[], None], history_samples: int = 300) -> None:
+                 on_release_hand: Callable[[], None], access: ViewerAccess | None = None,
+                 on_unlock: Callable[[viser.ClientHandle], None] | None = None,
+                 history_samples: int = 300) -> None:
         self.server = server
         self.gui = server.gui
         self.runtime = runtime
         self.changes = changes
         self.status = status
+        self.access = access if access is not None else ViewerAccess(None)
         self.site_id = runtime.site_id
         session: Session = runtime.session
         self.peer_ids = tuple(session.peers(self.site_id))
+        self.schemes = SCHEMES
+        self.slider_labels = self._slider_labels()
         self.history = SnapshotHistory(self.peer_ids, history_samples)
         self._latest: SiteSnapshot | None = None
         self._recording_path: str | None = None
-        self._syncing = False
+        self.recording_default = (f"out/recording-site{self.site_id}-"
+                                  f"{time.strftime('%Y%m%d-%H%M%S')}.csv")
+        self._on_release_hand = on_release_hand
+        self._on_unlock = on_unlock or (lambda client: None)
+        self.clients: dict[int, ClientControls] = {}
+        self._clients_lock = threading.Lock()
         self._build_session(session, on_show_predicted)
         self._build_links()
         self._build_plots()
         self._build_recording()
-        self._build_camera(on_release_hand)
+        self._build_camera()
+
+    # ------------------------------------------------------------------ clients
+    def add_client(self, client: viser.ClientHandle) -> ClientControls | None:
+        """Build ``client``'s own (locked) controls into the shared folders (None if it
+        went away meanwhile: its handles are removed under our feet)."""
+        if self.access.is_blocked(client.client_id):
+            return None                   # closed for its Origin
+        with self._clients_lock:          # a folder is one ``with`` context at a time
+            try:
+                controls = ClientControls(client, self, self.access, on_unlock=self._on_unlock,
+                                          on_release_hand=self._on_release_hand)
+            except RuntimeError:          # "... on a removed handle": the client left
+                return None
+            self.clients[client.client_id] = controls
+        return controls
+
+    def remove_client(self, client_id: int) -> None:
+        with self._clients_lock:
+            self.clients.pop(client_id, None)
+        self.access.lock(client_id)
+
+    def _client_controls(self) -> list[ClientControls]:
+        with self._clients_lock:
+            return list(self.clients.values())
 
     # ------------------------------------------------------------------ session
+    def _slider_labels(self) -> dict[tuple[int, str], str]:
+        me = self.site_id
+        labels = {(me, fld): label.format(i=me) for fld, (label, _) in LOCAL_FIELDS.items()}
+        for j in self.peer_ids:
+            for fld, (label, _) in GAIN_FIELDS.items():
+                labels[(j, fld)] = label.format(i=me, j=j)
+        return labels
+
     def _build_session(self, session: Session, on_show_predicted: Callable[[bool], None]) -> None:
         g = self.gui
-        with g.add_folder("Session"):
-            self.session_md = g.add_markdown(self._session_text(session))
-            self.scheme = g.add_dropdown("Scheme", SCHEMES, initial_value=session.scheme)
-            self.scheme.on_update(self._on_scheme)
+        self.session_folder = g.add_folder("Session", order=0.0)
+        with self.session_folder:
+            self.session_md = g.add_markdown(self._session_text(session), order=1.0)
+            self.order_after_session_md = 2.0          # the clients' scheme and gains
             self.show_predicted = g.add_checkbox("Show transmitted copy",
-                                                 initial_value=session.uses_prediction)
+                                                 initial_value=session.uses_prediction, order=4.0)
             self.show_predicted.on_update(lambda e: on_show_predicted(e.target.value))
-            self.sliders: dict[tuple[int, str], viser.GuiSliderHandle] = {}
-            with g.add_folder("Gains", expand_by_default=False):
-                me = self.site_id
-                for fld, (label, _) in LOCAL_FIELDS.items():
-                    self._add_slider(me, fld, label.format(i=me), self.changes.value(session, me, fld))
-                for j in self.peer_ids:
-                    for fld, (label, _) in GAIN_FIELDS.items():
-                        self._add_slider(j, fld, label.format(i=self.site_id, j=j),
-                                         self.changes.value(session, j, fld))
-                self.force_gains = g.add_checkbox("Allow unstable (force)", initial_value=False)
-                self.apply_button = g.add_button("Apply gains")
-                self.apply_button.on_click(lambda e: self.apply_gains(e.client))
-            self.refusal = g.add_markdown("")
-
-    def _add_slider(self, peer: int, fld: str, label: str, value: float) -> None:
-        top = max(10.0, 3.0 * value)
-        step = 0.1 if top <= 100 else 1.0
-        self.sliders[(peer, fld)] = self.gui.add_slider(label, min=0.0, max=float(round(top)),
-                                                        step=step, initial_value=float(value))
+            self.refusal = g.add_markdown("", order=5.0)
 
     def _session_text(self, s: Session) -> str:
         sites = ", ".join(c.label + (" (here)" if c.site_id == self.site_id else "")
@@ -156,21 +186,19 @@ class ControlPanel:
             client.add_notification("Session" if ok else "Refused", message,
                                     color="green" if ok else "red", auto_close_seconds=6.0)
 
-    def _on_scheme(self, event: viser.GuiEvent) -> None:
-        if not self._syncing:
-            self.choose_scheme(event.target.value, event.client)
-
     def choose_scheme(self, scheme: str, client: viser.ClientHandle | None = None) -> bool:
-        """Ask for ``scheme`` through the validated path; the panel shows the outcome."""
+        """Ask for ``scheme`` through the validated path; the panel shows the outcome.
+        Callers from the GUI have checked the client's lock (``ClientControls``)."""
         ok, message = self.changes.set_scheme(scheme)
         self._show(ok, message, client)
         self.sync_session(self.runtime.session)
         return ok
 
-    def apply_gains(self, client: viser.ClientHandle | None = None) -> bool:
-        """Send the sliders' values through the validated path (the "Apply gains" button)."""
-        values = {key: float(h.value) for key, h in self.sliders.items()}
-        ok, message = self.changes.set_gains(values, force=bool(self.force_gains.value))
+    def apply_gains(self, values: dict[tuple[int, str], float], *, force: bool = False,
+                    client: viser.ClientHandle | None = None) -> bool:
+        """Send slider values ``{(peer, field): value}`` through the validated path (the
+        "Apply gains" button of an unlocked client)."""
+        ok, message = self.changes.set_gains(values, force=force)
         self._show(ok, message, client)
         if ok:
             self.sync_session(self.runtime.session)
@@ -178,22 +206,16 @@ class ControlPanel:
 
     def sync_session(self, session: Session) -> None:
         """Show ``session`` (after a change here, at a peer, or through the API)."""
-        self._syncing = True
-        try:
-            self.session_md.content = self._session_text(session)
-            if self.scheme.value != session.scheme:
-                self.scheme.value = session.scheme
-            for (peer, fld), h in self.sliders.items():
-                v = self.changes.value(session, peer, fld)
-                if v > h.max:
-                    h.max = float(round(3.0 * v))
-                h.value = float(v)
-        finally:
-            self._syncing = False
+        self.session_md.content = self._session_text(session)
+        for controls in self._client_controls():
+            try:
+                controls.sync(session)
+            except RuntimeError:          # that client left while we drew it
+                self.remove_client(controls.client_id)
 
     # ------------------------------------------------------------------ links
     def _build_links(self) -> None:
-        with self.gui.add_folder("Links"):
+        with self.gui.add_folder("Links", order=2.0):
             self.links_md = self.gui.add_markdown("_waiting for the loop_")
 
     def refresh_links(self) -> None:
@@ -214,7 +236,7 @@ class ControlPanel:
         g, me = self.gui, self.site_id
         empty = np.zeros(0)
         scales = {"x": uplot.Scale(time=False, auto=True)}
-        with g.add_folder("Plots"):
+        with g.add_folder("Plots", order=3.0):
             pos = [(f"copy {me} (local)", site_css(me))] + [
                 (f"copy {j} (received)", site_css(j)) for j in self.peer_ids]
             self.plot_pos = g.add_uplot((empty,) * (1 + len(pos)), self._series(pos),
@@ -247,39 +269,39 @@ class ControlPanel:
 
     # ------------------------------------------------------------------ recording
     def _build_recording(self) -> None:
-        g = self.gui
-        with g.add_folder("Recording", expand_by_default=False):
-            default = f"out/recording-site{self.site_id}-{time.strftime('%Y%m%d-%H%M%S')}.csv"
-            self.rec_path = g.add_text("File", initial_value=default)
-            self.rec_button = g.add_button("Start recording")
-            self.rec_button.on_click(lambda _: self._on_record())
-            self.rec_md = g.add_markdown("")
+        self.recording_folder = self.gui.add_folder("Recording", expand_by_default=False,
+                                                    order=3.5)
+        with self.recording_folder:
+            self.rec_md = self.gui.add_markdown("", order=1.0)
 
-    def _on_record(self) -> None:
+    def recording_label(self) -> str:
+        return "Start recording" if self._recording_path is None else "Stop recording"
+
+    def toggle_recording(self, path: str) -> None:
+        """Start a recording to ``path``, or stop the one running (an unlocked client's
+        button); the outcome is shown to everyone."""
         try:
             if self._recording_path is None:
-                path = self.rec_path.value.strip()
+                path = path.strip()
                 self.runtime.recording_start(path)
                 self._recording_path = path
-                self.rec_button.label = "Stop recording"
                 self.rec_md.content = f"recording to `{path}`"
             else:
                 result = self.runtime.recording_stop()
                 self.rec_md.content = f"saved `{self._recording_path}`: " + ", ".join(
                     f"{k} = {v}" for k, v in (result or {}).items())
                 self._recording_path = None
-                self.rec_button.label = "Start recording"
         except Exception as exc:    # a bad path or a full disk: tell the user
             self.rec_md.content = f"**recording failed:** {exc}"
+        self.sync_session(self.runtime.session)
 
     # ------------------------------------------------------------------ camera
-    def _build_camera(self, on_release_hand: Callable[[], None]) -> None:
+    def _build_camera(self) -> None:
         g = self.gui
-        with g.add_folder("View"):
-            buttons = g.add_button_group("Camera", ("top", "side", "user"))
+        self.view_folder = g.add_folder("View", order=5.0)
+        with self.view_folder:
+            buttons = g.add_button_group("Camera", ("top", "side", "user"), order=-5.0)
             buttons.on_click(self._on_camera)
-            release = g.add_button("Release browser hand")
-            release.on_click(lambda _: on_release_hand())
 
     def _on_camera(self, event: viser.GuiEvent) -> None:
         client = event.client

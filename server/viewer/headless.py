@@ -11,7 +11,8 @@ from __future__ import annotations
 import asyncio
 import threading
 
-__all__ = ["CHROMIUM", "CHROMIUM_ARGS", "launch_options", "raw_viewer_client", "RawViewerClients"]
+__all__ = ["CHROMIUM", "CHROMIUM_ARGS", "launch_options", "raw_viewer_client", "RawViewerClients",
+           "RawGuiClient", "decode_viser_frame"]
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ("--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -80,3 +81,117 @@ class RawViewerClients:
             self._loop.call_soon_threadsafe(self._loop.stop)
             self._thread.join(timeout=5.0)
             self._loop.close()
+
+
+def decode_viser_frame(raw: bytes) -> list[dict]:
+    """The messages of one server→client websocket frame (viser's wire format: two
+    little-endian sizes, a zstd-compressed msgpack body, then raw binary buffers)."""
+    import msgspec
+    import zstandard
+
+    size = int.from_bytes(raw[0:8], "little")
+    csize = int.from_bytes(raw[8:16], "little")
+    body = zstandard.ZstdDecompressor().decompress(raw[16:16 + csize], max_output_size=size)
+    return list(msgspec.msgpack.decode(body).get("messages", ()))
+
+
+class RawGuiClient:
+    """A viewer client that reads the GUI it is sent and sends GUI events back, the way
+    the page does (or a hostile page could): for the viewer-lock tests.
+
+    ``async with RawGuiClient(port) as c: uuid = await c.element("Scheme");
+    await c.update(uuid, value="distributed")``.
+    """
+
+    def __init__(self, port: int, *, host: str = "127.0.0.1", origin: str | None = None) -> None:
+        self.url = f"ws://{host}:{port}"
+        self.origin = origin
+        self.elements: dict[str, dict] = {}       # uuid -> the GUI creation message
+        self.values: dict[str, object] = {}       # uuid -> latest value / props sent
+        self.props: dict[str, dict] = {}
+        self.notifications: list[dict] = []
+        self.closed: tuple[int | None, str] | None = None
+        self._ws = None
+        self._reader: asyncio.Task | None = None
+
+    async def __aenter__(self) -> "RawGuiClient":
+        import msgspec
+        import viser
+        import websockets
+        from viser import _messages
+
+        kw = {"origin": self.origin} if self.origin is not None else {}
+        self._ws = await websockets.connect(self.url, max_size=None, compression=None,
+                                            subprotocols=[f"viser-v{viser.__version__}"], **kw)
+        camera = _messages.ViewerCameraMessage(
+            wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.2, 0.2, 0.2), fov=0.87, near=0.01,
+            far=100.0, image_height=520, image_width=800, look_at=(0.0, 0.0, 0.0),
+            up_direction=(0.0, 0.0, 1.0))
+        self._reader = asyncio.create_task(self._read())
+        try:
+            await self._ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+        except websockets.ConnectionClosed:
+            await asyncio.wait_for(self._reader, 5.0)    # closed by the server: say why
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self._reader is not None:
+            self._reader.cancel()
+        if self._ws is not None:
+            await self._ws.close()
+
+    async def _read(self) -> None:
+        import websockets
+
+        try:
+            async for raw in self._ws:
+                if isinstance(raw, bytes):
+                    for m in decode_viser_frame(raw):
+                        self._take(m)
+        except websockets.ConnectionClosed:
+            pass
+        self.closed = (self._ws.close_code, self._ws.close_reason or "")
+
+    def _take(self, m: dict) -> None:
+        kind = m.get("type", "")
+        if kind.startswith("Gui") and "uuid" in m and isinstance(m.get("props"), dict):
+            self.elements[m["uuid"]] = m
+            self.props[m["uuid"]] = dict(m["props"])
+            if "value" in m:
+                self.values[m["uuid"]] = m["value"]
+        elif kind == "GuiUpdateMessage":
+            ups = m.get("updates", {})
+            if "value" in ups:
+                self.values[m["uuid"]] = ups["value"]
+            self.props.setdefault(m["uuid"], {}).update({k: v for k, v in ups.items()
+                                                         if k != "value"})
+        elif kind == "GuiRemoveMessage":
+            self.elements.pop(m.get("uuid"), None)
+        elif "Notification" in kind:
+            self.notifications.append(m)
+
+    def find(self, label: str) -> list[str]:
+        """uuids of the elements with this label."""
+        return [u for u, m in self.elements.items() if m["props"].get("label") == label]
+
+    async def element(self, label: str, timeout_s: float = 20.0) -> str:
+        """The uuid of the (one) element labelled ``label``, once it has arrived."""
+        deadline = asyncio.get_running_loop().time() + timeout_s
+        while True:
+            found = self.find(label)
+            if found:
+                return found[-1]
+            if self.closed is not None or asyncio.get_running_loop().time() > deadline:
+                raise TimeoutError(f"no GUI element {label!r} (closed: {self.closed})")
+            await asyncio.sleep(0.05)
+
+    async def update(self, uuid: str, **updates: object) -> None:
+        """Send a GUI update, as the page does when a control changes."""
+        import msgspec
+        from viser import _messages
+
+        msg = _messages.GuiUpdateMessage(uuid, dict(updates))
+        await self._ws.send(msgspec.msgpack.encode(msg.as_serializable_dict()))
+
+    async def click(self, uuid: str) -> None:
+        await self.update(uuid, value=True)

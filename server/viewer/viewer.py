@@ -20,6 +20,7 @@ from typing import Any
 
 import viser
 
+from .access import ViewerAccess
 from .browser_hand import BrowserHand
 from .gui import ControlPanel
 from .scene import SceneView
@@ -41,7 +42,13 @@ class SiteViewer:
     """The viser server of one site: scene, control panel and browser hand."""
 
     def __init__(self, runtime: Any, *, host: str = "127.0.0.1", port: int,
-                 session_control: Any = None, update_hz: float = UPDATE_HZ) -> None:
+                 session_control: Any = None, update_hz: float = UPDATE_HZ,
+                 token: str | None = None, key: str | None = None,
+                 allowed_origins: tuple[str, ...] = ()) -> None:
+        """``token``: the session token that unlocks a browser tab's controls (so does
+        ``key``, default derived from the token: :func:`~cohaptic.viewer.access.viewer_key`);
+        ``allowed_origins``: web origins besides the viewer's own page whose websockets
+        are served (e.g. a reverse proxy's)."""
         if not 1.0 <= update_hz <= 240.0:
             raise ValueError(f"update_hz must be in [1, 240], got {update_hz!r}")
         self.runtime = runtime
@@ -49,6 +56,7 @@ class SiteViewer:
         self.port = int(port)
         self.update_hz = float(update_hz)
         self._session_control = session_control
+        self.access = ViewerAccess(token, key=key, allowed_origins=allowed_origins)
         self.server: viser.ViserServer | None = None
         self.scene: SceneView | None = None
         self.panel: ControlPanel | None = None
@@ -78,15 +86,28 @@ class SiteViewer:
         server.initial_camera.up = (0.0, 0.0, 1.0)
         server.scene.set_up_direction("+z")
         server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+        self.access.guard_origins(server)
         self.scene = SceneView(server.scene, session, rt.site_id)
         snap = rt.latest_snapshot()
         start = snap.hip_pos if snap is not None else session.box.initial_position_m
-        self.hand = BrowserHand(server.scene, rt.set_browser_hand, start_m=start,
-                                planar=session.planar)
+        access = self.access
+        self.hand = BrowserHand(
+            rt.set_browser_hand, start_m=start, planar=session.planar,
+            allowed=access.is_unlocked,
+            on_refused=lambda cid: access.refuse("viewer:locked", f"client {cid}: hand drag"))
         changes = SessionChanges(rt, self._session_control)
-        self.panel = ControlPanel(server, rt, changes, status=self._link_status,
-                                  on_show_predicted=self.scene.set_show_predicted,
-                                  on_release_hand=self.hand.release)
+        self.panel = panel = ControlPanel(server, rt, changes, status=self._link_status,
+                                          on_show_predicted=self.scene.set_show_predicted,
+                                          on_release_hand=self.hand.release, access=access,
+                                          on_unlock=self.hand.attach)
+        hand = self.hand
+        server.on_client_connect(panel.add_client)
+
+        def gone(client: viser.ClientHandle) -> None:
+            panel.remove_client(client.client_id)
+            hand.detach(client.client_id)
+
+        server.on_client_disconnect(gone)
         self._session_fp = session.fingerprint()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"viewer-site{rt.site_id}",
@@ -107,6 +128,11 @@ class SiteViewer:
     @property
     def url(self) -> str:
         return f"http://{self.host}:{self.port}/"
+
+    @property
+    def key(self) -> str:
+        """This viewer's key (unlocks a tab like the session token; see ``access``)."""
+        return self.access.key
 
     # ------------------------------------------------------------------ helpers
     def _bridge(self) -> Any:
@@ -134,7 +160,7 @@ class SiteViewer:
         clients = len(self.server.get_clients()) if self.server is not None else 0
         return {"update_hz": rate, "target_hz": self.update_hz, "updates": self.updates,
                 "clients": clients, "errors": self.errors, "last_error": self.last_error,
-                "port": self.port}
+                "port": self.port, "access": self.access.stats()}
 
     # ------------------------------------------------------------------ the thread
     def _run(self) -> None:

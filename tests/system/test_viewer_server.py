@@ -68,22 +68,24 @@ def test_gui_refuses_unstable_gains_and_shows_the_radius(running):
     rt, viewer = running
     panel = viewer.panel
     before = rt.session
-    panel.sliders[(2, "copy_stiffness_n_per_m")].value = 5000.0
-    assert not panel.apply_gains()
+    values = {(2, "copy_stiffness_n_per_m"): 5000.0}
+    assert not panel.apply_gains(values)
     assert "Refused" in panel.refusal.content and "spectral radius" in panel.refusal.content
     assert rt.session is before
-    panel.force_gains.value = True
-    assert panel.apply_gains()
+    assert panel.apply_gains(values, force=True)
     assert rt.session.gains(1, 2).copy_stiffness_n_per_m == 5000.0
 
 
 def test_a_change_made_elsewhere_reaches_the_panel(running):
     rt, viewer = running
-    assert not viewer.panel.choose_scheme("centralized")   # refused: the box would change owner
-    assert viewer.panel.scheme.value == "predictive"
-    rt.apply_session_change(rt.session.with_scheme("ff-predictive"))   # e.g. through the API
-    assert _wait(lambda: viewer.panel.scheme.value == "ff-predictive")
-    assert "ff-predictive" in viewer.panel.session_md.content
+    with RawViewerClients(viewer.port, 1):
+        assert _wait(lambda: len(viewer.panel.clients) == 1)
+        controls = next(iter(viewer.panel.clients.values()))     # that browser's controls
+        assert not viewer.panel.choose_scheme("centralized")   # refused: the box would change owner
+        assert controls.scheme.value == "predictive"
+        rt.apply_session_change(rt.session.with_scheme("ff-predictive"))   # e.g. through the API
+        assert _wait(lambda: controls.scheme.value == "ff-predictive")
+        assert "ff-predictive" in viewer.panel.session_md.content
 
 
 def test_the_browser_hand_takes_the_simulated_users_place(running):

@@ -1,0 +1,149 @@
+"""The viewer's lock: a browser tab (or any websocket) cannot change the session until it
+is unlocked with the session token or the viewer's key.
+
+The attack as it was measured: a websocket to the viewer's port (browsers apply no
+same-origin rule to websockets) sends a camera message and then the GUI update the
+Scheme dropdown sends, and the site's scheme changed. Here that same update is refused
+while the client is locked (the session stays, the refusal is counted, the control goes
+back to the session's value), a wrong secret leaves it locked, and after unlocking the
+same update goes through. A websocket from another site's page (its ``Origin``) is
+closed before it is sent anything. Against the offline runtime first, then against a
+real ``cohaptic site``, and in headless Chromium for what a user sees.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+
+import pytest
+
+from cohaptic.engine import load_session
+from cohaptic.viewer import SiteViewer
+from cohaptic.viewer.access import origin_allowed, viewer_key
+from cohaptic.viewer.headless import RawGuiClient
+from cohaptic.viewer.sim_runtime import SimulatedRuntime
+
+pytestmark = pytest.mark.timeout(180)
+
+TOKEN = "viewer-lock-token-0123456789"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def _until(cond, timeout_s: float = 15.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        await asyncio.sleep(0.05)
+    return bool(cond())
+
+
+@pytest.fixture()
+def running():
+    rt = SimulatedRuntime(load_session("two-user-prediction"), 1, scenario="push-together")
+    viewer = SiteViewer(rt, port=_free_port(), token=TOKEN)
+    rt.start()
+    viewer.start()
+    yield rt, viewer
+    viewer.stop()
+    rt.stop()
+
+
+async def _unlock(c: RawGuiClient, secret: str) -> None:
+    await c.update(await c.element("Token or key"), value=secret)
+    await c.click(await c.element("Unlock"))
+
+
+def test_a_locked_client_cannot_switch_the_scheme_and_an_unlocked_one_can(running):
+    rt, viewer = running
+    assert rt.session.scheme == "predictive"
+
+    async def scenario() -> None:
+        async with RawGuiClient(viewer.port) as c:
+            scheme = await c.element("Scheme")
+            assert c.props[scheme]["disabled"] is True
+            assert "session token" in c.props[scheme]["hint"]
+            # the attack: the very update the dropdown sends
+            await c.update(scheme, value="ff-predictive")
+            assert await _until(lambda: viewer.access.counts["viewer:locked"] >= 1)
+            await asyncio.sleep(1.0)            # long enough for a change to have landed
+            assert rt.session.scheme == "predictive"
+            assert await _until(lambda: c.values[scheme] == "predictive")   # put back
+            assert c.props[scheme]["disabled"] is True
+
+            await _unlock(c, TOKEN[:-1] + "x")  # wrong: still locked
+            assert await _until(lambda: viewer.access.counts["viewer:bad_secret"] == 1)
+            await c.update(scheme, value="ff-predictive")
+            await asyncio.sleep(1.0)
+            assert rt.session.scheme == "predictive"
+
+            await _unlock(c, TOKEN)
+            assert await _until(lambda: c.props[scheme]["disabled"] is False)
+            await c.update(scheme, value="ff-predictive")
+            assert await _until(lambda: rt.session.scheme == "ff-predictive")
+
+    asyncio.run(scenario())
+    assert viewer.access.counts["viewer:locked"] >= 2
+
+
+def test_locked_gains_force_and_hand_are_refused(running):
+    rt, viewer = running
+    before = rt.session.gains(1, 2).copy_stiffness_n_per_m
+
+    async def scenario() -> None:
+        async with RawGuiClient(viewer.port) as c:
+            slider = await c.element("ko_12 copy 2 (N/m)")
+            force = await c.element("Allow unstable (force)")
+            await c.update(slider, value=5000.0)
+            await c.update(force, value=True)
+            await c.click(await c.element("Apply gains"))
+            await c.click(await c.element("Release browser hand"))
+            assert await _until(lambda: viewer.access.counts["viewer:locked"] >= 4), viewer.access.counts
+            await asyncio.sleep(1.0)
+            assert rt.session.gains(1, 2).copy_stiffness_n_per_m == before
+            assert await _until(lambda: c.values[force] is False and c.values[slider] == before)
+            assert viewer.hand.gizmos == {}           # a locked tab has no hand to drag
+
+            await _unlock(c, viewer.key)             # the viewer key opens it too
+            assert await _until(lambda: list(viewer.hand.gizmos) == [0])
+            await c.update(slider, value=round(0.9 * before, 1))
+            await c.click(await c.element("Apply gains"))
+            assert await _until(lambda: rt.session.gains(1, 2).copy_stiffness_n_per_m
+                                == pytest.approx(round(0.9 * before, 1))), \
+                viewer.panel.refusal.content
+
+    asyncio.run(scenario())
+
+
+def test_a_foreign_origin_is_closed_before_it_is_served(running):
+    rt, viewer = running
+
+    async def scenario() -> None:
+        async with RawGuiClient(viewer.port, origin="http://attacker.example") as c:
+            assert await _until(lambda: c.closed is not None)
+            assert c.closed[0] == 1008 and "origin" in c.closed[1]
+            assert c.elements == {}
+        async with RawGuiClient(viewer.port, origin=f"http://127.0.0.1:{viewer.port}") as c:
+            await c.element("Scheme")                # the viewer's own page is served
+
+    asyncio.run(scenario())
+    assert viewer.access.counts["viewer:origin"] == 1
+
+
+def test_origin_rule():
+    assert origin_allowed(None, "127.0.0.1:8081")
+    assert origin_allowed("http://127.0.0.1:8081", "127.0.0.1:8081")
+    assert origin_allowed("https://Site1.example:8081", "site1.example:8081")
+    assert not origin_allowed("http://127.0.0.1:8082", "127.0.0.1:8081")
+    assert not origin_allowed("null", "127.0.0.1:8081")
+    assert not origin_allowed("http://evil.example", "127.0.0.1:8081")
+    assert origin_allowed("http://proxy.example", "127.0.0.1:8081", ["http://proxy.example"])
+    assert viewer_key("abc-token-1") == viewer_key("abc-token-1") != viewer_key("abc-token-2")
+    assert "abc-token-1" not in viewer_key("abc-token-1")
