@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,13 +37,42 @@ class SiteContext:
     bridge: Any = None                       # cohaptic.bridge.PeerBridge, when present
     viewer: Any = None                       # cohaptic.viewer.SiteViewer, when present
     session_control: Any = None              # cohaptic.site.session_control.SessionControl
+    lag_probe: Any = None                    # cohaptic.site.lag_probe.LagProbe, while serving
     recordings_dir: Path = field(default_factory=lambda: Path("out/recordings"))
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+def _preload_request_modules() -> None:
+    """Import what the first request would import on the event loop: anyio's asyncio
+    backend (for the thread pool of the sync routes) took 50 ms there, a stall of every
+    peer link. Here it runs at composition, before the loop serves."""
+    import anyio._backends._asyncio  # noqa: F401
+    import anyio.streams.memory  # noqa: F401
+    import anyio.streams.stapled  # noqa: F401
+
+
+def _warm_endpoints(app: FastAPI) -> None:
+    """FastAPI reads each endpoint's source file on its first request (``inspect``, for
+    error context), on the event loop: 15 ms per endpoint here. Done at composition."""
+    import fastapi.routing
+
+    extract = getattr(fastapi.routing, "_extract_endpoint_context", None)
+    if extract is None:
+        return
+    for route in app.routes:
+        endpoint = getattr(route, "endpoint", None)
+        if endpoint is not None:
+            with contextlib.suppress(Exception):
+                extract(endpoint)
+
+
 def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> FastAPI:
+    _preload_request_modules()
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from .lag_probe import LagProbe
+        ctx.lag_probe = LagProbe()
+        ctx.lag_probe.start()                # from the first moment: start-up stalls count
         if ctx.session_control is None:
             from .session_control import SessionControl
             ctx.session_control = SessionControl(ctx.runtime, lambda: ctx.bridge)
@@ -53,7 +83,9 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Fas
                 await ctx.bridge.start()
             if ctx.viewer is not None:
                 try:
-                    ctx.viewer.start()
+                    started = ctx.viewer.start()
+                    if inspect.isawaitable(started):      # the viewer process
+                        await started
                 except Exception as exc:      # the site serves on without its viewer
                     log.error("site %d: viewer failed to start: %s", ctx.runtime.site_id, exc)
                     ctx.viewer = None
@@ -61,11 +93,16 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Fas
         finally:
             if ctx.viewer is not None:
                 with contextlib.suppress(Exception):
-                    ctx.viewer.stop()
+                    stopped = ctx.viewer.stop()
+                    if inspect.isawaitable(stopped):
+                        await stopped
             if ctx.bridge is not None:
                 with contextlib.suppress(Exception):
                     await ctx.bridge.stop()
             await ctx.runtime.stop()
+            ctx.lag_probe.stop()
+            from .session_control import analysis_worker
+            analysis_worker().stop()
 
     app = FastAPI(title=f"cohaptic site {ctx.runtime.site_id}",
                   description="One site of a shared haptic VE: its loop, devices, peers.",
@@ -89,4 +126,5 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Fas
     if static_dir is not None and (static_dir / "index.html").is_file():
         from fastapi.staticfiles import StaticFiles
         app.mount("/", StaticFiles(directory=str(static_dir), html=True), name="static")
+    _warm_endpoints(app)
     return app

@@ -5,7 +5,9 @@
 * sync: the copy discrepancy, |x_o,local − x_o,j| between this site's box copy and the
   copy state last received from each peer j (the quantity the thesis's f2/f3 measure in
   the frequency domain, here as the live distance, in metres);
-* rejected: messages refused, by source and reason (``peer:size``, ``device:json``, ...).
+* rejected: messages refused, by source and reason (``peer:size``, ``device:json``, ...);
+* event_loop: the main process's event-loop lag (:mod:`cohaptic.site.lag_probe`);
+* viewer: the viewer process's state and update rate, when it runs.
 """
 
 from __future__ import annotations
@@ -50,6 +52,13 @@ def metrics(request: Request) -> Response:
         "rejected": rejected,
         "rejected_total": sum(rejected.values()),
     }
+    if ctx.lag_probe is not None:
+        doc["event_loop"] = ctx.lag_probe.summary()
+    if ctx.viewer is not None and hasattr(ctx.viewer, "stats"):
+        try:
+            doc["viewer"] = ctx.viewer.stats()
+        except Exception as exc:          # nor for a viewer bug
+            doc["viewer"] = {"error": str(exc)}
     bridge = ctx.bridge
     if bridge is not None and hasattr(bridge, "metrics"):
         try:

@@ -161,6 +161,12 @@ class SiteRuntime:
         return self._process.pid if self._process is not None else None
 
     @property
+    def snapshot_name(self) -> str | None:
+        """The loop's snapshot block in shared memory, for readers in other processes
+        (the viewer process attaches to it); None while the loop is not running."""
+        return self._block.name if self._block is not None else None
+
+    @property
     def running(self) -> bool:
         return self._process is not None and self._process.is_alive()
 

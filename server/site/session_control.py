@@ -16,15 +16,15 @@ import dataclasses
 import logging
 import math
 import threading
-import time
 from typing import Any, Callable, Mapping
 
 from ..engine.errors import CohapticError, SessionError
 from ..engine.session import SCHEMES, Session
+from .analysis_worker import AnalysisWorker
 
 __all__ = [
     "UnstableChange", "PAIR_KEYS", "LOCAL_KEYS", "validate_scheme_change",
-    "validate_gain_change", "stability", "preload_analysis", "SessionControl",
+    "validate_gain_change", "stability", "preload_analysis", "analysis_worker", "SessionControl",
 ]
 
 log = logging.getLogger("cohaptic.site")
@@ -45,67 +45,36 @@ class UnstableChange(CohapticError):
                          f">= {delta:g} (send force: true to apply them anyway)")
 
 
-# ---------------------------------------------------------------- the analysis, loaded early
-# ``cohaptic.analysis`` pulls in scipy: about 5 s on a loaded machine. Imported on the first
-# live change, inside the site's main process, it stalled the asyncio loop long enough for
-# the peer links to fade. So it is imported once, in a background thread started when the
-# site starts (:func:`preload_analysis`), and every validation waits for that import.
-_analysis_ready = threading.Event()
-_analysis_lock = threading.Lock()
-_analysis_thread: threading.Thread | None = None
-_analysis: Any = None                 # the module, or None when it is not installed
+# ---------------------------------------------------------------- the analysis, in its worker
+# ``cohaptic.analysis`` pulls in scipy. Imported in the site's main process (on the first
+# live change, later in a background thread), it held the GIL for hundreds of ms at a
+# time and the event loop carrying the peer links stalled with it. So it lives in one
+# worker process per site process (:mod:`cohaptic.site.analysis_worker`), started by
+# :func:`preload_analysis` when the site starts; every validation asks it and waits.
+_worker = AnalysisWorker()
 
 
-def preload_analysis() -> threading.Thread:
-    """Start importing ``cohaptic.analysis`` in a background thread (once per process);
-    the thread, for callers that want to wait."""
-    global _analysis_thread
-    with _analysis_lock:
-        if _analysis_thread is None:
-            _analysis_thread = threading.Thread(target=_import_analysis, name="analysis-import",
-                                                daemon=True)
-            _analysis_thread.start()
-        return _analysis_thread
+def preload_analysis() -> AnalysisWorker:
+    """Start the analysis worker (once per process) and its import; returns at once."""
+    _worker.start()
+    return _worker
 
 
-def _import_analysis() -> None:
-    global _analysis
-    t0 = time.monotonic()
-    try:
-        from .. import analysis
-    except ImportError as exc:
-        log.warning("the linear analysis is unavailable (%s): live changes are applied "
-                    "without a stability check", exc)
-    else:
-        _analysis = analysis
-        log.info("analysis ready (imported in %.1f s)", time.monotonic() - t0)
-    finally:
-        _analysis_ready.set()
-
-
-def _analysis_module() -> Any:
-    """``cohaptic.analysis`` (None if not installed), waiting for the import to finish."""
-    preload_analysis()
-    _analysis_ready.wait()
-    return _analysis
+def analysis_worker() -> AnalysisWorker:
+    """This process's analysis worker (for status and shutdown)."""
+    return _worker
 
 
 def stability(session: Session) -> tuple[bool | None, float | None]:
     """(stable, worst spectral radius); (None, None) when the analysis does not cover
-    the scheme (``centralized``) or is not installed."""
-    analysis = _analysis_module()
-    if analysis is None:
-        return None, None
-    try:
-        ok, radius = analysis.is_stable(session)
-    except SessionError:
-        return None, None
-    return bool(ok), float(radius)
+    the scheme (``centralized``) or is not installed. Blocks the calling thread (never
+    call it on the event loop) until the worker answers."""
+    return _worker.stability(session)
 
 
 def _delta() -> float:
-    analysis = _analysis_module()
-    return float(analysis.DEFAULT_DELTA) if analysis is not None else 0.99
+    _worker.wait_ready()
+    return _worker.delta
 
 
 def validate_scheme_change(session: Session, scheme: Any) -> Session:
@@ -256,7 +225,7 @@ class SessionControl:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._lock = threading.Lock()
         self.changes = 0
-        preload_analysis()            # before the first change, off the event loop
+        preload_analysis()            # before the first change, in its own process
 
     def bind_loop(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop

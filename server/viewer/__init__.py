@@ -10,6 +10,16 @@ Public surface::
 :class:`cohaptic.viewer.sim_runtime.SimulatedRuntime`). See ``docs/viewer.md``.
 """
 
-from .viewer import SiteViewer
+from typing import Any
 
 __all__ = ["SiteViewer"]
+
+
+def __getattr__(name: str) -> Any:
+    """``SiteViewer`` on first use: the site's main process imports
+    :mod:`cohaptic.viewer.process` without pulling in viser (the viewer process does)."""
+    if name == "SiteViewer":
+        from .viewer import SiteViewer
+
+        return SiteViewer
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,144 @@
+"""The linear analysis in a worker process of its own, so scipy never holds the site's GIL.
+
+``cohaptic.analysis`` pulls in scipy. Imported in a thread of the site's main process, the
+import held the GIL for 150–450 ms at a time, again and again for seconds (C extension
+initialisation does not yield), and the event loop that carries the peer bridge and the
+API stalled with it. So the analysis lives in one spawned worker process, niced so that
+its import yields the cores to the haptic loops; the main process only pickles a
+:class:`Session` to it and waits (in a worker thread, never on the event loop) for the
+spectral radius of the packet-rate closed loop (thesis Ch 6 B, ``is_stable``).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import multiprocessing
+import os
+import threading
+import time
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+from ..engine.errors import CohapticError, SessionError
+from ..engine.session import Session
+
+__all__ = ["AnalysisWorker", "AnalysisUnavailable", "WORKER_NICE"]
+
+log = logging.getLogger("cohaptic.site")
+
+WORKER_NICE = 10              # the worker yields the cores to the loops and the bridge
+READY_TIMEOUT_S = 180.0       # the import takes 1-10 s; a change waits at most this long
+CALL_TIMEOUT_S = 60.0         # one stability check (a few ms of linear algebra)
+
+
+class AnalysisUnavailable(CohapticError):
+    """The analysis worker could not answer (it died twice, or did not start in time)."""
+
+
+# ---------------------------------------------------------------- in the worker process
+def _init_worker() -> None:
+    try:
+        os.nice(WORKER_NICE)
+    except OSError:
+        pass
+
+
+def _warm_up() -> tuple[bool, float, float, str]:
+    """(available, DEFAULT_DELTA, import seconds, why not): import the analysis once."""
+    t0 = time.monotonic()
+    try:
+        from .. import analysis
+    except ImportError as exc:
+        return False, 0.99, time.monotonic() - t0, str(exc)
+    return True, float(analysis.DEFAULT_DELTA), time.monotonic() - t0, ""
+
+
+def _is_stable(session: Session) -> tuple[bool | None, float | None]:
+    from .. import analysis
+
+    try:
+        ok, radius = analysis.is_stable(session)
+    except SessionError:            # a scheme the model does not cover (centralized)
+        return None, None
+    return bool(ok), float(radius)
+
+
+# ---------------------------------------------------------------- in the site's process
+class AnalysisWorker:
+    """One worker process: started at once, its import awaited only by the callers."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._ready = threading.Event()
+        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self.available: bool | None = None
+        self.delta = 0.99
+        self.import_s: float | None = None
+        self.restarts = 0
+
+    def start(self) -> None:
+        """Spawn the worker and start its import (returns at once; idempotent)."""
+        with self._lock:
+            if self._pool is None:
+                self._spawn()
+
+    def _spawn(self) -> None:
+        self._ready.clear()
+        self._pool = pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker)
+        pool.submit(_warm_up).add_done_callback(self._on_warm)
+
+    def _on_warm(self, fut: concurrent.futures.Future) -> None:
+        try:
+            ok, delta, seconds, why = fut.result()
+        except Exception as exc:        # the worker died while importing
+            log.warning("the analysis worker failed to start: %s", exc)
+            self.available = None
+        else:
+            self.available, self.delta, self.import_s = ok, delta, seconds
+            if ok:
+                log.info("analysis ready (imported in %.1f s, worker process)", seconds)
+            else:
+                log.warning("the linear analysis is unavailable (%s): live changes are "
+                            "applied without a stability check", why)
+        self._ready.set()
+
+    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> bool:
+        self.start()
+        return self._ready.wait(timeout_s)
+
+    def stability(self, session: Session) -> tuple[bool | None, float | None]:
+        """(stable, worst spectral radius); (None, None) when the analysis does not
+        cover the scheme or is not installed. Blocks the calling thread only."""
+        for attempt in range(2):
+            if not self.wait_ready():
+                raise AnalysisUnavailable("the analysis worker did not start in time")
+            if self.available is False:
+                return None, None
+            pool = self._pool
+            try:
+                if pool is None or self.available is None:
+                    raise BrokenProcessPool("the worker is gone")
+                return pool.submit(_is_stable, session).result(CALL_TIMEOUT_S)
+            except (BrokenProcessPool, RuntimeError, concurrent.futures.TimeoutError) as exc:
+                log.warning("the analysis worker failed (%s); restarting it", exc)
+                with self._lock:
+                    if self._pool is pool:
+                        self.restarts += 1
+                        if pool is not None:
+                            pool.shutdown(wait=False, cancel_futures=True)
+                        self._spawn()
+        raise AnalysisUnavailable("the analysis worker failed twice; the change was not applied")
+
+    def stop(self) -> None:
+        with self._lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+
+    def status(self) -> dict[str, Any]:
+        return {"ready": self._ready.is_set(), "available": self.available,
+                "import_s": self.import_s, "restarts": self.restarts,
+                "pid": next(iter(getattr(self._pool, "_processes", None) or {}), None)}
