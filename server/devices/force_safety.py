@@ -15,9 +15,13 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-__all__ = ["clamp_force", "stale_force_scale", "safe_force"]
+from ..engine.vec import Vec3
 
-Vec3 = tuple[float, float, float]
+__all__ = ["clamp_force", "stale_force_scale", "safe_force", "STALE_AFTER_S", "RAMP_S"]
+
+# The one home of the stale-force rule's numbers (loop, adapters, device files, hand client).
+STALE_AFTER_S = 0.020       # data older than this: the force starts to ramp down ...
+RAMP_S = 0.020              # ... reaching zero this much later (at 40 ms)
 
 
 def clamp_force(force_n: Sequence[float], max_force_n: float) -> Vec3:
@@ -32,7 +36,8 @@ def clamp_force(force_n: Sequence[float], max_force_n: float) -> Vec3:
     return (fx * k, fy * k, fz * k)
 
 
-def stale_force_scale(age_s: float, *, stale_after_s: float = 0.02, ramp_s: float = 0.02) -> float:
+def stale_force_scale(age_s: float, *, stale_after_s: float = STALE_AFTER_S,
+                      ramp_s: float = RAMP_S) -> float:
     """1 while data is fresh, then linearly down to 0 over ``ramp_s`` after ``stale_after_s``."""
     if math.isnan(age_s):                  # unknown age: treat as stale, never as fresh
         return 0.0
@@ -44,7 +49,7 @@ def stale_force_scale(age_s: float, *, stale_after_s: float = 0.02, ramp_s: floa
 
 
 def safe_force(force_n: Sequence[float], max_force_n: float, age_s: float, *,
-               stale_after_s: float = 0.02, ramp_s: float = 0.02) -> Vec3:
+               stale_after_s: float = STALE_AFTER_S, ramp_s: float = RAMP_S) -> Vec3:
     """Clamp, then fade by data age: the force that may be written to a device."""
     fx, fy, fz = clamp_force(force_n, max_force_n)
     k = stale_force_scale(age_s, stale_after_s=stale_after_s, ramp_s=ramp_s)

@@ -19,14 +19,28 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["TraceRecorder", "trace_columns", "write_csv", "read_csv"]
+__all__ = ["TraceRecorder", "trace_columns", "trace_row", "write_csv", "read_csv"]
 
 _PER_SITE = ("box{i}_x_m", "box{i}_y_m", "box{i}_z_m", "hip{i}_x_m", "hip{i}_y_m", "hip{i}_z_m",
              "force{i}_x_n", "force{i}_y_n", "force{i}_z_n", "contact{i}", "wall{i}")
 
 
 def trace_columns(site_ids: Sequence[int]) -> list[str]:
+    """The trace's column names for ``site_ids`` in that order (see the module docstring)."""
     return ["t_s"] + [c.format(i=i) for i in site_ids for c in _PER_SITE]
+
+
+def trace_row(t_s: float, sites: Sequence) -> list[float]:
+    """One row at ``t_s`` from ``sites`` (objects with box_pos, hip_pos, user_force,
+    contact, wall_contact), in :func:`trace_columns` order."""
+    row = [t_s]
+    for s in sites:
+        row += s.box_pos
+        row += s.hip_pos
+        row += s.user_force
+        row.append(1.0 if s.contact else 0.0)
+        row.append(1.0 if s.wall_contact else 0.0)
+    return row
 
 
 class TraceRecorder:
@@ -43,14 +57,7 @@ class TraceRecorder:
         wall_contact), in ``site_ids`` order."""
         if self.rows >= self.data.shape[0]:
             return
-        row = [t_s]
-        for s in sites:
-            row += s.box_pos
-            row += s.hip_pos
-            row += s.user_force
-            row.append(1.0 if s.contact else 0.0)
-            row.append(1.0 if s.wall_contact else 0.0)
-        self.data[self.rows] = row
+        self.data[self.rows] = trace_row(t_s, sites)
         self.rows += 1
 
     @property

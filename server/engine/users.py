@@ -21,10 +21,9 @@ from typing import Protocol, Sequence
 from . import defaults as D
 from .integrator import zoh_step
 
-__all__ = ["Vec3", "HandCommand", "Behaviour", "SimulatedHand", "ZERO3", "hold"]
+__all__ = ["Vec3", "HandCommand", "Behaviour", "SimulatedHand", "ZERO3", "hold", "Steerable"]
 
-Vec3 = tuple[float, float, float]
-ZERO3: Vec3 = (0.0, 0.0, 0.0)
+from .vec import ZERO3, Vec3
 
 
 @dataclass(frozen=True)
@@ -54,6 +53,24 @@ def hold(position_m: Sequence[float]) -> Behaviour:
     """A person who keeps the hand where it is (zero intent velocity, no push)."""
     x, y, z = position_m
     return _Hold((float(x), float(y), float(z)))
+
+
+class Steerable:
+    """A person steered by a pointer: ``plan``'s command while ``target`` is ``None``,
+    else a hold at ``target`` (the viewer's gizmo). The arm impedance pulls the hand
+    there and the hand still feels the rendered force, so a dragged hand moves smoothly
+    and the dampers see a real velocity. Used by the site loop and the offline viewer."""
+
+    __slots__ = ("plan", "target")
+
+    def __init__(self, plan: Behaviour) -> None:
+        self.plan = plan
+        self.target: Vec3 | None = None
+
+    def command(self, t_s: float) -> HandCommand:
+        """The target as a hold if set, else the plan's command at ``t_s``."""
+        target = self.target
+        return self.plan.command(t_s) if target is None else HandCommand(target)
 
 
 class SimulatedHand:

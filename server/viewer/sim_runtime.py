@@ -24,25 +24,13 @@ from ..engine.session import Session
 from ..engine.simulator import Simulator
 from ..engine.site import SiteSnapshot
 from ..engine.trace import TraceRecorder, write_csv
-from ..engine.users import Behaviour, HandCommand
+from ..engine.users import Steerable
 
 __all__ = ["SimulatedRuntime"]
 
 BATCH_S = 0.004            # the thread wakes every 4 ms and catches the simulation up
 MAX_CATCH_UP_TICKS = 50    # after a stall, skip ahead rather than run faster than real time
 RECORD_TICKS = 600_000     # at most 10 min of recording at 1 kHz
-
-
-class _Steerable:
-    """This site's person: the scenario's plan, or the browser hand's target when set."""
-
-    def __init__(self, plan: Behaviour) -> None:
-        self.plan = plan
-        self.target: tuple[float, float, float] | None = None
-
-    def command(self, t_s: float) -> HandCommand:
-        target = self.target
-        return self.plan.command(t_s) if target is None else HandCommand(target)
 
 
 class SimulatedRuntime:
@@ -75,7 +63,7 @@ class SimulatedRuntime:
     def _new_sim(self) -> None:
         s = self.session
         behaviours = make_behaviours(self.scenario, s)
-        self._me = _Steerable(behaviours[self.site_id])
+        self._me = Steerable(behaviours[self.site_id])
         behaviours[self.site_id] = self._me
         offsets = {i: face_contact(s, i).offset_m for i in s.site_ids}
         self.sim = Simulator(s, behaviours, seed=self.seed, grasp_offsets=offsets)

@@ -158,7 +158,7 @@ def test_device_force_is_clamped_then_ramped_by_data_age(ws_loop, age_s, scale):
     loop.handle(ipc.encode(ipc.DeviceSample(7, 0.5, (0.0, -hy + 0.02, 0.0), (0.0, 0.0, 0.0),
                                             now - age_s)))
     loop.site.set_hip((0.0, -hy + 0.02, 0.0), (0.0, 0.0, 0.0))
-    loop.sample_rx_s = now - age_s
+    loop.hip.sample_rx_s = now - age_s
     loop.tick()
     expected_site = session.site(1).local_stiffness_n_per_m * 0.02
     assert math.hypot(*loop.site.user_force) == pytest.approx(min(expected_site, session.site(1).max_force_n), rel=0.05)
@@ -171,8 +171,8 @@ def test_device_velocity_is_differentiated_when_the_device_sends_none(ws_loop):
     loop, _, _ = ws_loop
     for k in range(200):                                   # 0.1 m/s along x, 1 kHz samples
         loop.handle(ipc.encode(ipc.DeviceSample(k, k * 1e-3, (1e-4 * k, 0.0, 0.0), None, 0.0)))
-    assert loop.sample_vel[0] == pytest.approx(0.1, rel=1e-3)
-    assert loop.sample_vel[1] == 0.0
+    assert loop.hip.sample_vel[0] == pytest.approx(0.1, rel=1e-3)
+    assert loop.hip.sample_vel[1] == 0.0
 
 
 def test_loop_survives_garbage_messages(ws_loop):
