@@ -179,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from ..engine import load_session
+    from ..site.http_limits import uvicorn_limits
     from ..site.app import SiteContext, create_app
     from ..site.runtime import SiteRuntime
     from ..site.session_control import SessionControl
@@ -236,7 +237,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"  token:  {token}")
     sys.stdout.flush()
     config = uvicorn.Config(app, host=args.api_host, port=api_port, log_level="warning",
-                            ws_max_size=64 * 1024, lifespan="on", **uvicorn_tls_options(tls))
+                            ws_max_size=64 * 1024, lifespan="on", **uvicorn_tls_options(tls),
+                            **uvicorn_limits(runtime.rejected))
     server = _server_class()(config)
     server.run()
     return 0

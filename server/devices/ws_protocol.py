@@ -7,8 +7,9 @@ the ``seq``/``t_s`` of the newest sample it was computed from, so the device can
 its device-to-force round trip without sharing a clock with the site.
 
 Every parse failure raises :class:`DeviceMessageError` whose ``reason`` is one short tag
-(``json``, ``type``, ``field``, ``non_finite``, ``size``, ``range``) so that a receiver can
-count rejections by reason and keep going: bad input never ends a loop.
+(``json``, ``type``, ``field``, ``non_finite``, ``size``, ``range``, and from
+:class:`SampleGate` ``workspace``, ``jump``) so that a receiver can count rejections by
+reason and keep going: bad input never ends a loop.
 
 All quantities are SI in the VE's world frame; a 2-DOF device sends ``z = 0``.
 """
@@ -31,6 +32,8 @@ __all__ = [
     "MAX_FORCE_LIMIT_N",
     "MAX_RATE_HZ",
     "DeviceMessageError",
+    "SampleGate",
+    "MAX_SEQ",
     "Hello",
     "Welcome",
     "Sample",
@@ -47,7 +50,7 @@ __all__ = [
 
 MAX_FRAME_BYTES = 4096             # a hello with a long token fits; anything bigger is abuse
 CLOSE_POLICY_VIOLATION = 1008      # websocket close code for a bad token or a bad hello
-REJECT_REASONS = ("json", "type", "field", "non_finite", "size", "range")
+REJECT_REASONS = ("json", "type", "field", "non_finite", "size", "range", "workspace", "jump")
 
 # Sanity bounds: far outside any desktop device, tight enough to catch unit mistakes
 # (millimetres sent as metres) and corrupted numbers before they reach the physics.
@@ -55,6 +58,9 @@ MAX_ABS_POSITION_M = 10.0
 MAX_ABS_VELOCITY_M_PER_S = 100.0
 MAX_FORCE_LIMIT_N = 1000.0
 MAX_RATE_HZ = 20_000.0
+MAX_SEQ = 2**63 - 1                # a sequence number is an int64 from here on (the IPC)
+WORKSPACE_MARGIN_M = 0.005         # a reading this far past the hello's workspace is noise
+JUMP_NOISE_M = 0.002               # sensor noise allowed between samples of one instant
 MAX_TOKEN_CHARS = 1024
 MAX_NAME_CHARS = 128
 
@@ -131,7 +137,10 @@ def _field(obj: Mapping[str, Any], key: str, where: str) -> Any:
 def _number(value: Any, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise DeviceMessageError("field", f"{name} must be a number, got {value!r}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:              # a JSON integer of hundreds of digits
+        raise DeviceMessageError("range", f"{name} is an integer too large for a float") from None
     if not math.isfinite(x):
         raise DeviceMessageError("non_finite", f"{name} is {value!r}")
     return x
@@ -149,6 +158,8 @@ def _integer(value: Any, name: str, low: int = 0) -> int:
         raise DeviceMessageError("field", f"{name} must be an integer, got {value!r}")
     if value < low:
         raise DeviceMessageError("range", f"{name} = {value} must be >= {low}")
+    if value > MAX_SEQ:
+        raise DeviceMessageError("range", f"{name} has {len(str(value))} digits; at most {MAX_SEQ}")
     return value
 
 
@@ -240,8 +251,8 @@ def _decode(text: str | bytes, parsers: Mapping[str, Any]) -> Any:
         obj = json.loads(text, parse_constant=_reject_constant)
     except DeviceMessageError:
         raise
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise DeviceMessageError("json", f"not valid JSON: {exc}") from None
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+        raise DeviceMessageError("json", f"not valid JSON: {str(exc)[:200]}") from None
     if not isinstance(obj, dict):
         raise DeviceMessageError("type", f"a message must be a JSON object, got {type(obj).__name__}")
     kind = obj.get("type")
@@ -264,6 +275,41 @@ def parse_device_message(text: str | bytes) -> DeviceMessage:
 def parse_site_message(text: str | bytes) -> SiteMessage:
     """Parse and validate one site -> device frame (``welcome`` or ``force``)."""
     return _decode(text, _SITE_PARSERS)
+
+
+# --------------------------------------------------------------------------- plausibility
+class SampleGate:
+    """Checks each sample of one connection against its hello's workspace and a plausible
+    speed: a well-formed sample can still be a teleport (1 m jumps at 1 kHz threw the box
+    metres away and split the mesh). The speed is measured between consecutive samples
+    received, accepted or not, so one genuine discontinuity costs one sample, while a
+    stream of jumps is refused whole (and the force then ramps out on stale data)."""
+
+    def __init__(self, workspace_m: tuple[Vec3, Vec3], max_speed_m_per_s: float,
+                 margin_m: float = WORKSPACE_MARGIN_M) -> None:
+        lo, hi = workspace_m
+        self.lo = tuple(c - margin_m for c in lo)
+        self.hi = tuple(c + margin_m for c in hi)
+        self.max_speed_m_per_s = max_speed_m_per_s
+        self._prev: tuple[float, float, Vec3] | None = None    # (device t, received t, pos)
+
+    def check(self, sample: Sample, received_s: float) -> None:
+        """Raise :class:`DeviceMessageError` (``workspace`` or ``jump``) if implausible.
+        The time between samples is the device's, but never more than what the site
+        saw pass (plus 0.1 s of buffering), so a forged clock cannot excuse a jump."""
+        p = sample.position_m
+        prev, self._prev = self._prev, (sample.t_s, received_s, p)
+        if not all(self.lo[a] <= p[a] <= self.hi[a] for a in range(3)):
+            raise DeviceMessageError("workspace", f"position {p} m is outside the hello's "
+                                     f"workspace {self.lo}..{self.hi}")
+        if prev is None:
+            return
+        t0, r0, p0 = prev
+        dt = min(sample.t_s - t0, received_s - r0 + 0.1)
+        d = math.dist(p, p0)
+        if d > self.max_speed_m_per_s * max(dt, 0.0) + JUMP_NOISE_M:
+            raise DeviceMessageError("jump", f"moved {d:.3g} m in {max(dt, 0.0):.3g} s "
+                                     f"(more than {self.max_speed_m_per_s:g} m/s)")
 
 
 # --------------------------------------------------------------------------- encoders

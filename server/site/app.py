@@ -108,6 +108,8 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Fas
                   description="One site of a shared haptic VE: its loop, devices, peers.",
                   lifespan=lifespan)
     app.state.ctx = ctx
+    from .http_limits import BodyGuard          # token and size before any body is read
+    app.add_middleware(BodyGuard, token=lambda: ctx.token, rejected=ctx.runtime.rejected)
     from . import (routes_health, routes_metrics, routes_recording, routes_session,
                    routes_state)
     from .device_endpoint import device_websocket

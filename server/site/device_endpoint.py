@@ -9,10 +9,14 @@ safety rules, so they hold even when this process is slow: the force is clamped 
 limit, and ramps to zero once the newest sample is older than 20 ms
 (:mod:`cohaptic.devices.force_safety`).
 
-Bad frames (malformed, oversized, wrongly typed, non-finite) are dropped and counted by
-reason in ``/api/metrics`` (``device:<reason>``); a client that keeps sending them
-(:data:`MAX_CONSECUTIVE_BAD` in a row, or :data:`MAX_BAD_FRAMES` in all) is disconnected
-with the policy close code 1008. One device per site at a time.
+Samples are coalesced before the loop (newest wins): a frame is kept raw and parsed only
+when it is posted, at most once per control period, so a client sending 5k samples/s
+costs the loop and this process what a 1 kHz one does, and the forces keep their rate;
+overwritten frames are counted (``device:coalesced``). Bad frames (malformed, oversized,
+wrongly typed, non-finite, outside the hello's workspace, implausibly fast: ``jump``) are
+dropped and counted by reason in ``/api/metrics`` (``device:<reason>``); a client that
+keeps sending them (:data:`MAX_CONSECUTIVE_BAD` in a row, or :data:`MAX_BAD_FRAMES` in
+all) is disconnected with the policy close code 1008. One device per site at a time.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
+import time
 
 from fastapi import WebSocket, WebSocketDisconnect
 
@@ -29,10 +35,12 @@ from ..devices.ws_protocol import (
     DeviceMessageError,
     Hello,
     Sample,
+    SampleGate,
     encode_force,
     encode_welcome,
     parse_device_message,
 )
+from ..engine import defaults as D
 from .tokens import token_matches
 
 __all__ = ["device_websocket", "HELLO_TIMEOUT_S", "MAX_CONSECUTIVE_BAD", "MAX_BAD_FRAMES"]
@@ -43,6 +51,7 @@ HELLO_TIMEOUT_S = 5.0
 MAX_CONSECUTIVE_BAD = 20
 MAX_BAD_FRAMES = 200
 CLOSE_TRY_AGAIN = 1013
+YIELD_EVERY_FRAMES = 16       # a flooding client gives the event loop back this often
 
 
 class _ForceOut:
@@ -119,7 +128,8 @@ async def device_websocket(websocket: WebSocket) -> None:
         await websocket.send_text(encode_welcome(site=rt.site_id,
                                                  control_period_s=rt.session.control_period_s,
                                                  max_force_n=limit))
-        await _receive_samples(websocket, rt)
+        await _receive_samples(websocket, rt, SampleGate(hello.workspace_m,
+                                                         D.PLAUSIBLE_SPEED_M_PER_S))
     except WebSocketDisconnect:
         pass
     finally:
@@ -132,27 +142,76 @@ async def device_websocket(websocket: WebSocket) -> None:
         log.info("site %d: device %r detached", rt.site_id, hello.name)
 
 
-async def _receive_samples(websocket: WebSocket, rt) -> None:
-    bad_in_row = bad_total = 0
-    while True:
-        frame = _frame(await websocket.receive())
+class _Intake:
+    """Newest frame wins: parsed, checked and posted to the loop at most once per control
+    period; the frames it overwrote are counted, never parsed."""
+
+    def __init__(self, rt, gate: SampleGate) -> None:
+        self.rt, self.gate = rt, gate
+        self.period_s = rt.session.control_period_s
+        self.pending: str | bytes | None = None
+        self.last_post_s = -math.inf
+        self.timer: asyncio.TimerHandle | None = None
+        self.bad_in_row = self.bad_total = 0
+        self.close_reason: str | None = None
+
+    def offer(self, frame: str | bytes) -> None:
+        if self.pending is not None:
+            self.rt.rejected["device:coalesced"] += 1
+        self.pending = frame
+        wait = self.last_post_s + self.period_s - time.monotonic()
+        if wait <= 0.0:
+            self.flush()
+        elif self.timer is None:
+            self.timer = asyncio.get_running_loop().call_later(wait, self.flush)
+
+    def flush(self) -> None:
+        self.timer = None
+        frame, self.pending = self.pending, None
+        if frame is None or self.close_reason is not None:
+            return
+        now = time.monotonic()
+        self.last_post_s = now
         try:
-            if frame is None:
-                raise DeviceMessageError("type", "empty frame")
-            if len(frame) > MAX_FRAME_BYTES:
-                raise DeviceMessageError("size", f"frame of {len(frame)} bytes exceeds {MAX_FRAME_BYTES}")
             msg = parse_device_message(frame)
             if not isinstance(msg, Sample):
                 raise DeviceMessageError("type", "hello after the handshake")
+            self.gate.check(msg, now)
         except DeviceMessageError as exc:
-            rt.rejected[f"device:{exc.reason}"] += 1
-            bad_in_row += 1
-            bad_total += 1
-            if bad_in_row >= MAX_CONSECUTIVE_BAD or bad_total >= MAX_BAD_FRAMES:
-                rt.rejected["device:disconnected"] += 1
-                await websocket.close(code=CLOSE_POLICY_VIOLATION,
-                                      reason=f"too many bad frames (last: {exc.reason})")
-                return
-            continue
-        bad_in_row = 0
-        rt.deliver_device_sample(msg.seq, msg.t_s, msg.position_m, msg.velocity_m_per_s)
+            self.bad(exc.reason)
+            return
+        self.bad_in_row = 0
+        self.rt.deliver_device_sample(msg.seq, msg.t_s, msg.position_m, msg.velocity_m_per_s)
+
+    def bad(self, reason: str) -> None:
+        self.rt.rejected[f"device:{reason}"] += 1
+        self.bad_in_row += 1
+        self.bad_total += 1
+        if self.bad_in_row >= MAX_CONSECUTIVE_BAD or self.bad_total >= MAX_BAD_FRAMES:
+            self.close_reason = f"too many bad frames (last: {reason})"
+
+    def cancel(self) -> None:
+        if self.timer is not None:
+            self.timer.cancel()
+            self.timer = None
+
+
+async def _receive_samples(websocket: WebSocket, rt, gate: SampleGate) -> None:
+    intake = _Intake(rt, gate)
+    frames = 0
+    try:
+        while intake.close_reason is None:
+            frame = _frame(await websocket.receive())
+            if frame is None:
+                intake.bad("type")
+            elif len(frame) > MAX_FRAME_BYTES:
+                intake.bad("size")
+            else:
+                intake.offer(frame)
+            frames += 1
+            if frames % YIELD_EVERY_FRAMES == 0:
+                await asyncio.sleep(0)      # queued frames do not yield by themselves
+    finally:
+        intake.cancel()
+    rt.rejected["device:disconnected"] += 1
+    await websocket.close(code=CLOSE_POLICY_VIOLATION, reason=intake.close_reason)

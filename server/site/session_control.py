@@ -91,7 +91,11 @@ def validate_scheme_change(session: Session, scheme: Any) -> Session:
 def _gain_value(key: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SessionError(key, f"must be a number, got {value!r}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:           # a JSON integer of hundreds of digits
+        raise SessionError(key, f"must be in [0, {MAX_GAIN:g}], got an integer of "
+                                f"{len(str(value))} digits") from None
     if not math.isfinite(x):
         raise SessionError(key, f"must be finite, got {value!r}")
     if not 0.0 <= x <= MAX_GAIN:
