@@ -1,14 +1,23 @@
 """Three-site mesh under load: loop lateness, CPU per site, bridge latency over emulation.
 
 Starts the three sites of ``cohaptic demo`` (three-user session, ``--emulate-links``,
-``--device sim``) on free loopback ports, attaches a websocket client to each site's
-viewer when the viewer is installed, and sends 100 API requests/s (state, peers,
-metrics, round robin over the sites) for ``--seconds`` (20 s). It reports:
+``--device sim``) on free loopback ports, attaches a watching client to each site's
+viewer (it announces a camera, so the viewer streams its scene at 50 Hz) when the viewer
+is installed, sends 100 API requests/s (state, peers, metrics, round robin over the
+sites) for ``--seconds`` (20 s), makes one live session change half-way, and runs the
+bare reference loop (:mod:`bench.bare_loop`: the same scheduler doing no work) beside
+them for the same seconds. It reports:
 
 - loop lateness: p50/p99/p99.9/max of each 1-s window the loop publishes (the median
   window and the worst), and the share of ticks more than 1 ms late over the run (from
   the loop's own counters); targets p99 ≤ 0.5 ms, ≤ 1 % of ticks > 1 ms late;
-- CPU per site (site process + its loop process, psutil); target ≤ 30 % of a core;
+- the bare loop's lateness in the same run, and each site's median-window p99 as a ratio
+  to the bare loop's (``lateness_p99_ratio_to_bare``; target ≤ 1.5);
+- CPU per site (site process and every child: loop, viewer, analysis worker, psutil),
+  split by process; target ≤ 30 % of a core;
+- each main process's event-loop lag (``/api/metrics`` ``event_loop``): the worst since
+  the site started and during the run (target ≤ 20 ms), beside the same probe's on an
+  idle asyncio loop in a process of its own (the machine's share of it);
 - bridge latency added over the emulated delay, per link: every RTT sample of the run
   (the bridge keeps the last ~20 s) minus the emulated RTT, and half of it as the
   per-direction figure; targets p50 ≤ 0.5 ms, p99 ≤ 3 ms;
@@ -34,11 +43,13 @@ from typing import Any
 import httpx
 import psutil
 
+from bench.bare_loop import BareEventLoop, BareLoop
 from bench.common import percentiles, write_report
 from cohaptic.commands.demo import ProcessGroupSupervisor, free_port_block, site_commands
 
 IDS = (1, 2, 3)
 API_RATE_HZ = 100.0
+TOKEN = "bench-mesh-token-0123456789"
 
 
 async def _wait_ready(client: httpx.AsyncClient, urls: list[str], timeout_s: float = 120.0) -> None:
@@ -55,18 +66,11 @@ async def _wait_ready(client: httpx.AsyncClient, urls: list[str], timeout_s: flo
 
 
 async def _viewer_client(port: int, stop: asyncio.Event, counts: dict[int, int]) -> None:
-    import viser
-    import websockets
+    """A watching viewer client (a camera announced: viser streams it every update)."""
+    from cohaptic.viewer.headless import raw_viewer_client
 
     try:
-        async with websockets.connect(f"ws://127.0.0.1:{port}", max_size=None,
-                                      subprotocols=[f"viser-v{viser.__version__}"]) as ws:
-            while not stop.is_set():
-                try:
-                    await asyncio.wait_for(ws.recv(), 0.5)
-                    counts[port] = counts.get(port, 0) + 1
-                except asyncio.TimeoutError:
-                    pass
+        counts[port] = await raw_viewer_client(port, stop)
     except Exception as exc:      # the viewer is optional; say what happened
         counts[port] = -1
         print(f"viewer client on {port}: {type(exc).__name__}: {exc}")
@@ -100,15 +104,33 @@ async def _api_load(client: httpx.AsyncClient, urls: list[str], stop: asyncio.Ev
 
 
 async def _sample_loops(client: httpx.AsyncClient, urls: list[str], stop: asyncio.Event,
-                        windows: dict[int, list[dict]]) -> None:
-    """Each loop's last-1000-tick statistics, once a second (back-to-back windows)."""
+                        windows: dict[int, list[dict]], lags: dict[int, list[dict]]) -> None:
+    """Each loop's last-1000-tick statistics, once a second (back-to-back windows), and
+    each main process's event-loop lag."""
     while not stop.is_set():
         for i, u in zip(IDS, urls):
             try:
-                windows[i].append((await client.get(u + "/api/metrics", timeout=2.0)).json()["loop"])
+                m = (await client.get(u + "/api/metrics", timeout=2.0)).json()
+                windows[i].append(m["loop"])
+                if "event_loop" in m:
+                    lags[i].append(m["event_loop"])
             except (httpx.HTTPError, ValueError, KeyError):
                 pass
         await asyncio.sleep(1.0)
+
+
+async def _live_change(client: httpx.AsyncClient, url: str, token: str, after_s: float,
+                       out: dict[str, Any]) -> None:
+    """Half-way: a live scheme change through the API (the scheme it already has, so the
+    physics stay the same; validation, the analysis worker, the loop and the broadcast
+    all run)."""
+    await asyncio.sleep(after_s)
+    scheme = (await client.get(url + "/api/session")).json()["session"]["scheme"]
+    t = time.perf_counter()
+    r = await client.put(url + "/api/session/scheme", json={"scheme": scheme}, timeout=60.0,
+                         headers={"Authorization": f"Bearer {token}"})
+    out.update({"status": r.status_code, "scheme": scheme, "at_s": after_s,
+                "response_ms": (time.perf_counter() - t) * 1e3})
 
 
 def _api_load_process(urls: list[str], seconds: float, out: Any) -> None:
@@ -127,20 +149,34 @@ def _api_load_process(urls: list[str], seconds: float, out: Any) -> None:
     asyncio.run(go())
 
 
-def _cpu_seconds(pid: int) -> float:
+def _cpu_seconds(pid: int, roles: dict[int, str] | None = None) -> dict[str, float]:
+    """CPU seconds of a site's process tree by role (``main``, ``loop``, ``viewer``,
+    ``other``: the analysis worker, the resource tracker), and ``site``, their sum."""
+    roles = roles or {}
     try:
         proc = psutil.Process(pid)
         procs = [proc] + proc.children(recursive=True)
     except psutil.Error:
-        return 0.0
-    total = 0.0
+        return {"site": 0.0}
+    out: dict[str, float] = {"site": 0.0}
     for p in procs:
         try:
             t = p.cpu_times()
-            total += t.user + t.system
         except psutil.Error:
-            pass
-    return total
+            continue
+        role = "main" if p.pid == pid else roles.get(p.pid, "other")
+        out[role] = out.get(role, 0.0) + t.user + t.system
+        out["site"] += t.user + t.system
+    return out
+
+
+def _roles(metrics: dict[str, Any]) -> dict[int, str]:
+    out = {}
+    if metrics.get("loop", {}).get("loop_pid"):
+        out[int(metrics["loop"]["loop_pid"])] = "loop"
+    if (metrics.get("viewer") or {}).get("pid"):
+        out[int(metrics["viewer"]["pid"])] = "viewer"
+    return out
 
 
 async def _run(seconds: float) -> dict[str, Any]:
@@ -149,7 +185,7 @@ async def _run(seconds: float) -> dict[str, Any]:
     viewer_base = free_port_block() if viewer else None
     workdir = Path(tempfile.mkdtemp(prefix="cohaptic-bench-mesh-"))
     token_file = workdir / "token"
-    token_file.write_text("bench-mesh-token-0123456789\n")
+    token_file.write_text(TOKEN + "\n")
     sites = site_commands(token_file, api_base, viewer_base)
     sup = ProcessGroupSupervisor()
     procs = [sup.spawn(f"site {s.site_id}", s.argv, workdir / f"site{s.site_id}.log") for s in sites]
@@ -158,17 +194,24 @@ async def _run(seconds: float) -> dict[str, Any]:
         async with httpx.AsyncClient(limits=httpx.Limits(max_connections=64)) as client:
             await _wait_ready(client, urls)
             await asyncio.sleep(3.0)           # let the horizons and RTT medians settle
-            start_loop = [(await client.get(u + "/api/metrics")).json()["loop"] for u in urls]
-            cpu0 = [_cpu_seconds(p.pid) for p in procs]
+            start_metrics = [(await client.get(u + "/api/metrics")).json() for u in urls]
+            start_loop = [m["loop"] for m in start_metrics]
+            roles = [_roles(m) for m in start_metrics]
+            bare = BareLoop(seconds).start()
+            bare_events = BareEventLoop(seconds).start()
+            cpu0 = [_cpu_seconds(p.pid, r) for p, r in zip(procs, roles)]
             t0 = time.monotonic()
             stop = asyncio.Event()
             windows: dict[int, list[dict]] = {i: [] for i in IDS}
+            lags: dict[int, list[dict]] = {i: [] for i in IDS}
             viewer_msgs: dict[int, int] = {}
+            change: dict[str, Any] = {}
             ctx = multiprocessing.get_context("spawn")
             results_q = ctx.Queue()
             loader = ctx.Process(target=_api_load_process, args=(urls, seconds, results_q))
             loader.start()
-            tasks = [asyncio.create_task(_sample_loops(client, urls, stop, windows))]
+            tasks = [asyncio.create_task(_sample_loops(client, urls, stop, windows, lags)),
+                     asyncio.create_task(_live_change(client, urls[0], TOKEN, seconds / 2, change))]
             if viewer:
                 tasks += [asyncio.create_task(_viewer_client(s.viewer_port, stop, viewer_msgs))
                           for s in sites if s.viewer_port is not None]
@@ -176,8 +219,11 @@ async def _run(seconds: float) -> dict[str, Any]:
             stop.set()
             await asyncio.gather(*tasks, return_exceptions=True)
             wall = time.monotonic() - t0
-            cpu1 = [_cpu_seconds(p.pid) for p in procs]
+            cpu1 = [_cpu_seconds(p.pid, r) for p, r in zip(procs, roles)]
             end = [(await client.get(u + "/api/metrics")).json() for u in urls]
+            bare_result = await asyncio.get_running_loop().run_in_executor(None, bare.result)
+            bare_result["event_loop_lag_ms"] = await asyncio.get_running_loop().run_in_executor(
+                None, bare_events.result)
             end_loop = [m["loop"] for m in end]
             bridges = [m.get("bridge", {}) for m in end]
             peers_end = [(await client.get(u + "/api/peers")).json() for u in urls]
@@ -186,8 +232,33 @@ async def _run(seconds: float) -> dict[str, Any]:
             loader.join(10)
     finally:
         sup.stop()
-    return _summarise(seconds, wall, viewer, viewer_msgs, start_loop, end_loop, windows,
-                      cpu0, cpu1, bridges, api_ms, api_errors, peers_end)
+    out = _summarise(seconds, wall, viewer, viewer_msgs, start_loop, end_loop, windows,
+                     cpu0, cpu1, bridges, api_ms, api_errors, peers_end)
+    _add_bare_and_lag(out, bare_result, lags, [m.get("event_loop") for m in end], change)
+    return out
+
+
+def _add_bare_and_lag(out: dict[str, Any], bare: dict[str, Any], lags: dict[int, list[dict]],
+                      lag_end: list[dict | None], change: dict[str, Any]) -> None:
+    """The bare loop, each site's p99 as a ratio to it, and the event-loop lag."""
+    out["bare_loop"] = bare
+    bare_p99 = (bare.get("lateness_window_median_ms") or {}).get("p99")
+    for k, i in enumerate(IDS):
+        s = out["sites"][str(i)]
+        p99 = (s.get("lateness_window_median_ms") or {}).get("p99")
+        s["lateness_p99_ratio_to_bare"] = (p99 / bare_p99 if p99 is not None and bare_p99
+                                           else None)
+        during = [x["lag_max_ms"] for x in lags[i] if x.get("lag_max_ms") is not None]
+        end = lag_end[k] or {}
+        s["event_loop_lag_ms"] = {
+            "max_since_start": end.get("max_since_start_ms"),
+            "max_since_start_at_s": end.get("max_at_s"),
+            "max_during_run": max(during) if during else None,
+            "p99_window_median": statistics.median(
+                [x["lag_p99_ms"] for x in lags[i] if x.get("lag_p99_ms") is not None] or [0.0]),
+            "stalls_over_20ms": end.get("stalls_over_20ms"),
+        }
+    out["live_change"] = change
 
 
 def _summarise(seconds, wall, viewer, viewer_msgs, start_loop, end_loop, windows, cpu0, cpu1,
@@ -209,7 +280,9 @@ def _summarise(seconds, wall, viewer, viewer_msgs, start_loop, end_loop, windows
                                           for q in ("p50", "p99", "p999")} if w else None,
             "lateness_window_worst_ms": {q: max(col(f"lateness_{q}_ms"))
                                          for q in ("p50", "p99", "p999", "max")} if w else None,
-            "cpu_percent_of_a_core": 100.0 * (cpu1[k] - cpu0[k]) / wall,
+            "cpu_percent_of_a_core": 100.0 * (cpu1[k]["site"] - cpu0[k]["site"]) / wall,
+            "cpu_percent_by_process": {role: 100.0 * (cpu1[k].get(role, 0.0) - cpu0[k].get(role, 0.0))
+                                       / wall for role in cpu1[k] if role != "site"},
             "realtime": end_loop[k].get("realtime"),
             "resyncs": end_loop[k].get("resyncs", 0) - start_loop[k].get("resyncs", 0),
         }
@@ -246,6 +319,17 @@ def _print(r: dict[str, Any]) -> None:
     print(f"load average {r['load_average'][0]:.2f} on {r['cpus']} cores; "
           f"viewer clients: {r['viewer_clients']}; API {r['api']['rate_hz']:.0f} req/s, "
           f"{r['api']['errors']} errors")
+    b = r.get("bare_loop")
+    if b:
+        med, tot = b["lateness_window_median_ms"], b["lateness_total_ms"]
+        print(f"bare loop: lateness (median 1-s window) p50 {med['p50']:.3f} p99 {med['p99']:.3f} "
+              f"p99.9 {med['p999']:.3f} ms, whole run p99 {tot['p99']:.2f} max {tot['max']:.2f} ms; "
+              f"> 1 ms late {100 * (b['share_late_over_1ms'] or 0):.2f} % of ticks")
+        e = b.get("event_loop_lag_ms") or {}
+        if e:
+            print(f"bare event loop: lag p99 {e.get('lag_p99_ms') or float('nan'):.1f} ms, max "
+                  f"{e.get('max_since_start_ms') or float('nan'):.1f} ms, "
+                  f"{e.get('stalls_over_20ms')} lags over 20 ms")
     for i, s in r["sites"].items():
         med, worst = s["lateness_window_median_ms"] or {}, s["lateness_window_worst_ms"] or {}
         print(f"site {i}: {s['rate_hz']:.1f} Hz, lateness (median 1-s window) p50 "
@@ -253,12 +337,24 @@ def _print(r: dict[str, Any]) -> None:
               f"p99.9 {med.get('p999', float('nan')):.3f} ms, worst window max "
               f"{worst.get('max', float('nan')):.2f} ms; > 1 ms late "
               f"{100 * (s['share_late_over_1ms'] or 0):.2f} % of ticks; "
-              f"CPU {s['cpu_percent_of_a_core']:.1f} % of a core")
+              f"CPU {s['cpu_percent_of_a_core']:.1f} % of a core ("
+              + ", ".join(f"{k} {v:.1f}" for k, v in sorted(s['cpu_percent_by_process'].items()))
+              + ")")
+        ratio, lag = s.get("lateness_p99_ratio_to_bare"), s.get("event_loop_lag_ms") or {}
+        if ratio is not None:
+            print(f"        p99 / bare loop p99 = {ratio:.2f} (target 1.5); event-loop lag max "
+                  f"{lag.get('max_during_run') or float('nan'):.1f} ms during the run, "
+                  f"{lag.get('max_since_start') or float('nan'):.1f} ms since start "
+                  f"(at {lag.get('max_since_start_at_s') or float('nan'):.1f} s); target 20 ms")
     for name, l in r["links"].items():
         a = l["added_rtt_ms"]
         print(f"link {name}: RTT over the emulated {l['emulated_rtt_ms']:.0f} ms: p50 "
               f"{a['p50']:.2f} ms, p99 {a['p99']:.2f} ms (n={a['n']}); emulator releases late "
               f"{l['release_lateness_mean_ms']:.2f} ms on average")
+    if r.get("live_change"):
+        c = r["live_change"]
+        print(f"live change (scheme {c.get('scheme')}) at {c.get('at_s', 0):.0f} s: HTTP "
+              f"{c.get('status')} in {c.get('response_ms', float('nan')):.0f} ms")
     if r["bridge_added_one_way_ms"]:
         a = r["bridge_added_one_way_ms"]
         print(f"bridge added latency per direction (half the RTT excess): p50 "

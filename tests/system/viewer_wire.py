@@ -1,0 +1,133 @@
+"""A viewer client that speaks viser's wire protocol without a browser, for the tests.
+
+It announces a camera (so viser streams the scene to it), decodes every server message
+(16-byte header, zstd-compressed msgpack ``{"messages": [...]}``), remembers the GUI
+components by label and the scene nodes' positions as they arrive, and sends GUI updates
+the way the browser does (``GuiUpdateMessage``; a button fires on any update). Used to
+drive a viewer that runs in another process exactly as a user's page would.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from typing import Any
+
+__all__ = ["WireViewerClient"]
+
+
+def _decode(frame: bytes) -> list[dict[str, Any]]:
+    import msgspec
+    import zstandard
+
+    size = int.from_bytes(frame[0:8], "little")
+    clen = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + clen], max_output_size=size)
+    return list(msgspec.msgpack.decode(inner).get("messages", ()))
+
+
+class WireViewerClient:
+    """One connection to a viser viewer on a thread of its own (a context manager)."""
+
+    def __init__(self, port: int, host: str = "127.0.0.1") -> None:
+        self.url = f"ws://{host}:{port}"
+        self.components: dict[str, dict[str, Any]] = {}     # label -> create message
+        self.positions: dict[str, list[tuple[float, tuple[float, ...]]]] = {}
+        self.messages = 0
+        self.error: str | None = None
+        self._lock = threading.Lock()
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
+        self._ws: Any = None
+        self._stop: asyncio.Event | None = None
+        self._task: Any = None
+
+    def __enter__(self) -> "WireViewerClient":
+        self._thread.start()
+        self._task = asyncio.run_coroutine_threadsafe(self._run(), self._loop)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        try:
+            self._task.result(timeout=10.0)
+        except Exception:
+            pass
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(timeout=5.0)
+
+    async def _run(self) -> None:
+        import msgspec
+        import viser
+        import websockets
+        from viser import _messages
+
+        self._stop = asyncio.Event()
+        camera = _messages.ViewerCameraMessage(
+            wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.2, 0.2, 0.2), fov=0.87, near=0.01,
+            far=100.0, image_height=520, image_width=800, look_at=(0.0, 0.0, 0.0),
+            up_direction=(0.0, 0.0, 1.0))
+        try:
+            async with websockets.connect(self.url, max_size=None,
+                                          subprotocols=[f"viser-v{viser.__version__}"]) as ws:
+                self._ws = ws
+                await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+                while not self._stop.is_set():
+                    try:
+                        frame = await asyncio.wait_for(ws.recv(), timeout=0.2)
+                    except asyncio.TimeoutError:
+                        continue
+                    if isinstance(frame, bytes):
+                        self._take(_decode(frame))
+        except Exception as exc:
+            self.error = f"{type(exc).__name__}: {exc}"
+
+    def _take(self, messages: list[dict[str, Any]]) -> None:
+        now = time.monotonic()
+        with self._lock:
+            for m in messages:
+                self.messages += 1
+                kind = m.get("type", "")
+                props = m.get("props")
+                if kind.startswith("Gui") and isinstance(props, dict) and "label" in props:
+                    self.components[str(props["label"])] = m
+                elif kind == "SetPositionMessage":
+                    self.positions.setdefault(m["name"], []).append((now, tuple(m["position"])))
+
+    # ------------------------------------------------------------------ queries
+    def wait_for(self, label: str, timeout_s: float = 30.0) -> dict[str, Any]:
+        """The GUI component with ``label`` (waits for it to arrive)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                if label in self.components:
+                    return self.components[label]
+            time.sleep(0.05)
+        raise AssertionError(f"no GUI component {label!r} (have {sorted(self.components)}; "
+                             f"error {self.error})")
+
+    def find(self, word: str) -> str | None:
+        """The first label containing ``word`` (case-insensitive), if any."""
+        with self._lock:
+            return next((k for k in self.components if word.lower() in k.lower()), None)
+
+    def track(self, name: str) -> list[tuple[float, tuple[float, ...]]]:
+        """(arrival time, position) of every ``SetPositionMessage`` for node ``name``."""
+        with self._lock:
+            return list(self.positions.get(name, ()))
+
+    # ------------------------------------------------------------------ actions
+    def set_value(self, label: str, value: Any) -> None:
+        """Change a GUI component's value as a browser would (a button: click it)."""
+        import msgspec
+        from viser import _messages
+
+        uuid = self.wait_for(label)["uuid"]
+        msg = _messages.GuiUpdateMessage(uuid=uuid, updates={"value": value})
+        data = msgspec.msgpack.encode(msg.as_serializable_dict())
+        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._loop).result(10.0)
+
+    def click(self, label: str) -> None:
+        self.set_value(label, True)
