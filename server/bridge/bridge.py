@@ -70,7 +70,7 @@ class PeerBridge:
                  impairments: Mapping[int, tuple[LinkImpairment, LinkImpairment]] | None = None,
                  shaped_by: str | None = None,
                  on_session_change: Callable[[Session], Any] | None = None,
-                 seed: int | None = None) -> None:
+                 seed: int | None = None, ssl_context: Any = None) -> None:
         if not token:
             raise BridgeConfigError("the peer token must not be empty")
         self.runtime = runtime
@@ -85,6 +85,7 @@ class PeerBridge:
         if impairments and not emulate_links:
             raise BridgeConfigError("per-link impairments need link emulation (--emulate-links)")
         self.on_session_change = on_session_change
+        self.ssl_context = ssl_context   # for wss:// peers: verify them, show our certificate
         self._rng = random.Random(seed)
         session: Session = runtime.session
         self._peer_ids = tuple(sorted(session.peers(self.site_id)))
@@ -193,13 +194,19 @@ class PeerBridge:
         assert link.url is not None
         while not self._stopping:
             try:
+                tls = {"ssl": self.ssl_context} if link.url.startswith("wss://") else {}
                 ws = await connect(link.url, open_timeout=HANDSHAKE_TIMEOUT_S,
                                    max_size=MAX_CONTROL_BYTES, compression=None,
-                                   ping_interval=None, close_timeout=1.0)
+                                   ping_interval=None, close_timeout=1.0, **tls)
             except asyncio.CancelledError:
                 raise
-            except Exception as exc:   # refused, unreachable, HTTP error, timeout
-                link.last_error = f"connect: {type(exc).__name__}: {exc}"
+            except Exception as exc:   # refused, unreachable, HTTP error, timeout, TLS
+                from ..site.tls import explain_tls_error
+
+                reason = explain_tls_error(exc)
+                if reason is not None and reason != link.last_error:   # once per new reason
+                    log.warning("site %d: link to site %d: %s", self.site_id, link.peer_id, reason)
+                link.last_error = reason or f"connect: {type(exc).__name__}: {exc}"
             else:
                 if await self._dial_handshake(link, ClientSocket(ws)):
                     attempt = 0

@@ -142,7 +142,8 @@ def _spin_s() -> float:
 
 def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
                  profile: str | None, on_session_change: Any,
-                 shaping: tuple[dict[int, Any], str | None] = ({}, None)) -> Any:
+                 shaping: tuple[dict[int, Any], str | None] = ({}, None),
+                 ssl_context: Any = None) -> Any:
     try:
         from ..bridge import PeerBridge
     except ImportError as exc:
@@ -154,7 +155,7 @@ def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
     try:
         return PeerBridge(runtime, peers=peers, token=token, emulate_links=emulate,
                           profile=profile, impairments=shaping[0], shaped_by=shaping[1],
-                          on_session_change=on_session_change)
+                          on_session_change=on_session_change, ssl_context=ssl_context)
     except ValueError as exc:
         raise CohapticError(str(exc)) from None
 
@@ -183,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
     from ..site.app import SiteContext, create_app
     from ..site.runtime import SiteRuntime
     from ..site.session_control import SessionControl
-    from ..site.tls import TlsFiles, uvicorn_tls_options
+    from ..site.tls import TlsFiles, client_context, uvicorn_tls_options
     from ..site.tokens import load_token
 
     session = load_session(args.session)
@@ -215,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
     ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
     ctx.bridge = runtime.bridge = _make_bridge(runtime, peers, token, args.emulate_links,
                                                args.link_profile, ctx.session_control.apply_remote,
-                                               shaping)
+                                               shaping, client_context(tls) if tls else None)
     if not args.no_viewer:
         ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control,
                                   token)

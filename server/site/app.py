@@ -123,6 +123,15 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Fas
             ctx.runtime.rejected["peer:no_bridge"] += 1
             await websocket.close(code=1013, reason="this site runs without a peer bridge")
             return
+        if ctx.extra.get("peer_cert_required"):
+            from .tls import client_certificate_name
+            if client_certificate_name(websocket.scope) is None:
+                ctx.runtime.rejected["peer:tls"] += 1
+                log.warning("site %d refused a peer: no client certificate from the session "
+                            "CA (this site runs with --tls-ca)", ctx.runtime.site_id)
+                await websocket.close(code=1008, reason="tls: a client certificate from the "
+                                                        "session CA is required")
+                return
         await ctx.bridge.handle_incoming(websocket)
 
     if static_dir is not None and (static_dir / "index.html").is_file():

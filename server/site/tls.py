@@ -129,22 +129,25 @@ def peer_certificate_name(transport: Any) -> str | None:
     return "(no common name)"
 
 
-_HINTS = (
-    ("CERTIFICATE_VERIFY_FAILED", "the peer's certificate is not signed by the session CA "
-                                  "(or has expired, or does not name this host)"),
-    ("unable to get local issuer", "the peer's certificate is not signed by the session CA"),
-    ("Hostname mismatch", "the peer's certificate does not name the host in its URL "
-                          "(make it with cohaptic certs --host NAME)"),
-    ("UNKNOWN_CA", "the peer refused this site's certificate: it does not trust the CA that "
-                   "signed it (both sites need certificates from the same cohaptic certs run)"),
-    ("unknown ca", "the peer refused this site's certificate: it does not trust the CA that "
-                   "signed it (both sites need certificates from the same cohaptic certs run)"),
+_NOT_OURS = "the peer's certificate is not signed by the session CA (a certificate of another "\
+            "cohaptic certs run, or none of ours)"
+_THEY_REFUSE = ("the peer refused this site's certificate: it does not trust the CA that "
+                "signed it (both sites need certificates from the same cohaptic certs run)")
+_NO_TLS = "the peer does not speak TLS there (use ws://, or start it with --tls-cert/--tls-key)"
+_HINTS = (          # most specific first: OpenSSL's reason inside CERTIFICATE_VERIFY_FAILED
+    ("self-signed certificate", _NOT_OURS),
+    ("unable to get local issuer", _NOT_OURS),
+    ("certificate has expired", "the peer's certificate has expired (make new ones: cohaptic certs)"),
+    ("not yet valid", "the peer's certificate is not valid yet (check both clocks)"),
+    ("mismatch", "the peer's certificate does not name the host in its URL "
+                 "(make it with cohaptic certs --host NAME)"),
+    ("CERTIFICATE_VERIFY_FAILED", "the peer's certificate did not verify against the session CA"),
+    ("UNKNOWN_CA", _THEY_REFUSE),
+    ("unknown ca", _THEY_REFUSE),
     ("CERTIFICATE_REQUIRED", "the peer requires a client certificate from the session CA "
                              "(run this site with --tls-cert/--tls-key)"),
-    ("WRONG_VERSION_NUMBER", "the peer does not speak TLS there (use ws://, or start it "
-                             "with --tls-cert/--tls-key)"),
-    ("record layer failure", "the peer does not speak TLS there (use ws://, or start it "
-                             "with --tls-cert/--tls-key)"),
+    ("WRONG_VERSION_NUMBER", _NO_TLS),
+    ("record layer failure", _NO_TLS),
 )
 
 
