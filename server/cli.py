@@ -20,6 +20,7 @@ COMMANDS = {
     "simulate": "cohaptic.commands.simulate",
     "analyze": "cohaptic.commands.analyze",
     "optimize": "cohaptic.commands.optimize",
+    "sweep": "cohaptic.commands.sweep",
     "compose": "cohaptic.commands.compose",
     "certs": "cohaptic.commands.certs",
 }

@@ -160,9 +160,15 @@ def default_design(session: Session) -> Design:
     return symmetric_design(session) if len(session.sites) == 2 else new_site_design(session)
 
 
+OBJECTIVES = ("thesis", "squeeze-aware")
+
+
 def objective_of(ev: Mapping[str, Any]) -> float:
-    """f2_free + f3_free + f2_contact + f3_contact (eq 6.1, 8.5)."""
-    return float(ev["free"]["f2"] + ev["free"]["f3"] + ev["contact"]["f2"] + ev["contact"]["f3"])
+    """f2_free + f3_free + f2_contact + f3_contact (eq 6.1, 8.5); plus, when the
+    evaluation carries it (``squeeze-aware``), the squeeze measure free and in contact."""
+    base = ev["free"]["f2"] + ev["free"]["f3"] + ev["contact"]["f2"] + ev["contact"]["f3"]
+    sq = ev.get("squeeze")
+    return float(base + (sq["free"] + sq["contact"] if sq else 0.0))
 
 
 def _constraint_values(ev: Mapping[str, Any], goals: Goals) -> np.ndarray:
@@ -217,8 +223,9 @@ class _Problem:
     """Scaled problem with one cached evaluation per point (SLSQP asks f and c apart)."""
 
     def __init__(self, session: Session, design: Design, bounds: np.ndarray, goals: Goals,
-                 band: Band, forcing_site: int | None) -> None:
+                 band: Band, forcing_site: int | None, objective: str = "thesis") -> None:
         self.session, self.design, self.goals, self.band = session, design, goals, band
+        self.squeeze = objective == "squeeze-aware"
         self.forcing_site = forcing_site
         self.lo, self.hi = bounds[:, 0], bounds[:, 1]
         self.span = np.where(self.hi > self.lo, self.hi - self.lo, 1.0)
@@ -237,6 +244,9 @@ class _Problem:
         if ev is None:
             s = self.design.apply(self.session, self.gains(x))
             ev = evaluate(s, forcing_site=self.forcing_site, band=self.band)
+            if self.squeeze:
+                from .squeeze import squeeze_measures
+                ev["squeeze"] = squeeze_measures(s, forcing_site=self.forcing_site, band=self.band)
             self.evaluations += 1
             if len(self._cache) > 4096:
                 self._cache.clear()
@@ -313,7 +323,7 @@ def optimize_gains(session: Session, *, design: Design | None = None,
                    method: str = "slsqp", forcing_site: int | None = None,
                    maxiter: int = 100, time_budget_s: float = 540.0, seed: int = 0,
                    starts: int = 8, samples: int = 64, popsize: int = 8,
-                   progress: bool = False) -> OptimizationResult:
+                   progress: bool = False, objective: str = "thesis") -> OptimizationResult:
     """Gains minimising eq 6.1 under the goals.
 
     ``method``:
@@ -328,14 +338,19 @@ def optimize_gains(session: Session, *, design: Design | None = None,
 
     Every global run also includes the plain SLSQP-from-start answer; the best point,
     feasible first, is kept, so a global run is never worse than the local one.
+
+    ``objective``: ``thesis`` (eq 6.1) or ``squeeze-aware`` (eq 6.1 plus the squeeze
+    measure of :mod:`.squeeze`, free and in contact: both users coupled).
     """
+    if objective not in OBJECTIVES:
+        raise CohapticError(f"unknown objective {objective!r}; choose one of {', '.join(OBJECTIVES)}")
     method = "multistart" if method == "global" else method
     if method not in METHODS:
         raise CohapticError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     t0 = time.perf_counter()
     design = design or default_design(session)
     b = _bounds_array(design, bounds)
-    problem = _Problem(session, design, b, goals, band, forcing_site)
+    problem = _Problem(session, design, b, goals, band, forcing_site, objective)
     y0 = design.read(session)
     x_start = problem.scaled(y0)
     start_obj, start_ok = problem.objective(x_start), problem.feasible(x_start)

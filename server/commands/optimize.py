@@ -46,6 +46,8 @@ def register(subparsers: Any) -> None:
                    help="stop the global search after about this long")
     p.add_argument("--seed", type=int, default=0, help="seed of the global search")
     p.add_argument("--maxiter", type=int, default=100, help="SLSQP iterations per run")
+    p.add_argument("--objective", choices=("thesis", "squeeze-aware"), default="thesis",
+                   help="eq 6.1 (default), or eq 6.1 plus the squeeze measure (both users coupled)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.add_argument("--out", required=True, metavar="FILE.toml", help="where to write the session")
@@ -91,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
                             method="global" if args.global_search else "slsqp",
                             time_budget_s=args.time_budget_s, seed=args.seed,
                             maxiter=args.maxiter,
-                            progress=not args.no_progress and sys.stderr.isatty())
+                            progress=not args.no_progress and sys.stderr.isatty(),
+                            objective=args.objective)
     best = result.session.replace(
         description=(f"{session.description} Gains by cohaptic optimize ({result.method}): "
                      f"objective {result.objective:.4f}, start {result.start_objective:.4f}.").strip())
