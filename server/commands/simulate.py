@@ -12,7 +12,7 @@ from typing import Any
 from ..engine.errors import CohapticError, SessionError
 from ..jsonsafe import finite_or_none
 
-__all__ = ["register"]
+__all__ = ["register", "simulate"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,7 +41,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--users", choices=("impedance", "linear"), default="impedance",
                    help="simulated hands with arm impedance, or the thesis's pure masses")
     p.add_argument("--duration-s", type=float, help="simulated time (default per scenario)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the channel's draws; with --repeat K, runs use S, S+1, ... S+K-1")
+    p.add_argument("--repeat", type=int, default=1, metavar="K",
+                   help="K seeded runs (jitter and loss drawn per run): mean and p95 of each figure")
+    p.add_argument("--engine", choices=("fast", "reference"), default="fast",
+                   help="the compiled fast engine (default) or the reference Python engine; "
+                        "both give the same answer")
     p.add_argument("--out", type=Path, help="directory for trace.csv, summary.json and PNG plots")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
@@ -92,25 +98,69 @@ def apply_beyond_options(session, args: argparse.Namespace):
     return session
 
 
-def run(args: argparse.Namespace) -> int:
-    from ..engine.session import load_session
-    from ..engine.simulator import run_scenario
+def simulate(session, scenario: str, *, engine: str = "fast", duration_s: float | None = None,
+             seed: int = 0, users: str = "impedance", repeat: int = 1) -> dict[str, Any]:
+    """The figures of ``cohaptic simulate --json`` for ``session`` (a Session) as a dict.
 
-    if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
-        raise CohapticError(f"--duration-s: must be > 0, got {args.duration_s}")
-    session = _apply_overrides(load_session(args.session), args)
+    ``repeat`` = 1: one run's summary (discrepancy rms/peak/final in m, user force rms in N,
+    stable, channels, guard trips...). ``repeat`` = K > 1: K runs with seeds seed..seed+K-1
+    and, under ``figures``, the mean/p95/min/max of each figure over them (plus
+    ``stable_fraction``, ``unstable_seeds`` and compact per-run ``runs``). Either way
+    ``engine`` says which engine ran and ``engine_note`` why it is not the one asked for.
+    """
+    return _simulate(session, scenario, engine=engine, duration_s=duration_s, seed=seed,
+                     users=users, repeat=repeat)[0]
+
+
+def _simulate(session, scenario: str, *, engine: str, duration_s: float | None, seed: int,
+              users: str, repeat: int) -> tuple[dict[str, Any], list]:
+    from ..engine.fast import run_batch
+    from ..engine.fast.batch import batch_summary
+
+    if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
+        raise CohapticError(f"--repeat: must be a whole number >= 1, got {repeat!r}")
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        raise CohapticError(f"--duration-s: must be > 0, got {duration_s}")
     t0 = time.perf_counter()
-    result = run_scenario(session, args.scenario, duration_s=args.duration_s, seed=args.seed,
-                          user_model=args.users)
-    result.wall_seconds = time.perf_counter() - t0
-    summary = finite_or_none(result.summary())
+    results, note = run_batch(session, scenario, seeds=[seed + r for r in range(repeat)],
+                              engine=engine, duration_s=duration_s, user_model=users)
+    wall = time.perf_counter() - t0
+    for r in results:
+        r.wall_seconds = wall / len(results)
+    runs = [r.summary() for r in results]
+    summary = runs[0] if repeat == 1 else batch_summary(runs)
+    summary["wall_seconds"] = wall
+    summary["realtime_factor"] = summary["sim_seconds"] / wall if wall > 0 else 0.0
+    summary["engine"] = "reference" if note or engine == "reference" else "fast"
+    summary["engine_note"] = note
+    return finite_or_none(summary), results
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from ..engine.session import load_session
+
+    session = _apply_overrides(load_session(args.session), args)
+    summary, results = _simulate(session, args.scenario, engine=args.engine,
+                                 duration_s=args.duration_s, seed=args.seed, users=args.users,
+                                 repeat=args.repeat)
+    if summary["engine_note"]:
+        print(f"cohaptic simulate: note: {summary['engine_note']}; ran on the reference engine",
+              file=sys.stderr)
     if args.out:
-        _write_outputs(args.out, result, summary)
+        if args.repeat == 1:
+            _write_outputs(args.out, results[0], summary)
+        else:
+            args.out.mkdir(parents=True, exist_ok=True)
+            (args.out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
         summary["out"] = str(args.out)
     if args.json:
         print(json.dumps(summary, allow_nan=False))
-    else:
+    elif args.repeat == 1:
         _print_human(summary)
+    else:
+        _print_batch(summary)
     return 0
 
 
@@ -126,6 +176,22 @@ def _write_outputs(out: Path, result, summary: dict) -> None:
                if result.scenario == "push-to-wall" else None)
     plot_trace(result.trace.columns, result.trace.table, s.site_ids, out,
                title=f"{s.name} ({s.scheme}), {result.scenario}", resting_y_m=resting)
+
+
+def _print_batch(s: dict) -> None:
+    f = s["figures"]
+    print(f"{s['session']} / {s['scheme']} / {s['scenario']}: {s['repeat']} runs, seeds "
+          f"{s['seeds'][0]}..{s['seeds'][-1]}, {100 * s['stable_fraction']:.0f} % stable")
+    for key, label, unit, scale in (("rms_discrepancy_m", "copy discrepancy rms", "mm", 1e3),
+                                    ("peak_discrepancy_m", "copy discrepancy peak", "mm", 1e3),
+                                    ("final_discrepancy_m", "copy discrepancy final", "mm", 1e3),
+                                    ("rms_user_force_n", "user force rms", "N", 1.0)):
+        print(f"  {label}: mean {scale * (f[key]['mean'] or 0):.3f} {unit}, "
+              f"p95 {scale * (f[key]['p95'] or 0):.3f} {unit}")
+    print(f"  {s['sim_seconds']:.2f} s simulated in {s['wall_seconds']:.2f} s "
+          f"({s['realtime_factor'] or 0:.1f}x real time, {s['engine']} engine)")
+    if "out" in s:
+        print(f"  summary in {s['out']}/summary.json")
 
 
 def _print_human(s: dict) -> None:

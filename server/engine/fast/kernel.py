@@ -59,56 +59,62 @@ def _wall_force(depth, vy, k, b):
 
 
 @njit(cache=True, error_model="numpy")
-def _face_update(st_i, st_f, rel0, rel1, rel2, hx, hy, hz):
-    """FaceContact.update: st_i = [axis, has_prev], st_f = [side, prev0, prev1, prev2]."""
-    has_prev = st_i[1]
-    p0, p1, p2 = st_f[1], st_f[2], st_f[3]
-    st_f[1], st_f[2], st_f[3] = rel0, rel1, rel2
-    st_i[1] = 1
-    if not (-hx < rel0 < hx and -hy < rel1 < hy and -hz < rel2 < hz):
-        st_i[0] = -1
-        return False
-    if st_i[0] >= 0:
-        return False
-    if has_prev == 1:
-        r0, r1, r2 = p0, p1, p2
+def _face_force(ct_i, ct_f, s, c, r0, r1, r2, w0, w1, w2, hx, hy, hz, k, b):
+    """box_face_force (with FaceContact.update) for contact slot (s, c) on scalars.
+
+    r = HIP − box, w = HIP velocity − box velocity; ct_i[s, c] = (axis, has previous),
+    ct_f[s, c] = (side, previous r). Returns (onset, v_c, f0, f1, f2): force on the box.
+    """
+    has_prev = ct_i[s, c, 1]
+    p0, p1, p2 = ct_f[s, c, 1], ct_f[s, c, 2], ct_f[s, c, 3]
+    ct_f[s, c, 1] = r0
+    ct_f[s, c, 2] = r1
+    ct_f[s, c, 3] = r2
+    ct_i[s, c, 1] = 1
+    if not (-hx < r0 < hx and -hy < r1 < hy and -hz < r2 < hz):
+        ct_i[s, c, 0] = -1
+        return False, 0.0, 0.0, 0.0, 0.0
+    onset = False
+    if ct_i[s, c, 0] < 0:               # came in through / nearest face
+        if has_prev == 1:
+            q0, q1, q2 = p0, p1, p2
+        else:
+            q0, q1, q2 = r0, r1, r2
+        best, best_score = 0, -1.0
+        score = abs(q0) / hx
+        if score > best_score:
+            best, best_score = 0, score
+        score = abs(q1) / hy
+        if score > best_score:
+            best, best_score = 1, score
+        score = abs(q2) / hz
+        if score > best_score:
+            best, best_score = 2, score
+        ct_i[s, c, 0] = best
+        qb = q0 if best == 0 else (q1 if best == 1 else q2)
+        ct_f[s, c, 0] = 1.0 if qb >= 0.0 else -1.0
+        onset = True
+    a = ct_i[s, c, 0]
+    side = ct_f[s, c, 0]
+    if a == 0:
+        rel_a, w_a, half_a = r0, w0, hx
+    elif a == 1:
+        rel_a, w_a, half_a = r1, w1, hy
     else:
-        r0, r1, r2 = rel0, rel1, rel2
-    best, best_score = 0, -1.0
-    score = abs(r0) / hx
-    if score > best_score:
-        best, best_score = 0, score
-    score = abs(r1) / hy
-    if score > best_score:
-        best, best_score = 1, score
-    score = abs(r2) / hz
-    if score > best_score:
-        best, best_score = 2, score
-    st_i[0] = best
-    rb = r0 if best == 0 else (r1 if best == 1 else r2)
-    st_f[0] = 1.0 if rb >= 0.0 else -1.0
-    return True
-
-
-@njit(cache=True, error_model="numpy")
-def _box_face_force(st_i, st_f, hip, hipv, bp, bv, half, k, b, out):
-    """box_face_force: push-mode coupler into ``out``; returns (onset, v_c)."""
-    rel0, rel1, rel2 = hip[0] - bp[0], hip[1] - bp[1], hip[2] - bp[2]
-    onset = _face_update(st_i, st_f, rel0, rel1, rel2, half[0], half[1], half[2])
-    out[0] = 0.0
-    out[1] = 0.0
-    out[2] = 0.0
-    a = st_i[0]
-    if a < 0:
-        return False, 0.0
-    side = st_f[0]
-    rel_a = rel0 if a == 0 else (rel1 if a == 1 else rel2)
-    depth = half[a] - side * rel_a
-    v_out = side * (hipv[a] - bv[a])
+        rel_a, w_a, half_a = r2, w2, hz
+    depth = half_a - side * rel_a
+    v_out = side * w_a                  # > 0: the point is leaving the face
     mag = k * depth - b * v_out
+    f0 = f1 = f2 = 0.0
     if mag > 0.0:
-        out[a] = -side * mag
-    return onset, (-v_out if v_out < 0.0 else 0.0)
+        f = -side * mag                 # pushes the box away from the HIP
+        if a == 0:
+            f0 = f
+        elif a == 1:
+            f1 = f
+        else:
+            f2 = f
+    return onset, (-v_out if v_out < 0.0 else 0.0), f0, f1, f2
 
 
 @njit(cache=True, error_model="numpy")
@@ -164,14 +170,14 @@ def _implausible(pk, glob):
 
 
 @njit(cache=True, error_model="numpy")
-def _trip(lk_f, lk_i, now, hold_s):
-    """PeerLink.trip: lk_f[3] = hold until, lk_f[4] = engaged reference (< 0: none),
-    lk_i[3] = trips."""
-    if now < lk_f[3]:
+def _trip(lk_f, lk_i, s, p, now, hold_s):
+    """PeerLink.trip: lk_f[s, p, 3] = hold until, lk_f[s, p, 4] = engaged reference
+    (< 0: none), lk_i[s, p, 3] = trips."""
+    if now < lk_f[s, p, 3]:
         return
-    lk_f[3] = now + hold_s
-    lk_i[3] += 1
-    lk_f[4] = -1.0
+    lk_f[s, p, 3] = now + hold_s
+    lk_i[s, p, 3] += 1
+    lk_f[s, p, 4] = -1.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -184,7 +190,7 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
     NS = ev_off.shape[0] - 1
     dt = glob[G_DT]
     mass = glob[G_MASS]
-    half = np.array([glob[G_HX], glob[G_HY], glob[G_HZ]])
+    hx, hy, hz = glob[G_HX], glob[G_HY], glob[G_HZ]
     b0 = glob[G_BOX_B]
     wall_y, kw, bw = glob[G_WALL_Y], glob[G_WALL_K], glob[G_WALL_B]
     kfb, kff = glob[G_KFB], glob[G_KFF]
@@ -194,11 +200,10 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
     nc = int(glob[G_NC])
     run_speed2 = glob[G_RUN_SPEED] ** 2
     run_radius2 = glob[G_RUN_RADIUS] ** 2
-    x0 = np.array([glob[G_X0], glob[G_Y0], glob[G_Z0]])
+    x00, x01, x02 = glob[G_X0], glob[G_Y0], glob[G_Z0]
     beyond = glob[G_WORKSPACE]
     stale_reset = int(glob[G_STALE_RESET])
     split_after = glob[G_SPLIT_AFTER]
-    away_since = np.full(S, -1.0)        # SiteVE._away_since_s (< 0: None)
     zh = 0.5 * dt * dt / mass            # zoh_step's h and g for the box
     zg = dt / mass
 
@@ -209,41 +214,37 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
     hip_v = np.zeros((S, 3))
     hand_p = np.empty((S, 3))
     hand_v = np.zeros((S, 3))
-    hand_f = np.zeros(3)
     prev_force = np.zeros((S, 3))
     lf = np.zeros((S, 3))                # local_force
     uf = np.zeros((S, 3))                # user_force
     fex = np.zeros(3)
     damp = np.empty(3)
-    sf = np.zeros(3)
-    tmp = np.zeros(3)
     contact = np.zeros(S, dtype=np.bool_)
     wall_contact = np.zeros(S, dtype=np.bool_)
     hip_wall = np.zeros(S, dtype=np.bool_)
-    lc_i = np.zeros((S, 2), dtype=np.int64)      # local FaceContact
-    lc_f = np.zeros((S, 4))
-    lc_i[:, 0] = -1
+    away_since = np.full(S, -1.0)        # SiteVE._away_since_s (< 0: None)
     imp_left = np.zeros(S, dtype=np.int64)
     imp_f = np.zeros((S, 3))
     seq_out = np.zeros((S, P), dtype=np.int64)
     for s in range(S):
+        box_p[s, 0], box_p[s, 1], box_p[s, 2] = x00, x01, x02
         for a in range(3):
-            box_p[s, a] = x0[a]
             hip_p[s, a] = cmd[0, s, a]
             hand_p[s, a] = cmd[0, s, a]
-    # ---- link state (site s about its p-th peer)
+    # ---- link state (site s about its p-th peer); contact slot P is the local user's
     lk_f = np.zeros((S, P, 5))      # arrival, ramp, weight, hold until, engaged reference
     lk_i = np.zeros((S, P, 4), dtype=np.int64)   # held seq, stale run, -, guard trips
     lk_pkt = np.zeros((S, P, N_P))  # the held packet
-    lk_val = np.zeros((S, P, 18))   # hip, hipv, copy, copyv, interaction force, user force (held/extrapolated)
-    rc_i = np.zeros((S, P, 2), dtype=np.int64)   # remote users' FaceContact
-    rc_f = np.zeros((S, P, 4))
+    lk_val = np.zeros((S, P, 18))   # its hip, hipv, copy, copyv, forces (held/extrapolated)
+    ct_i = np.zeros((S, P + 1, 2), dtype=np.int64)   # FaceContact: axis, has previous
+    ct_f = np.zeros((S, P + 1, 4))                   # side, previous relative position
     hub_uf = np.zeros((S, P, 3))
     pk = np.zeros(N_P)
     ev_ptr = ev_off[:-1].copy()
     sent = np.zeros(NS, dtype=np.int64)
     W = ring.shape[1]
     for s in range(S):
+        ct_i[s, P, 0] = -1
         for p in range(npeer[s]):
             j = link_i[s, p, LI_PEER]
             for c in range(N_P):                       # seed(): the agreed initial state
@@ -254,8 +255,7 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
             lk_f[s, p, 2] = 1.0
             lk_f[s, p, 3] = -1.0
             lk_f[s, p, 4] = -1.0
-            rc_i[s, p, 0] = -1
-    ncol = 1 + T_PER_SITE * S
+            ct_i[s, p, 0] = -1
     rows = 0
     abort, abort_site = ABORT_NONE, -1
 
@@ -290,13 +290,14 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
         for s in range(S):
             has_box = site_f[s, SF_HAS_BOX] != 0.0
             is_hub = site_f[s, SF_IS_HUB] != 0.0
-            bp, bv, hp, hv = box_p[s], box_v[s], hip_p[s], hip_v[s]
-            lfs, ufs = lf[s], uf[s]
+            bp0, bp1, bp2 = box_p[s, 0], box_p[s, 1], box_p[s, 2]
+            bv0, bv1, bv2 = box_v[s, 0], box_v[s, 1], box_v[s, 2]
+            hp0, hp1, hp2 = hip_p[s, 0], hip_p[s, 1], hip_p[s, 2]
+            hv0, hv1, hv2 = hip_v[s, 0], hip_v[s, 1], hip_v[s, 2]
             # refresh every link (PeerLink.refresh)
             for p in range(npeer[s]):
                 per = link_f[s, p, LF_PERIOD_S]
-                L = lk_f[s, p]
-                age = now - L[0]
+                age = now - lk_f[s, p, 0]
                 overdue = age - per
                 if overdue > 0.5 * per:
                     extra = min(overdue, link_f[s, p, LF_MAX_EXTRAP])
@@ -305,42 +306,47 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
                         lk_val[s, p, P_COPY + a] = lk_pkt[s, p, P_COPY + a] + lk_pkt[s, p, P_COPYV + a] * extra
                 fade = link_f[s, p, LF_FADE]
                 step = dt / fade if fade > 0 else 1.0
-                ramp = L[1]
-                held = now < L[3]
+                ramp = lk_f[s, p, 1]
+                held = now < lk_f[s, p, 3]
                 if held or age > link_f[s, p, LF_SILENT]:
                     if ramp > 0.0:
                         gf = link_f[s, p, LF_GUARD_FADE]
                         down = dt / gf if held and gf > 0 else step
-                        L[1] = max(0.0, ramp - down)
-                        L[2] = _smoothstep(L[1])
+                        ramp = max(0.0, ramp - down)
+                        lk_f[s, p, 1] = ramp
+                        lk_f[s, p, 2] = _smoothstep(ramp)
                 elif ramp < 1.0:
-                    L[1] = min(1.0, ramp + step)
-                    L[2] = _smoothstep(L[1])
+                    ramp = min(1.0, ramp + step)
+                    lk_f[s, p, 1] = ramp
+                    lk_f[s, p, 2] = _smoothstep(ramp)
+            lf0, lf1, lf2 = 0.0, 0.0, 0.0
+            nf0 = nf1 = nf2 = 0.0
             if has_box:
                 # ---- _watch_recovery: the kernel does not re-synchronise; it stops so
                 # that the run goes to the reference engine (fast/run.py)
                 begin = False
-                if not _in_box(bp[0], bp[1], bp[2], glob, False):
+                if not _in_box(bp0, bp1, bp2, glob, False):
                     begin = True
                 elif k % 8 == 0:
-                    dx, dy, dz = bp[0] - x0[0], bp[1] - x0[1], bp[2] - x0[2]
+                    dx, dy, dz = bp0 - x00, bp1 - x01, bp2 - x02
                     far = dx * dx + dy * dy + dz * dz > run_radius2
                     split = False
                     if not far:
                         usable = 0
                         split = True
                         for p in range(npeer[s]):
-                            V = lk_val[s, p]
                             if not (now - lk_f[s, p, 0] <= link_f[s, p, LF_SILENT]):
                                 continue
-                            c0, c1, c2 = V[P_COPY], V[P_COPY + 1], V[P_COPY + 2]
+                            c0 = lk_val[s, p, P_COPY]
+                            c1 = lk_val[s, p, P_COPY + 1]
+                            c2 = lk_val[s, p, P_COPY + 2]
                             if not _in_box(c0, c1, c2, glob, False):
                                 continue
-                            ex, ey, ez = c0 - x0[0], c1 - x0[1], c2 - x0[2]
+                            ex, ey, ez = c0 - x00, c1 - x01, c2 - x02
                             if not (ex * ex + ey * ey + ez * ez <= run_radius2):
                                 continue
                             usable += 1
-                            d2 = (c0 - bp[0]) ** 2 + (c1 - bp[1]) ** 2 + (c2 - bp[2]) ** 2
+                            d2 = (c0 - bp0) ** 2 + (c1 - bp1) ** 2 + (c2 - bp2) ** 2
                             if d2 <= link_f[s, p, LF_ENGAGE] ** 2:
                                 split = False
                         split = split and usable > 0
@@ -354,107 +360,123 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
                 if begin:
                     abort, abort_site = ABORT_RECOVERY, s
                     break
-                # ---- _box_forces
+                # ---- _box_forces: the local user
                 if push:
-                    onset, vc = _box_face_force(lc_i[s], lc_f[s], hp, hv, bp, bv, half,
-                                                site_f[s, SF_KII], site_f[s, SF_BII], lfs)
+                    onset, vc, lf0, lf1, lf2 = _face_force(
+                        ct_i, ct_f, s, P, hp0 - bp0, hp1 - bp1, hp2 - bp2,
+                        hv0 - bv0, hv1 - bv1, hv2 - bv2, hx, hy, hz,
+                        site_f[s, SF_KII], site_f[s, SF_BII])
                     if onset and nc > 0 and vc > 0.0:      # OnsetImpulse.trigger along n
                         mag = site_f[s, SF_IMP_MASS] * vc / (dt * nc)
-                        for a in range(3):
-                            na = lc_f[s, 0] if a == lc_i[s, 0] else 0.0
-                            imp_f[s, a] = na * mag
+                        ax, side = ct_i[s, P, 0], ct_f[s, P, 0]
+                        imp_f[s, 0] = (side if ax == 0 else 0.0) * mag
+                        imp_f[s, 1] = (side if ax == 1 else 0.0) * mag
+                        imp_f[s, 2] = (side if ax == 2 else 0.0) * mag
                         imp_left[s] = nc
-                    contact[s] = lc_i[s, 0] >= 0
+                    contact[s] = ct_i[s, P, 0] >= 0
                 else:
                     kii, bii = site_f[s, SF_KII], site_f[s, SF_BII]
-                    for a in range(3):
-                        lfs[a] = kii * (hp[a] - bp[a] - site_f[s, SF_OFF + a]) + bii * (hv[a] - bv[a])
+                    lf0 = kii * (hp0 - bp0 - site_f[s, SF_OFF]) + bii * (hv0 - bv0)
+                    lf1 = kii * (hp1 - bp1 - site_f[s, SF_OFF + 1]) + bii * (hv1 - bv1)
+                    lf2 = kii * (hp2 - bp2 - site_f[s, SF_OFF + 2]) + bii * (hv2 - bv2)
                     contact[s] = True
-                sf[0] = sf[1] = sf[2] = 0.0
+                sf0 = sf1 = sf2 = 0.0
                 # runaway guard
-                dx, dy, dz = bp[0] - x0[0], bp[1] - x0[1], bp[2] - x0[2]
-                speed2 = bv[0] * bv[0] + bv[1] * bv[1] + bv[2] * bv[2]
+                dx, dy, dz = bp0 - x00, bp1 - x01, bp2 - x02
+                speed2 = bv0 * bv0 + bv1 * bv1 + bv2 * bv2
                 if speed2 > run_speed2 or dx * dx + dy * dy + dz * dz > run_radius2:
                     for p in range(npeer[s]):
                         if lk_f[s, p, 2] > 0.0:
-                            _trip(lk_f[s, p], lk_i[s, p], now, link_f[s, p, LF_GUARD_HOLD])
+                            _trip(lk_f, lk_i, s, p, now, link_f[s, p, LF_GUARD_HOLD])
+                # the peers: remote user (feedback/feedforward) and copy coupler
                 for p in range(npeer[s]):
-                    L = lk_f[s, p]
-                    w = L[2]
+                    w = lk_f[s, p, 2]
                     if w == 0.0:
                         continue
-                    V = lk_val[s, p]
-                    dx = V[P_COPY] - bp[0]
-                    dy = V[P_COPY + 1] - bp[1]
-                    dz = V[P_COPY + 2] - bp[2]
+                    cp0 = lk_val[s, p, P_COPY]
+                    cp1 = lk_val[s, p, P_COPY + 1]
+                    cp2 = lk_val[s, p, P_COPY + 2]
+                    dx, dy, dz = cp0 - bp0, cp1 - bp1, cp2 - bp2
                     disc = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    # check_guard
-                    if L[4] < 0.0:
+                    if lk_f[s, p, 4] < 0.0:                 # check_guard
                         if disc > link_f[s, p, LF_ENGAGE]:
-                            _trip(L, lk_i[s, p], now, link_f[s, p, LF_GUARD_HOLD])
+                            _trip(lk_f, lk_i, s, p, now, link_f[s, p, LF_GUARD_HOLD])
                         else:
-                            L[4] = disc
-                    if L[4] >= 0.0 and disc > max(link_f[s, p, LF_GUARD_M], 2.0 * L[4]):
-                        _trip(L, lk_i[s, p], now, link_f[s, p, LF_GUARD_HOLD])
+                            lk_f[s, p, 4] = disc
+                    ref = lk_f[s, p, 4]
+                    if ref >= 0.0 and disc > max(link_f[s, p, LF_GUARD_M], 2.0 * ref):
+                        _trip(lk_f, lk_i, s, p, now, link_f[s, p, LF_GUARD_HOLD])
                     ku, bu = link_f[s, p, LF_KU], link_f[s, p, LF_BU]
-                    j = link_i[s, p, LI_PEER]
+                    rh0 = lk_val[s, p, P_HIP]
+                    rh1 = lk_val[s, p, P_HIP + 1]
+                    rh2 = lk_val[s, p, P_HIP + 2]
+                    rv0 = lk_val[s, p, P_HIPV]
+                    rv1 = lk_val[s, p, P_HIPV + 1]
+                    rv2 = lk_val[s, p, P_HIPV + 2]
                     if push:
-                        _box_face_force(rc_i[s, p], rc_f[s, p], V[P_HIP:P_HIP + 3],
-                                        V[P_HIPV:P_HIPV + 3], bp, bv, half, ku, bu, tmp)
+                        _, _, t0, t1, t2 = _face_force(
+                            ct_i, ct_f, s, p, rh0 - bp0, rh1 - bp1, rh2 - bp2,
+                            rv0 - bv0, rv1 - bv1, rv2 - bv2, hx, hy, hz, ku, bu)
                     else:
-                        for a in range(3):
-                            tmp[a] = ku * (V[P_HIP + a] - bp[a] - site_f[j, SF_OFF + a]) \
-                                + bu * (V[P_HIPV + a] - bv[a])
+                        j = link_i[s, p, LI_PEER]
+                        t0 = ku * (rh0 - bp0 - site_f[j, SF_OFF]) + bu * (rv0 - bv0)
+                        t1 = ku * (rh1 - bp1 - site_f[j, SF_OFF + 1]) + bu * (rv1 - bv1)
+                        t2 = ku * (rh2 - bp2 - site_f[j, SF_OFF + 2]) + bu * (rv2 - bv2)
                     if is_hub:
-                        for a in range(3):
-                            hub_uf[s, p, a] = -tmp[a]
+                        hub_uf[s, p, 0] = -t0
+                        hub_uf[s, p, 1] = -t1
+                        hub_uf[s, p, 2] = -t2
                     ko, bo = link_f[s, p, LF_KO], link_f[s, p, LF_BO]
-                    for a in range(3):
-                        f = w * (kfb * tmp[a] + kff * V[P_IF + a] + ko * (V[P_COPY + a] - bp[a])
-                                 + bo * (V[P_COPYV + a] - bv[a]))
-                        sf[a] += f
+                    sf0 += w * (kfb * t0 + kff * lk_val[s, p, P_IF] + ko * (cp0 - bp0)
+                                + bo * (lk_val[s, p, P_COPYV] - bv0))
+                    sf1 += w * (kfb * t1 + kff * lk_val[s, p, P_IF + 1] + ko * (cp1 - bp1)
+                                + bo * (lk_val[s, p, P_COPYV + 1] - bv1))
+                    sf2 += w * (kfb * t2 + kff * lk_val[s, p, P_IF + 2] + ko * (cp2 - bp2)
+                                + bo * (lk_val[s, p, P_COPYV + 2] - bv2))
                 # wall
-                depth = wall_y - (bp[1] - half[1])
-                fw = _wall_force(depth, bv[1], kw, bw)
+                depth = wall_y - (bp1 - hy)
+                fw = _wall_force(depth, bv1, kw, bw)
                 wall_contact[s] = fw > 0.0
-                fex[0] = lfs[0] + sf[0]
-                fex[1] = lfs[1] + sf[1]
-                fex[2] = lfs[2] + sf[2]
+                fex[0] = lf0 + sf0
+                fex[1] = lf1 + sf1
+                fex[2] = lf2 + sf2
                 by = b0
                 if wall_contact[s]:
                     fex[1] += kw * depth
                     by = b0 + bw
                 damp[0], damp[1], damp[2] = b0, by, b0
-                nf0 = fex[0] - b0 * bv[0]
-                nf1 = fex[1] - by * bv[1]
-                nf2 = fex[2] - b0 * bv[2]
+                nf0 = fex[0] - b0 * bv0
+                nf1 = fex[1] - by * bv1
+                nf2 = fex[2] - b0 * bv2
                 if planar:
                     nf2 = 0.0
                     fex[2] = 0.0
             else:
                 # ---- _client_view (centralized client): the hub's box and force
-                V = lk_val[s, 0]
                 w = lk_f[s, 0, 2]
                 for a in range(3):
-                    bp[a] = V[P_COPY + a]
-                    bv[a] = V[P_COPYV + a]
-                    lfs[a] = -V[P_UF + a] * w
+                    box_p[s, a] = lk_val[s, 0, P_COPY + a]
+                    box_v[s, a] = lk_val[s, 0, P_COPYV + a]
+                lf0 = -lk_val[s, 0, P_UF] * w
+                lf1 = -lk_val[s, 0, P_UF + 1] * w
+                lf2 = -lk_val[s, 0, P_UF + 2] * w
                 contact[s] = lk_pkt[s, 0, P_CONTACT] != 0.0
+            lf[s, 0], lf[s, 1], lf[s, 2] = lf0, lf1, lf2
             # ---- packets due at k (make_packet)
             for p in range(npeer[s]):
                 if k % link_i[s, p, LI_PERIOD_TICKS]:
                     continue
+                pk[P_HIP], pk[P_HIP + 1], pk[P_HIP + 2] = hp0, hp1, hp2
+                pk[P_HIPV], pk[P_HIPV + 1], pk[P_HIPV + 2] = hv0, hv1, hv2
+                pk[P_IF], pk[P_IF + 1], pk[P_IF + 2] = lf0, lf1, lf2
                 for a in range(3):
-                    pk[P_HIP + a] = hp[a]
-                    pk[P_HIPV + a] = hv[a]
-                    pk[P_IF + a] = lfs[a]
                     pk[P_UF + a] = hub_uf[s, p, a] if is_hub else 0.0
                 if predictive and has_box:
-                    _predict(bp, bv, fex, mass, damp, link_f[s, p, LF_HORIZON_S], pk)
+                    _predict(box_p[s], box_v[s], fex, mass, damp, link_f[s, p, LF_HORIZON_S], pk)
                 else:
                     for a in range(3):
-                        pk[P_COPY + a] = bp[a]
-                        pk[P_COPYV + a] = bv[a]
+                        pk[P_COPY + a] = box_p[s, a]
+                        pk[P_COPYV + a] = box_v[s, a]
                 pk[P_CONTACT] = 1.0 if contact[s] else 0.0
                 seq_out[s, p] += 1
                 st = link_i[s, p, LI_OUT_STREAM]
@@ -464,28 +486,28 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
                 sent[st] += 1
             if has_box:
                 # ---- _integrate_box (zoh_step)
-                bp[0] += dt * bv[0] + zh * nf0
-                bp[1] += dt * bv[1] + zh * nf1
-                bp[2] += dt * bv[2] + zh * nf2
-                bv[0] += zg * nf0
-                bv[1] += zg * nf1
-                bv[2] += zg * nf2
+                box_p[s, 0] = bp0 + (dt * bv0 + zh * nf0)
+                box_p[s, 1] = bp1 + (dt * bv1 + zh * nf1)
+                box_p[s, 2] = bp2 + (dt * bv2 + zh * nf2)
+                box_v[s, 0] = bv0 + zg * nf0
+                box_v[s, 1] = bv1 + zg * nf1
+                box_v[s, 2] = bv2 + zg * nf2
                 if planar:
-                    bv[2] = 0.0
+                    box_v[s, 2] = 0.0
             # ---- _render
             i0 = i1 = i2 = 0.0
             if imp_left[s] > 0:
                 imp_left[s] -= 1
                 i0, i1, i2 = imp_f[s, 0], imp_f[s, 1], imp_f[s, 2]
-            ufs[0] = i0 - lfs[0]
-            ufs[1] = i1 - lfs[1]
-            ufs[2] = i2 - lfs[2]
+            u0 = i0 - lf0
+            u1 = i1 - lf1
+            u2 = i2 - lf2
             if has_box:
-                depth = wall_y - hp[1]
-                fw = _wall_force(depth, hv[1], kw, bw)
+                depth = wall_y - hp1
+                fw = _wall_force(depth, hv1, kw, bw)
                 touching = depth > 0.0
                 if touching and not hip_wall[s]:
-                    vc = max(0.0, -hv[1])
+                    vc = max(0.0, -hv1)
                     if nc > 0 and vc > 0.0:
                         mag = site_f[s, SF_IMP_MASS] * vc / (dt * nc)
                         imp_f[s, 0] = 0.0 * mag
@@ -493,33 +515,33 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
                         imp_f[s, 2] = 0.0 * mag
                         imp_left[s] = nc
                 hip_wall[s] = touching
-                ufs[1] += fw
-            mag = math.sqrt(ufs[0] * ufs[0] + ufs[1] * ufs[1] + ufs[2] * ufs[2])
+                u1 += fw
+            mag = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
             fmax = site_f[s, SF_FMAX]
             if mag > fmax:
                 sc = fmax / mag
-                ufs[0] *= sc
-                ufs[1] *= sc
-                ufs[2] *= sc
+                u0 *= sc
+                u1 *= sc
+                u2 *= sc
+            uf[s, 0], uf[s, 1], uf[s, 2] = u0, u1, u2
         if abort == ABORT_RECOVERY:
             break
         # the hands: one period under the previous tick's command and device force
         for s in range(S):
             mh, ka, ba = site_f[s, SF_HAND_MASS], site_f[s, SF_ARM_K], site_f[s, SF_ARM_B]
-            x, v = hand_p[s], hand_v[s]
-            for a in range(3):
-                hand_f[a] = ka * (cmd[k, s, a] - x[a]) + ba * (cmd[k, s, 3 + a] - v[a]) \
-                    + cmd[k, s, 6 + a] + prev_force[s, a]
             hh = 0.5 * dt * dt / mh
             hg = dt / mh
             for a in range(3):
-                x[a] += dt * v[a] + hh * hand_f[a]
-            for a in range(3):
-                v[a] += hg * hand_f[a]
-            for a in range(3):
+                x, v = hand_p[s, a], hand_v[s, a]
+                f = ka * (cmd[k, s, a] - x) + ba * (cmd[k, s, 3 + a] - v) \
+                    + cmd[k, s, 6 + a] + prev_force[s, a]
+                x = x + (dt * v + hh * f)
+                v = v + hg * f
+                hand_p[s, a] = x
+                hand_v[s, a] = v
                 prev_force[s, a] = uf[s, a]
-                hip_p[s, a] = x[a]
-                hip_v[s, a] = v[a]
+                hip_p[s, a] = x
+                hip_v[s, a] = v
         # the trace row (trace.py) at tick k + 1
         if rows < trace.shape[0]:
             row = trace[rows]
