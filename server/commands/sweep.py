@@ -46,6 +46,8 @@ def register(sub: Any) -> None:
     p.add_argument("--scenario", default="push-together", help="simulated scenario")
     p.add_argument("--duration-s", type=float, default=6.0, help="simulated time per point")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--engine", choices=("fast", "reference"), default="fast",
+                   help="simulation engine (the fast one hands what it cannot model to the reference)")
     p.add_argument("--out", default="out/sweep", help="directory for sweep.csv and sweep.png")
     p.set_defaults(func=run)
 
@@ -86,11 +88,11 @@ def _analysis(session) -> dict[str, float]:
 
 def sweep_rows(session, schemes: list[str], rtts_ms: list[float], *, scenario: str,
                duration_s: float, seed: int = 0, reoptimize: bool = False,
-               passivity: bool | None = None) -> list[dict[str, Any]]:
+               passivity: bool | None = None, engine: str = "fast") -> list[dict[str, Any]]:
     """One row per (scheme, delay): analysis and simulation side by side."""
     import dataclasses
 
-    from ..engine.simulator import run_scenario
+    from ..engine.fast import run_batch
 
     rows = []
     for scheme in schemes:
@@ -107,7 +109,7 @@ def sweep_rows(session, schemes: list[str], rtts_ms: list[float], *, scenario: s
                     pass
             row: dict[str, Any] = {"session": session.name, "scheme": scheme,
                                    "rtt_ms": round(s.links[0].rtt_s * 1e3, 6), **_analysis(s)}
-            r = run_scenario(s, scenario, duration_s=duration_s, seed=seed)
+            r = run_batch(s, scenario, seeds=[seed], engine=engine, duration_s=duration_s)[0][0]
             m = r.metrics
             row.update(sim_rms_discrepancy_m=m.rms_discrepancy_m,
                        sim_peak_discrepancy_m=m.peak_discrepancy_m,
@@ -192,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
         session = load_session(name)
         rows += sweep_rows(session, schemes or [session.scheme], rtts, scenario=args.scenario,
                            duration_s=args.duration_s, seed=args.seed,
-                           reoptimize=args.reoptimize, passivity=passivity)
+                           reoptimize=args.reoptimize, passivity=passivity, engine=args.engine)
         for r in rows[-len(rtts) * len(schemes or [session.scheme]):]:
             print(f"{r['session']:>24} {r['scheme']:>14} {r['rtt_ms']:7.0f} ms  "
                   f"rho {r.get('rho_free_forcing', math.nan):.4f}  "

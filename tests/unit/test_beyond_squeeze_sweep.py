@@ -50,7 +50,7 @@ def test_sweep_writes_csv_and_png_with_analysis_and_simulation(tmp_path, capsys)
 
     assert parse_range("0:100:50") == [0.0, 50.0, 100.0]
     assert main(["sweep", "--session", "two-user-prediction", "--rtt-ms", "0:50:50",
-                 "--schemes", "predictive,distributed", "--duration-s", "1",
+                 "--schemes", "predictive,distributed", "--duration-s", "1", "--engine", "reference",
                  "--out", str(tmp_path)]) == 0
     rows = list(csv.DictReader((tmp_path / "sweep.csv").open()))
     assert tuple(rows[0]) == COLUMNS
