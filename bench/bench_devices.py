@@ -12,8 +12,17 @@ the host's 1 kHz loop picking up the newest sample.
 * ``ws``: ``cohaptic-client`` logic (:class:`HandClient`, 1 kHz) <-> a real
   ``cohaptic site --device ws``; and ``ws_standin``: the same client against a minimal
   in-process site that answers at a 1 kHz tick (the client's and websocket's share).
+* ``adapter_*``: each maker's device through its adapter (the real HaplyHAPI,
+  websocket JSON, pyOpenHaptics, forcedimension-core) against its device in software
+  (2DIY board on a pty, stand-in Inverse Service, stand-in libHD/libdrd), with the same
+  1 kHz loop thread. ``host``: from the adapter taking a reading to writing the force
+  computed from it; for the 2DIY also ``device``: from the board sending its angles to
+  receiving the torques computed from them (target p99 <= 2 ms with ``--realtime``).
 
-    .venv/bin/python -m bench.bench_devices [--seconds S]
+    .venv/bin/python -m bench.bench_devices [--seconds S] [--realtime] [--only NAME,...]
+
+``--realtime`` runs the benchmark process (its loop, adapter and emulator threads)
+under SCHED_FIFO, as ``cohaptic site --realtime`` runs the site's loop.
 """
 
 from __future__ import annotations
@@ -216,6 +225,140 @@ def bench_ws(seconds: float) -> dict[str, object]:
     return {"site": "cohaptic site --device ws", **result}
 
 
+# --------------------------------------------------------------------------- adapters
+PROBE_MOD = 500
+
+
+def _probe_loop(dev, stop: threading.Event) -> None:
+    """The 1 kHz loop, its force encoding which reading it was computed from (the
+    adapter's seq = the board's reply count): fx = (seq mod 500) mN."""
+    period = 1.0 / RATE_HZ
+    next_s = time.monotonic()
+    while not stop.is_set():
+        next_s += period
+        delay = next_s - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        s = dev.latest()
+        if s is not None:
+            dev.command_force(((s.seq % PROBE_MOD) * 1e-3, 0.0, 0.0), s.seq)
+
+
+def _adapter_run(dev, seconds: float, loop_fn=None, on_start=None, on_end=None) -> dict[str, object]:
+    stop = threading.Event()
+    loop = threading.Thread(target=loop_fn or _site_loop, args=(dev, stop), daemon=True)
+    dev.start()
+    try:
+        if not dev.wait_connected(10.0):
+            raise RuntimeError(f"{dev.kind} did not connect: {dev.status()['last_error']}")
+        loop.start()
+        time.sleep(WARM_UP_S)
+        dev.force_latencies_s.clear()
+        if on_start:
+            on_start()
+        frames0, t0 = dev.status()["frames"], time.monotonic()
+        time.sleep(seconds)
+        lat = list(dev.force_latencies_s)
+        if on_end:
+            on_end()
+        rx_hz = (dev.status()["frames"] - frames0) / (time.monotonic() - t0)
+    finally:
+        stop.set()
+        loop.join(2)
+        dev.stop()
+    return {"host_ms": _ms(lat), "rx_hz": rx_hz, "rejected": dev.status()["rejected"]}
+
+
+def _board_process(conn, realtime: bool) -> None:
+    """The emulated 2DIY in a process of its own, as a board is its own hardware."""
+    from cohaptic.client_sim.haply_emulator import HaplyBoardEmulator
+    from cohaptic.devices.haply_2diy import HAPLY_HOME_M
+
+    if realtime:
+        _realtime()
+    cfg = DeviceConfig(rate_hz=RATE_HZ, max_force_n=5.0, offset_m=(0.0, -HAPLY_HOME_M[1], 0.0))
+    still = SimulatedHand(mass_kg=1e9, position_m=(0.0, 0.0, 0.0))   # the probe needs a still hand
+    emu = HaplyBoardEmulator(config=cfg, hand=still, behaviour=hold((0.0, 0.0, 0.0)),
+                             probe_mod=PROBE_MOD).start()
+    conn.send(emu.path)
+    conn.recv()
+    emu.stats.reply_to_torque_s.clear()
+    conn.recv()
+    conn.send(list(emu.stats.reply_to_torque_s))
+    emu.stop()
+
+
+def bench_adapter_haply(seconds: float, realtime: bool = False) -> dict[str, object]:
+    import multiprocessing as mp
+
+    from cohaptic.devices.haply_2diy import HAPLY_HOME_M, Haply2DIY
+
+    cfg = DeviceConfig(rate_hz=RATE_HZ, max_force_n=5.0, offset_m=(0.0, -HAPLY_HOME_M[1], 0.0))
+    ours, theirs = mp.get_context("spawn").Pipe()
+    board = mp.get_context("spawn").Process(target=_board_process, args=(theirs, realtime), daemon=True)
+    board.start()
+    try:
+        path = ours.recv()
+        r = _adapter_run(Haply2DIY(path, cfg, record_latency=True), seconds, _probe_loop,
+                         on_start=lambda: ours.send("start"), on_end=lambda: ours.send("end"))
+        r["device_ms"] = _ms(ours.recv())
+    finally:
+        board.join(5)
+        if board.is_alive():
+            board.kill()
+    return {"device": "HaplyHAPI <-> emulated 2DIY board on a pty (own process)", **r}
+
+
+def bench_adapter_inverse3(seconds: float) -> dict[str, object]:
+    from cohaptic.client_sim.inverse_service_standin import InverseServiceStandIn
+    from cohaptic.devices.inverse3 import Inverse3
+
+    cfg = DeviceConfig(dof=3, rate_hz=RATE_HZ, max_force_n=5.0)
+    svc = InverseServiceStandIn(config=cfg, hand=SimulatedHand(position_m=(0.0, 0.0, 0.0))).start()
+    try:
+        r = _adapter_run(Inverse3(svc.url, cfg, record_latency=True), seconds)
+    finally:
+        svc.stop()
+    return {"device": "websocket JSON <-> stand-in Inverse Service", **r}
+
+
+def _standins() -> Path:
+    """Build the stand-in vendor libraries once and point the wrappers at them."""
+    import ctypes
+
+    from cohaptic.client_sim.vendor_standins import StandinHand, build_libdrd, build_libhd
+    d = Path(tempfile.mkdtemp(prefix="cohaptic-standins-"))
+    hd = build_libhd(d / "openhaptics")
+    os.environ["FDSDK"] = str(build_libdrd(d / "fdsdk"))
+    os.environ.update(StandinHand.in_folder(d).env())
+    ctypes.CDLL(str(hd / "libHD.so"), mode=ctypes.RTLD_GLOBAL)   # found by its soname
+    return d
+
+
+def bench_adapter_touch(seconds: float) -> dict[str, object]:
+    from cohaptic.devices.openhaptics import GeomagicTouch
+
+    cfg = DeviceConfig(dof=3, scale=(0.001, 0.001, 0.001), max_force_n=3.0)
+    return {"device": "pyOpenHaptics <-> stand-in libHD (1 kHz servo thread)",
+            **_adapter_run(GeomagicTouch("Default Device", cfg, record_latency=True), seconds)}
+
+
+def bench_adapter_forcedimension(seconds: float) -> dict[str, object]:
+    from cohaptic.devices.forcedimension import ForceDimension
+
+    cfg = DeviceConfig(dof=3, rate_hz=RATE_HZ, max_force_n=5.0)
+    return {"device": "forcedimension-core <-> stand-in libdrd (polled at 1 kHz)",
+            **_adapter_run(ForceDimension("", cfg, record_latency=True), seconds)}
+
+
+def _realtime() -> str:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    except (PermissionError, OSError, AttributeError) as exc:
+        return f"refused ({exc})"
+    return "SCHED_FIFO 50"
+
+
 def _load() -> dict[str, float]:
     one, five, _ = os.getloadavg()
     return {"loadavg_1min": one, "loadavg_5min": five, "cpus": os.cpu_count() or 0}
@@ -224,19 +367,37 @@ def _load() -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--realtime", action="store_true", help="run under SCHED_FIFO (needs CAP_SYS_NICE)")
+    ap.add_argument("--only", default="", help="comma-separated run names (default: all)")
     args = ap.parse_args(argv)
     results: dict[str, object] = {"rate_hz": RATE_HZ, "seconds": args.seconds, "load_before": _load()}
+    if args.realtime:
+        results["realtime"] = _realtime()
+        print(f"realtime: {results['realtime']}", flush=True)
     runs = [(f"pty_{p}", lambda p=p: bench_pty(p, args.seconds)) for p in ("binary", "text")]
     runs += [("pty_site", lambda: bench_pty_site(args.seconds)),
              ("ws_standin", lambda: asyncio.run(_bench_ws_standin(args.seconds))),
-             ("ws", lambda: bench_ws(args.seconds))]
+             ("ws", lambda: bench_ws(args.seconds)),
+             ("adapter_haply_2diy", lambda: bench_adapter_haply(args.seconds, args.realtime)),
+             ("adapter_inverse3", lambda: bench_adapter_inverse3(args.seconds)),
+             ("adapter_touch", lambda: bench_adapter_touch(args.seconds)),
+             ("adapter_forcedimension", lambda: bench_adapter_forcedimension(args.seconds))]
+    only = {n for n in args.only.split(",") if n}
+    if any(n.startswith(("adapter_touch", "adapter_forcedimension")) for n, _ in runs
+           if not only or n in only):
+        _standins()
     for name, run in runs:
+        if only and name not in only:
+            continue
         r = run()
         results[name] = r
-        rt = r["round_trip_ms"]
-        extra = f", {r['site']}" if "site" in r else ""
-        print(f"{name:11s}: device-to-force round trip p50 {rt['p50']:7.3f} ms  p99 {rt['p99']:8.3f} ms"
-              f"  (n={rt['n']}{extra})", flush=True)
+        for key, what in (("round_trip_ms", "device-to-force round trip"), ("device_ms", "device-to-force (device)"),
+                          ("host_ms", "device-to-force (host)")):
+            if key in r:
+                rt = r[key]
+                extra = f", {r.get('site') or r.get('device')}" if key != "host_ms" or "device_ms" not in r else ""
+                print(f"{name:22s}: {what:27s} p50 {rt['p50']:7.3f} ms  p99 {rt['p99']:8.3f} ms"
+                      f"  (n={rt['n']}{extra})", flush=True)
     results["load_after"] = _load()
     print(f"load average: {results['load_before']['loadavg_1min']:.1f} before, "
           f"{results['load_after']['loadavg_1min']:.1f} after, on {os.cpu_count()} CPUs")

@@ -118,7 +118,7 @@ class HaplyBoardEmulator:
     def __init__(self, *, config: DeviceConfig | None = None, behaviour: Behaviour | None = None,
                  hand: SimulatedHand | None = None, link: str | None = None, rate_hz: float = 1000.0,
                  watchdog_s: float = 0.05, pantograph_d_m: float = 0.0,
-                 record_latency: bool = False) -> None:
+                 record_latency: bool = False, probe_mod: int | None = None) -> None:
         self.config = config or DeviceConfig()
         self.rate_hz = rate_hz
         self.hand = hand or SimulatedHand(position_m=(0.0, 0.0, 0.0), control_period_s=1.0 / rate_hz)
@@ -126,6 +126,8 @@ class HaplyBoardEmulator:
         self.watchdog_s = watchdog_s
         self.d_m = pantograph_d_m
         self.record_latency = record_latency
+        self.probe_mod = probe_mod
+        self._reply_times: dict[int, float] = {}
         self.stats = BoardStats()
         self.wiring: _Wiring | None = None
         self.torques_n_m = [0.0, 0.0]           # per arm (θ1, θ2)
@@ -307,9 +309,24 @@ class HaplyBoardEmulator:
                 torques[arm] = tau
         self.torques_n_m = torques
         self._last_torque_s = now
-        if self.record_latency and self._last_reply_s is not None:
+        if self.probe_mod is not None:
+            self._probe(torques, now)
+        elif self.record_latency and self._last_reply_s is not None:
             self.stats.reply_to_torque_s.append(now - self._last_reply_s)
         self._reply(w, now)
+
+    def _probe(self, torques: list[float], now: float) -> None:
+        """Benchmarks: the host encodes the number of the reading a force was computed
+        from in the force (x, in mN, modulo ``probe_mod``); time from sending that
+        reading to receiving the force. Needs a hand that does not move; decodes at the
+        position of the quantised angles, the one the host computed the torques at."""
+        th = self.angles_deg()
+        x, y = pantograph_fk(math.radians(th[0]), math.radians(th[1]), self.d_m)
+        fx, _ = joint_force(x, y, torques[0], torques[1], self.d_m)
+        k = round(fx * 1000.0)
+        sent = self._reply_times.pop(k, None) if k > 0 else None
+        if sent is not None:
+            self.stats.reply_to_torque_s.append(now - sent)
 
     def _reply(self, w: _Wiring, now: float) -> None:
         th = self.angles_deg()
@@ -325,6 +342,8 @@ class HaplyBoardEmulator:
             return
         self.stats.replies += 1
         self._last_reply_s = now
+        if self.probe_mod is not None:
+            self._reply_times[self.stats.replies % self.probe_mod] = now
 
 
 def _parse_wiring(msg: bytes) -> _Wiring:

@@ -30,6 +30,7 @@ log = logging.getLogger("cohaptic.devices")
 Vec3 = tuple[float, float, float]
 _ZERO: Vec3 = (0.0, 0.0, 0.0)
 RATE_WINDOW_S = 0.5
+REFRESH_LEAD_S = 0.0003      # a request/answer device is asked for a reading this long before the loop's tick
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,7 +83,7 @@ class AdapterCore:
     pace = "rate"
 
     def __init__(self, target: str, config: DeviceConfig, *, reopen_interval_s: float = 0.25,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, record_latency: bool = False) -> None:
         self.target = target
         self.config = config
         self.reopen_interval_s = reopen_interval_s
@@ -105,6 +106,10 @@ class AdapterCore:
         self._stale_logged = False
         self._window = (clock(), 0)
         self._linear = self._linear_map()
+        # device-to-force latency (benchmarks): sample received -> force from it written
+        self.record_latency = record_latency
+        self.force_latencies_s: list[float] = []
+        self._received_at: dict[int, float] = {}
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "AdapterCore":
@@ -145,7 +150,11 @@ class AdapterCore:
         return self._latest
 
     def command_force(self, force_n: Sequence[float], seq: int | None = None) -> None:
-        """Ask for ``force_n`` (VE newtons); the I/O thread renders it after the rules."""
+        """Ask for ``force_n`` (VE newtons), computed from sample ``seq`` (default: the
+        newest); the I/O thread renders it after the rules."""
+        if seq is None:
+            s = self._latest
+            seq = s.seq if s is not None else None
         self._command = ((float(force_n[0]), float(force_n[1]), float(force_n[2])), self._clock(), seq)
         self._wake.set()
 
@@ -237,6 +246,9 @@ class AdapterCore:
             vel = prev.velocity_m_per_s if prev is not None else _ZERO
         self._seq = (self._seq + 1) % (1 << 31)
         self._latest = DeviceSample(self._seq, pos, vel, now)
+        if self.record_latency:
+            self._received_at[self._seq] = now
+            self._received_at.pop(self._seq - 256, None)
         self._frames += 1
         start, n = self._window
         if now - start >= RATE_WINDOW_S:
@@ -248,7 +260,11 @@ class AdapterCore:
 
     def _safe_force_device(self, now: float) -> Vec3:
         """The commanded force after the clamp and the stale ramp, in device units."""
-        force, commanded_s, _ = self._command
+        force, commanded_s, seq = self._command
+        if self.record_latency and seq is not None:
+            rx = self._received_at.pop(seq, None)
+            if rx is not None:
+                self.force_latencies_s.append(now - rx)
         s = self._latest
         sample_age = now - s.received_s if s is not None else math.inf
         age = max(sample_age, now - commanded_s)
@@ -297,6 +313,37 @@ class AdapterCore:
             self._last_error = self._last_error or f"close: {exc!r}"
 
     # ------------------------------------------------------------------ the I/O thread
+    def _refresh_before_tick(self, period: float) -> None:
+        """A request/answer device answers when asked, so ask just before the loop's next
+        tick (predicted from its last command): the loop then computes from a reading a
+        fraction of a millisecond old, not one taken right after its previous tick."""
+        t_cmd = self._command[1]
+        now = self._clock()
+        if t_cmd == -math.inf or now - t_cmd > 2 * period:
+            return                      # no regular loop to lock on to
+        wake = t_cmd + period - REFRESH_LEAD_S
+        if wake > now:
+            self._stop.wait(wake - now)
+        got = self._exchange(self._safe_force_device(self._clock()))
+        self._tx += 1
+        if got is not None:
+            self._publish(got[0], got[1], self._clock())
+
+    def _await_command(self, timeout_s: float) -> None:
+        """A request/answer device: send the force computed from the reading just taken,
+        as soon as the loop has it (or after one period, the newest there is)."""
+        deadline = self._clock() + timeout_s
+        while True:
+            s = self._latest
+            if s is None or self._command[2] == s.seq:
+                self._wake.clear()
+                return
+            left = deadline - self._clock()
+            if left <= 0:
+                return
+            self._wake.wait(left)
+            self._wake.clear()
+
     def _run(self) -> None:
         period = 1.0 / self.config.rate_hz
         next_t = self._clock()
@@ -317,8 +364,12 @@ class AdapterCore:
                 self._connected()
                 next_t = self._clock()
             if self.pace == "command":
-                self._wake.wait(period)
-                self._wake.clear()
+                try:
+                    self._refresh_before_tick(period)
+                except Exception as exc:
+                    self._lost(exc)
+                    continue
+                self._await_command(period)
             elif self.pace == "rate":
                 next_t += period
                 wait = next_t - self._clock()
