@@ -113,14 +113,21 @@ def test_default_mapping_puts_the_device_home_on_the_rest_position(kind):
     assert effective_config(kind, DeviceConfig(max_force_n=1.5), rest, 2.5).max_force_n == 1.5
 
 
-def test_missing_vendor_library_is_one_line(monkeypatch):
-    """forcedimension-core without libdrd: one line naming the SDK to install."""
+@pytest.mark.parametrize("kind,needs", [
+    ("forcedimension", "Force Dimension SDK's libdrd"),
+    ("touch", "OpenHaptics' libHD.so"),
+])
+def test_missing_vendor_library_is_one_line(kind, needs):
+    """The Python wrapper installed but not the vendor's library: one line naming it
+    (in a fresh interpreter: the wrappers load their library once, on import)."""
+    import os
+    import subprocess
     import sys
-    if "forcedimension_core.dhd" in sys.modules:
-        pytest.skip("the bindings are already loaded (against a stand-in) in this process")
-    monkeypatch.setenv("FDSDK", "/nonexistent")
-    monkeypatch.setenv("HOME", "/nonexistent")
-    with pytest.raises(MissingDeviceSupport) as err:
-        make_adapter(parse_device_spec("forcedimension"), DeviceConfig(dof=3))
-    msg = str(err.value)
-    assert "\n" not in msg and "Force Dimension SDK" in msg and "FDSDK" in msg
+    env = dict(os.environ, FDSDK="/nonexistent", HOME="/nonexistent", LD_LIBRARY_PATH="")
+    code = ("from cohaptic.devices.registry import check_support\n"
+            "from cohaptic.devices.adapter import MissingDeviceSupport\n"
+            "try:\n    check_support(%r)\nexcept MissingDeviceSupport as e:\n    print('MISSING', e)\n" % kind)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=60).stdout
+    lines = [ln for ln in out.splitlines() if ln.startswith("MISSING")]
+    assert len(lines) == 1 and needs in lines[0], out
