@@ -110,6 +110,7 @@ class AdapterCore:
         self.record_latency = record_latency
         self.force_latencies_s: list[float] = []
         self._received_at: dict[int, float] = {}
+        self._raw: Vec3 | None = None       # the newest reading in device units (for calibration)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "AdapterCore":
@@ -190,6 +191,7 @@ class AdapterCore:
             "force_n": list(self._written),
             "max_force_n": self.config.max_force_n,
             "last_error": self._last_error,
+            "device_position": list(self._raw) if self._raw is not None else None,
         }
         out.update(self._extra_status())
         return out
@@ -224,6 +226,7 @@ class AdapterCore:
             self._reject("non_finite")
             return False
         c = self.config
+        self._raw = vals
         pos = c.to_ve(vals)
         if not c.in_range(pos):
             self._reject("range")

@@ -47,17 +47,22 @@ def parse_device_spec(text: str) -> DeviceSpec:
     return DeviceSpec(kind, target)
 
 
-def _home(kind: str) -> tuple[tuple[float, float, float], float, int]:
-    """(home in device units, metres per device unit, dof) of a kind's natural frame."""
+Frame = tuple[tuple[float, float, float], float, int, tuple[int, int, int]]
+
+
+def _home(kind: str) -> Frame:
+    """(home in device units, metres per device unit, dof, device axis per VE axis) of a
+    kind's natural frame. The VE's y is up (the wall is below the box)."""
     if kind == "haply-2diy":
         from .haply_2diy import HAPLY_HOME_M
-        return HAPLY_HOME_M, 1.0, 2
+        return HAPLY_HOME_M, 1.0, 2, (0, 1, -1)
     if kind == "inverse3":
         from .inverse3 import INVERSE3_HOME_M
-        return INVERSE3_HOME_M, 1.0, 3
-    if kind == "touch":
-        return (0.0, 0.0, 0.0), 0.001, 3        # millimetres
-    return (0.0, 0.0, 0.0), 1.0, 3              # forcedimension: metres, origin at the centre
+        return INVERSE3_HOME_M, 1.0, 3, (0, 1, 2)
+    if kind == "touch":                         # millimetres; x right, y up, z toward the user
+        return (0.0, 0.0, 0.0), 0.001, 3, (0, 1, 2)
+    # forcedimension: metres, origin at the centre; x toward the user, y right, z up
+    return (0.0, 0.0, 0.0), 1.0, 3, (1, 2, 0)
 
 
 def default_config(kind: str, rest_m: Sequence[float]) -> DeviceConfig:
@@ -65,9 +70,9 @@ def default_config(kind: str, rest_m: Sequence[float]) -> DeviceConfig:
     label = KINDS[kind][2]
     if kind == "serial":
         return DeviceConfig(name=label)
-    home, scale, dof = _home(kind)
-    offset = tuple(rest_m[a] - (scale * home[a] if a < dof else 0.0) for a in range(3))
-    return DeviceConfig(dof=dof, scale=(scale, scale, scale), offset_m=offset, name=label,  # type: ignore[arg-type]
+    home, scale, dof, axes = _home(kind)
+    offset = tuple(rest_m[a] - (scale * home[m] if m >= 0 else 0.0) for a, m in enumerate(axes))
+    return DeviceConfig(dof=dof, axes=axes, scale=(scale, scale, scale), offset_m=offset, name=label,  # type: ignore[arg-type]
                         workspace_m=(tuple(r - 0.25 for r in rest_m), tuple(r + 0.25 for r in rest_m)))  # type: ignore[arg-type]
 
 

@@ -101,13 +101,20 @@ def test_default_mapping_puts_the_device_home_on_the_rest_position(kind):
     from cohaptic.devices.registry import _home
     rest = (0.0, -0.045, 0.01)
     cfg = default_config(kind, rest)
-    home, scale, dof = _home(kind)
-    assert cfg.dof == dof
+    home, scale, dof, axes = _home(kind)
+    assert cfg.dof == dof and cfg.mapped_axes == axes
     assert cfg.to_ve(home) == pytest.approx(rest)
-    moved = tuple(h + (0.01 / scale if a == 0 else 0.0) for a, h in enumerate(home))
-    assert cfg.to_ve(moved) == pytest.approx((rest[0] + 0.01, rest[1], rest[2]))   # axes unchanged
+    for a, m in enumerate(axes):        # 1 cm along the device axis feeding VE axis a moves a only
+        if m < 0:
+            continue
+        moved = list(home)
+        moved[m] += 0.01 / scale
+        want = list(rest)
+        want[a] += 0.01
+        assert cfg.to_ve(moved) == pytest.approx(want)
     # a VE force comes back along the same device axes, in newtons
-    assert cfg.force_to_device((1.0, 2.0, 3.0))[:dof] == pytest.approx((1.0, 2.0, 3.0)[:dof])
+    f = cfg.force_to_device((1.0, 2.0, 3.0))
+    assert all(f[m] == pytest.approx((1.0, 2.0, 3.0)[a]) for a, m in enumerate(axes) if m >= 0)
     # the limit is the smaller of the device's and the session's
     assert effective_config(kind, None, rest, 2.5).max_force_n == 2.5
     assert effective_config(kind, DeviceConfig(max_force_n=1.5), rest, 2.5).max_force_n == 1.5
