@@ -160,7 +160,8 @@ def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
         raise CohapticError(str(exc)) from None
 
 
-def _make_viewer(runtime: Any, host: str, port: int, control: Any, token: str) -> Any:
+def _make_viewer(runtime: Any, host: str, port: int, control: Any, token: str,
+                 bridge: Any = None) -> Any:
     """The viewer in its own process (:class:`cohaptic.viewer.process.ViewerProcess`);
     this process never imports viser, it only checks that the viewer process can."""
     import importlib.util
@@ -171,7 +172,8 @@ def _make_viewer(runtime: Any, host: str, port: int, control: Any, token: str) -
         return None
     from ..viewer.process import ViewerProcess
 
-    return ViewerProcess(runtime, host=host, port=port, session_control=control, token=token)
+    return ViewerProcess(runtime, host=host, port=port, session_control=control, token=token,
+                         bridge=bridge)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -214,12 +216,12 @@ def run(args: argparse.Namespace) -> int:
     ctx = SiteContext(runtime=runtime, token=token)
     ctx.extra["peer_cert_required"] = tls is not None and tls.ca is not None
     ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
-    ctx.bridge = runtime.bridge = _make_bridge(runtime, peers, token, args.emulate_links,
-                                               args.link_profile, ctx.session_control.apply_remote,
-                                               shaping, client_context(tls) if tls else None)
+    ctx.bridge = _make_bridge(runtime, peers, token, args.emulate_links,
+                              args.link_profile, ctx.session_control.apply_remote,
+                              shaping, client_context(tls) if tls else None)
     if not args.no_viewer:
         ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control,
-                                  token)
+                                  token, ctx.bridge)
     app = create_app(ctx)
 
     print(f"cohaptic site {args.site} of session {session.name!r} ({session.scheme}, "

@@ -61,7 +61,6 @@ class SiteRuntime:
         self.spin_s = spin_s
         self.device_config = device_config      # a serial device's DeviceConfig, or None
         self.rejected: collections.Counter = collections.Counter()
-        self.bridge: Any = None          # set by the composer; the viewer reads it
         self.layout = ipc.SnapshotLayout(site_id, session.peers(site_id))
         self._trace_capacity = trace_capacity
         self._block: ipc.SeqlockBlock | None = None

@@ -30,6 +30,7 @@ from .access import ViewerAccess
 from .client_controls import ClientControls
 from .history import SnapshotHistory
 from .palette import site_css
+from .seams import ViewerRuntime
 from .session_changes import GAIN_FIELDS, LOCAL_FIELDS, SessionChanges
 
 __all__ = ["ControlPanel", "links_markdown", "camera_pose"]
@@ -97,7 +98,7 @@ class ControlPanel:
     browser, and one :class:`~cohaptic.viewer.client_controls.ClientControls` per
     connected client for everything that changes the session, locked until unlocked."""
 
-    def __init__(self, server: viser.ViserServer, runtime: Any, changes: SessionChanges,
+    def __init__(self, server: viser.ViserServer, runtime: ViewerRuntime, changes: SessionChanges,
                  *, status: Callable[[], list[dict[str, Any]]],
                  on_show_predicted: Callable[[bool], None],
                  on_release_hand: Callable[[], None], access: ViewerAccess | None = None,

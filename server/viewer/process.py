@@ -13,7 +13,6 @@ runtime's ``set_browser_hand`` checks) and answers; malformed messages are count
 from __future__ import annotations
 
 import asyncio
-import inspect
 import logging
 import os
 import signal
@@ -25,6 +24,7 @@ from typing import Any
 from ..engine.errors import CohapticError, SessionError
 from ..engine.session import Session
 from .remote import MAX_WIRE_BYTES, decode, encode
+from .seams import HostRuntime, LinkStatusSource
 
 __all__ = ["ViewerProcess", "ViewerConfig", "run_viewer", "VIEWER_NICE"]
 
@@ -66,8 +66,8 @@ def _pair() -> tuple[socket.socket, socket.socket]:
 class ViewerProcess:
     """The site's handle on its viewer process (the same start/stop/stats as SiteViewer)."""
 
-    def __init__(self, runtime: Any, *, host: str = "127.0.0.1", port: int,
-                 session_control: Any, token: str, bridge: Any = None,
+    def __init__(self, runtime: HostRuntime, *, host: str = "127.0.0.1", port: int,
+                 session_control: Any, token: str, bridge: LinkStatusSource | None = None,
                  update_hz: float | None = None) -> None:
         self.runtime = runtime
         self.host = host
@@ -93,8 +93,6 @@ class ViewerProcess:
     def pid(self) -> int | None:
         return self._process.pid if self._process is not None else None
 
-    def _bridge_now(self) -> Any:
-        return self._bridge if self._bridge is not None else getattr(self.runtime, "bridge", None)
 
     async def start(self) -> None:
         """Spawn the viewer process; return once it serves (or raise saying why)."""
@@ -102,7 +100,7 @@ class ViewerProcess:
             return
         import multiprocessing
 
-        if getattr(self.runtime, "snapshot_name", None) is None:
+        if self.runtime.snapshot_name is None:
             raise CohapticError("the viewer process needs a running loop (snapshot block)")
         self._loop = loop = asyncio.get_running_loop()
         mine, theirs = _pair()
@@ -220,7 +218,7 @@ class ViewerProcess:
             if isinstance(msg.get("stats"), dict):
                 self._stats, self._stats_at = msg["stats"], time.monotonic()
         elif op == "peers":
-            bridge = self._bridge_now()
+            bridge = self._bridge
             rows = list(bridge.peers_status()) if bridge is not None else []
             self._reply(msg, {"ok": True, "result": rows})
         elif op == "session":
@@ -323,9 +321,7 @@ def run_viewer(config: ViewerConfig, sock: socket.socket) -> None:
     kwargs: dict[str, Any] = {"host": config.host, "port": config.port,
                               "session_control": RemoteControl(runtime),
                               "update_hz": config.update_hz or UPDATE_HZ}
-    if "token" in inspect.signature(SiteViewer).parameters:   # the viewer's lock
-        kwargs["token"] = config.token
-    viewer = SiteViewer(runtime, **kwargs)
+    viewer = SiteViewer(runtime, links=runtime.bridge, token=config.token, **kwargs)
     try:
         viewer.start()
         link.post("ready", port=viewer.port, pid=os.getpid())

@@ -21,6 +21,7 @@ from typing import Any, Mapping
 
 from ..engine.errors import CohapticError
 from ..engine.session import Session
+from .seams import ViewerRuntime
 
 __all__ = ["SessionChanges", "GAIN_FIELDS", "LOCAL_FIELDS"]
 
@@ -46,7 +47,7 @@ def _default_control() -> Any:
 class SessionChanges:
     """Apply scheme/gain changes for ``runtime``; each call returns ``(ok, message)``."""
 
-    def __init__(self, runtime: Any, control: Any = None) -> None:
+    def __init__(self, runtime: ViewerRuntime, control: Any = None) -> None:
         self.runtime = runtime
         self.site_id = runtime.site_id
         self._control = control

@@ -24,6 +24,7 @@ from .access import ViewerAccess
 from .browser_hand import BrowserHand
 from .gui import ControlPanel
 from .scene import SceneView
+from .seams import LinkStatusSource, ViewerRuntime
 from .session_changes import SessionChanges
 
 __all__ = ["SiteViewer", "UPDATE_HZ"]
@@ -41,11 +42,13 @@ def _quiet() -> contextlib.AbstractContextManager:
 class SiteViewer:
     """The viser server of one site: scene, control panel and browser hand."""
 
-    def __init__(self, runtime: Any, *, host: str = "127.0.0.1", port: int,
-                 session_control: Any = None, update_hz: float = UPDATE_HZ,
+    def __init__(self, runtime: ViewerRuntime, *, host: str = "127.0.0.1", port: int,
+                 session_control: Any = None, links: LinkStatusSource | None = None,
+                 update_hz: float = UPDATE_HZ,
                  token: str | None = None, key: str | None = None,
                  allowed_origins: tuple[str, ...] = ()) -> None:
-        """``token``: the session token that unlocks a browser tab's controls (so does
+        """``links``: the link table's source (the peer bridge), if the site has peers;
+        ``token``: the session token that unlocks a browser tab's controls (so does
         ``key``, default derived from the token: :func:`~cohaptic.viewer.access.viewer_key`);
         ``allowed_origins``: web origins besides the viewer's own page whose websockets
         are served (e.g. a reverse proxy's)."""
@@ -56,6 +59,7 @@ class SiteViewer:
         self.port = int(port)
         self.update_hz = float(update_hz)
         self._session_control = session_control
+        self.links = links
         self.access = ViewerAccess(token, key=key, allowed_origins=allowed_origins)
         self.server: viser.ViserServer | None = None
         self.scene: SceneView | None = None
@@ -135,19 +139,8 @@ class SiteViewer:
         return self.access.key
 
     # ------------------------------------------------------------------ helpers
-    def _bridge(self) -> Any:
-        """The peer bridge, if the runtime (or the site's SessionControl) exposes it."""
-        bridge = getattr(self.runtime, "bridge", None)
-        if bridge is None:
-            getter = getattr(self._session_control, "_bridge", None)  # SessionControl's getter
-            bridge = getter() if callable(getter) else None
-        return bridge
-
     def _link_status(self) -> list[dict[str, Any]]:
-        bridge = self._bridge()
-        if bridge is None or not hasattr(bridge, "peers_status"):
-            return []
-        return list(bridge.peers_status())
+        return [] if self.links is None else list(self.links.peers_status())
 
     def stats(self) -> dict[str, Any]:
         """Achieved scene update rate over the last :data:`RATE_WINDOW_S`, counters."""
