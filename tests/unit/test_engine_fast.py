@@ -149,3 +149,60 @@ def test_unknown_engine_and_scenario_are_errors():
         run_scenario(session, "push-together", engine="warp")
     with pytest.raises(ValueError, match="scenario"):
         run_scenario(session, "no-such-thing")
+
+
+def _cli_json(capsys, *args: str) -> dict:
+    import json
+
+    from cohaptic.cli import main
+
+    assert main(["simulate", *args, "--json"]) == 0
+    captured = capsys.readouterr()
+    return json.loads(captured.out) | {"_stderr": captured.err}
+
+
+def test_cli_engines_print_the_same_figures(capsys):
+    args = ("--session", "two-user-ff-prediction", "--scenario", "push-to-wall",
+            "--duration-s", "2.5", "--jitter-ms", "5", "--loss", "0.05", "--seed", "4")
+    fast = _cli_json(capsys, *args)
+    ref = _cli_json(capsys, *args, "--engine", "reference")
+    assert (fast["engine"], ref["engine"]) == ("fast", "reference")
+    assert fast["engine_note"] == ref["engine_note"] == "" and not fast["_stderr"]
+    for key in ("rms_discrepancy_m", "peak_discrepancy_m", "final_discrepancy_m",
+                "rms_user_force_n"):
+        assert fast[key] == pytest.approx(ref[key], abs=TOL), key
+    for key in ("stable", "channels", "guard_trips", "packets_sent"):
+        assert fast[key] == ref[key], key
+
+
+def test_cli_repeat_reports_mean_and_p95_of_the_seeded_runs(capsys):
+    args = ("--session", "three-user", "--scenario", "push-together", "--duration-s", "1.0",
+            "--jitter-ms", "15", "--loss", "0.1", "--loss-model", "gilbert")
+    batch = _cli_json(capsys, *args, "--repeat", "4", "--seed", "10")
+    singles = [_cli_json(capsys, *args, "--seed", str(s)) for s in (10, 11, 12, 13)]
+    assert batch["repeat"] == 4 and batch["seeds"] == [10, 11, 12, 13]
+    for key in ("rms_discrepancy_m", "peak_discrepancy_m", "rms_user_force_n"):
+        values = [s[key] for s in singles]
+        assert len(set(values)) > 1, key                      # each run drew its own channel
+        assert batch["figures"][key]["mean"] == pytest.approx(np.mean(values), abs=TOL)
+        assert batch["figures"][key]["p95"] == pytest.approx(np.percentile(values, 95), abs=TOL)
+        assert batch["figures"][key]["max"] == pytest.approx(max(values), abs=TOL)
+    assert batch["stable_fraction"] == np.mean([s["stable"] for s in singles])
+
+
+def test_cli_notes_a_fallback_on_stderr(capsys):
+    session = load_session("two-user-ff-prediction")
+    if not hasattr(session, "passivity"):
+        pytest.skip("this tree has no passivity option")
+    out = _cli_json(capsys, "--session", "two-user-ff-prediction", "--scenario", "single-push",
+                    "--duration-s", "0.3", "--passivity", "on")
+    assert out["engine"] == "reference" and "passivity" in out["engine_note"]
+    assert out["_stderr"].count("\n") == 1 and "reference engine" in out["_stderr"]
+
+
+def test_cli_rejects_a_bad_repeat(capsys):
+    from cohaptic.cli import main
+
+    assert main(["simulate", "--session", "three-user", "--scenario", "hands-off",
+                 "--repeat", "0"]) == 2
+    assert "--repeat" in capsys.readouterr().err
