@@ -23,6 +23,7 @@ from typing import Any, Callable, Mapping
 
 from ..engine.backoff import backoff_delay_s
 from ..engine.errors import CohapticError, PacketError
+from ..engine.limits import limits_for, packet_violation
 from ..engine.packet import PACKET_SIZE, PeerPacket
 from ..engine.session import Session
 from .announcements import AnnouncementFlood
@@ -34,8 +35,9 @@ from .handshake import CLOSE_POLICY_VIOLATION, Refusal, check_accept, check_hell
 from .horizon import HORIZON_SLEW_S_PER_S, MIN_RTT_SAMPLES, StallHold, next_horizon_s
 from .link import GarbageMeter, Link
 from .link_stats import LinkStats
+from .log_limit import RateLimitedLog
 from .seams import BridgeRuntime
-from .sockets import ClientSocket, Closed, ServerSocket, Socket
+from .sockets import CLOSE_MESSAGE_TOO_BIG, ClientSocket, Closed, ServerSocket, Socket
 from .status import metrics_row, peer_row
 
 __all__ = ["PeerBridge", "BridgeConfigError", "GarbageMeter", "backoff_delay_s", "peer_url",
@@ -115,6 +117,11 @@ class PeerBridge:
         self._serving: set[asyncio.Task[Any]] = set()
         self._stopping = False
         self._flood = AnnouncementFlood(self.site_id, secrets.token_hex(4))
+        # this instance's id (handshake and frame header): a peer that sees a new one
+        # knows we restarted and forgets the ordering of our old packets
+        self.epoch = secrets.randbits(32) or 1
+        self._limits = limits_for(session)       # packets carrying more are refused
+        self._warn = RateLimitedLog(log)         # refusals: counted always, logged sparingly
         self._stall = StallHold(MAINTENANCE_PERIOD_S, time.monotonic())
 
     # ------------------------------------------------------------------ lifecycle
@@ -161,7 +168,8 @@ class PeerBridge:
                                     fingerprint=self.fingerprint, token=self.token)
             except Refusal as r:
                 self._count(None, f"refused_{r.reason}")
-                log.warning("site %d refused a peer: %s", self.site_id, r)
+                self._warn.warning(("refused", r.reason), "site %d refused a peer: %s",
+                                   self.site_id, r)
                 try:
                     await sock.send(encode_refuse(r.reason, r.detail))
                 except Closed:
@@ -172,16 +180,17 @@ class PeerBridge:
                 self._count(None, "handshake_timeout")
                 await sock.close(CLOSE_POLICY_VIOLATION, "no hello in time")
                 return
-            except Closed:
+            except Closed as exc:
+                self._count_close(None, exc)
                 return
             if self._stopping:
                 await sock.close(CLOSE_GOING_AWAY, "site stopping")
                 return
             try:
-                await sock.send(encode_accept(self.site_id, self.fingerprint))
+                await sock.send(encode_accept(self.site_id, self.fingerprint, self.epoch))
             except Closed:
                 return
-            await self._serve(self._links[hello.site_id], sock)
+            await self._serve(self._links[hello.site_id], sock, hello.epoch)
         finally:
             if task is not None:
                 self._serving.discard(task)
@@ -217,25 +226,27 @@ class PeerBridge:
         """Say hello, check the answer, serve the link; True if it was established."""
         try:
             await sock.send(encode_hello(self.site_id, self.fingerprint, self.token,
-                                         self.runtime.session.name))
+                                         self.runtime.session.name, self.epoch))
             reply = await asyncio.wait_for(sock.recv(), HANDSHAKE_TIMEOUT_S)
-            check_accept(parse_control(reply, MAX_CONTROL_BYTES), expected_site=link.peer_id,
-                         fingerprint=self.fingerprint)
+            epoch = check_accept(parse_control(reply, MAX_CONTROL_BYTES),
+                                 expected_site=link.peer_id, fingerprint=self.fingerprint)
         except Refusal as r:
             link.last_error = f"refused: {r}"
             self._count(link, f"refused_{r.reason}")
-            log.warning("site %d: link to site %d refused: %s", self.site_id, link.peer_id, r)
+            self._warn.warning(("refused by", link.peer_id, r.reason),
+                               "site %d: link to site %d refused: %s", self.site_id, link.peer_id, r)
             await sock.close(CLOSE_POLICY_VIOLATION, r.reason)
             return False
         except (Closed, asyncio.TimeoutError, TimeoutError) as exc:
             link.last_error = f"handshake: {type(exc).__name__}: {exc}"
             await sock.close(CLOSE_NORMAL, "handshake failed")
             return False
-        await self._serve(link, sock)
+        await self._serve(link, sock, epoch)
         return True
 
     # ------------------------------------------------------------------ an open link
-    async def _serve(self, link: Link, sock: Socket) -> None:
+    async def _serve(self, link: Link, sock: Socket, epoch: int = 0) -> None:
+        self._note_epoch(link, epoch)
         old = link.sock
         if old is not None:
             link.close_request = (CLOSE_NORMAL, "replaced by a newer connection")
@@ -253,6 +264,7 @@ class PeerBridge:
                     link.last_error = f"closed by this site: {reason}"
                     break
         except Closed as exc:
+            self._count_close(link, exc)
             if link.sock is sock:
                 link.last_error = f"connection lost: {exc}"
         finally:
@@ -261,6 +273,20 @@ class PeerBridge:
                 self._detach(link)
             log.info("site %d: link to site %d down (%s)", self.site_id, link.peer_id,
                      link.last_error)
+
+    def _note_epoch(self, link: Link, epoch: int) -> None:
+        """A new instance of the peer (or one that does not say, epoch 0): its packets'
+        numbering starts again, so the loop must take them whatever their number. Posted
+        before any packet of the connection, on the same channel, so it is seen first."""
+        if epoch == 0 or epoch != link.peer_epoch:
+            link.peer_epoch = epoch
+            link.epoch_changes += 1
+            self.runtime.reset_peer_order(link.peer_id)
+
+    def _count_close(self, link: Link | None, exc: Closed) -> None:
+        """A connection closed with 1009 (a frame over the size limit) is counted."""
+        if exc.code == CLOSE_MESSAGE_TOO_BIG:
+            self._count(link, "oversized")
 
     def _attach(self, link: Link, sock: Socket) -> None:
         if link.emulator is not None:
@@ -315,7 +341,7 @@ class PeerBridge:
             echo_t = link.echo_send_s if hold <= MAX_ECHO_HOLD_S else -1.0
             hold = hold if echo_t >= 0.0 else 0.0
         link.seq += 1
-        frame = encode_packet_frame(link.seq, now, echo_t, hold, data)
+        frame = encode_packet_frame(link.seq, now, echo_t, hold, data, self.epoch)
         if link.emulator is not None:
             link.emulator.submit(frame)
         else:
@@ -331,8 +357,9 @@ class PeerBridge:
         self._count(link, reason)
         if link.garbage.bad(now_s) and link.close_request is None:
             link.close_request = (CLOSE_POLICY_VIOLATION, "too many bad frames")
-            log.warning("site %d: closing site %d's link: it keeps sending bad frames (%s)",
-                        self.site_id, link.peer_id, dict(link.rejected))
+            self._warn.warning(("garbage", link.peer_id),
+                               "site %d: closing site %d's link: it keeps sending bad frames (%s)",
+                               self.site_id, link.peer_id, dict(link.rejected))
 
     def _on_message(self, link: Link, data: bytes | str) -> None:
         now = time.monotonic()
@@ -350,6 +377,12 @@ class PeerBridge:
             return
         if packet.site_id != link.peer_id:
             self._reject(link, "site", now)
+            return
+        if header.epoch != link.peer_epoch:     # not from the instance that shook hands
+            self._reject(link, "epoch", now)
+            return
+        if packet_violation(packet, self._limits) is not None:
+            self._reject(link, "range", now)     # a valid format, an impossible state
             return
         st = link.stats
         fate = st.on_frame(header.seq, header.send_time_s, now)

@@ -4,14 +4,16 @@ The engine's :class:`~cohaptic.engine.packet.PeerPacket` is stamped with the *lo
 (tick × Tc), which the bridge in the main process cannot read without a round trip
 through the IPC. So the bridge wraps each packet, unchanged, in its own header stamped
 with its own monotonic clock (``time.monotonic``): a per-connection sequence number, the
-send time, and the echo of the newest frame received from the destination plus how long
-it was held. The receiving bridge measures the link from the header alone (RTT by
+sender's epoch (its instance id from the handshake, so a frame is bound to the instance
+that sent it), the send time, and the echo of the newest frame received from the
+destination plus how long it was held. The receiving bridge measures the link from the header alone (RTT by
 timestamp echo, rtt = now − echo_time − echo_hold, like NTP; RFC 3550 jitter from the
 send times; loss and reordering from the sequence numbers) and hands the 180 bytes to
 its loop as they came.
 
-Header (little-endian, 32 bytes): kind u8 (1 = packet), version u8, reserved u16,
-seq u32, send_time_s f64, echo_time_s f64 (< 0: nothing received yet), echo_hold_s f64.
+Header (little-endian, 36 bytes): kind u8 (1 = packet), version u8 (2), reserved u16,
+seq u32, epoch u32, send_time_s f64, echo_time_s f64 (< 0: nothing received yet),
+echo_hold_s f64.
 
 Decoding never raises anything but :class:`~cohaptic.engine.errors.PacketError`, whose
 ``reason`` (``size``, ``kind``, ``version``, ``non_finite``, ``range``) is what the bridge
@@ -32,11 +34,11 @@ __all__ = [
     "MAX_ECHO_HOLD_S", "FrameHeader", "encode_packet_frame", "decode_packet_frame",
 ]
 
-FRAME_VERSION = 1
+FRAME_VERSION = 2
 KIND_PACKET = 1
-_HEADER = struct.Struct("<BBHIddd")
-HEADER_SIZE = _HEADER.size                      # 32
-PACKET_FRAME_SIZE = HEADER_SIZE + PACKET_SIZE   # 212: the only binary frame there is
+_HEADER = struct.Struct("<BBHIIddd")
+HEADER_SIZE = _HEADER.size                      # 36
+PACKET_FRAME_SIZE = HEADER_SIZE + PACKET_SIZE   # the only binary frame there is
 MAX_CONTROL_BYTES = 64 * 1024                   # a JSON control frame (a session is ~2 KB)
 MAX_ECHO_HOLD_S = 60.0                          # a hold longer than this is corrupt, not slow
 
@@ -47,12 +49,13 @@ class FrameHeader:
     send_time_s: float
     echo_time_s: float
     echo_hold_s: float
+    epoch: int = 0
 
 
 def encode_packet_frame(seq: int, send_time_s: float, echo_time_s: float, echo_hold_s: float,
-                        packet: bytes) -> bytes:
+                        packet: bytes, epoch: int = 0) -> bytes:
     """The binary frame for one peer packet (``packet`` is ``PeerPacket.to_bytes()``)."""
-    return _HEADER.pack(KIND_PACKET, FRAME_VERSION, 0, seq & 0xFFFFFFFF,
+    return _HEADER.pack(KIND_PACKET, FRAME_VERSION, 0, seq & 0xFFFFFFFF, epoch & 0xFFFFFFFF,
                         send_time_s, echo_time_s, echo_hold_s) + packet
 
 
@@ -60,7 +63,7 @@ def decode_packet_frame(data: bytes) -> tuple[FrameHeader, bytes]:
     """Split and check a frame's header; the payload is validated by ``PeerPacket``."""
     if len(data) != PACKET_FRAME_SIZE:
         raise PacketError("size", f"expected a {PACKET_FRAME_SIZE}-byte frame, got {len(data)}")
-    kind, version, _reserved, seq, t, echo_t, hold = _HEADER.unpack_from(data)
+    kind, version, _reserved, seq, epoch, t, echo_t, hold = _HEADER.unpack_from(data)
     if kind != KIND_PACKET:
         raise PacketError("kind", f"unknown frame kind {kind}")
     if version != FRAME_VERSION:
@@ -69,4 +72,4 @@ def decode_packet_frame(data: bytes) -> tuple[FrameHeader, bytes]:
         raise PacketError("non_finite", "a frame timestamp is NaN or infinite")
     if not 0.0 <= hold <= MAX_ECHO_HOLD_S:
         raise PacketError("range", f"echo hold {hold!r} s is outside [0, {MAX_ECHO_HOLD_S:g}]")
-    return FrameHeader(seq, t, echo_t, hold), data[HEADER_SIZE:]
+    return FrameHeader(seq, t, echo_t, hold, epoch), data[HEADER_SIZE:]

@@ -10,12 +10,14 @@ copies coupled with different gains do not converge to one VE (Ch 3.3).
 Messages are JSON text frames::
 
     {"type": "hello",  "protocol": 1, "site": 1, "session": "<fingerprint>", "token": "…",
-     "name": "three-user"}
-    {"type": "accept", "protocol": 1, "site": 2, "session": "<fingerprint>"}
+     "name": "three-user", "epoch": 2736712873}
+    {"type": "accept", "protocol": 1, "site": 2, "session": "<fingerprint>", "epoch": 918273}
     {"type": "refuse", "reason": "fingerprint", "detail": "…"}
 
 The token is compared with :func:`hmac.compare_digest` (constant time), and it is checked
-before anything about the session is revealed.
+before anything about the session is revealed. ``epoch`` is the sender's instance id, drawn
+at each start (u32, 0 = not given): a peer that comes back with a new one has restarted, and
+its packets' sequence numbers start again, so the receiver's ordering must too.
 """
 
 from __future__ import annotations
@@ -48,12 +50,16 @@ class Refusal(CohapticError):
         super().__init__(f"{reason}: {detail}")
 
 
+MAX_EPOCH = 2**32 - 1
+
+
 @dataclass(frozen=True)
 class Hello:
     protocol: int
     site_id: int
     fingerprint: str
     session_name: str
+    epoch: int = 0
 
 
 def tokens_match(given: str, expected: str) -> bool:
@@ -61,14 +67,16 @@ def tokens_match(given: str, expected: str) -> bool:
     return hmac.compare_digest(given.encode("utf-8"), expected.encode("utf-8"))
 
 
-def encode_hello(site_id: int, fingerprint: str, token: str, session_name: str = "") -> str:
+def encode_hello(site_id: int, fingerprint: str, token: str, session_name: str = "",
+                 epoch: int = 0) -> str:
     return json.dumps({"type": "hello", "protocol": BRIDGE_PROTOCOL_VERSION, "site": site_id,
-                       "session": fingerprint, "token": token, "name": session_name})
+                       "session": fingerprint, "token": token, "name": session_name,
+                       "epoch": epoch})
 
 
-def encode_accept(site_id: int, fingerprint: str) -> str:
+def encode_accept(site_id: int, fingerprint: str, epoch: int = 0) -> str:
     return json.dumps({"type": "accept", "protocol": BRIDGE_PROTOCOL_VERSION, "site": site_id,
-                       "session": fingerprint})
+                       "session": fingerprint, "epoch": epoch})
 
 
 def encode_refuse(reason: str, detail: str) -> str:
@@ -84,7 +92,7 @@ def parse_control(text: str | bytes, max_bytes: int) -> dict[str, Any]:
     try:
         msg = json.loads(text)
     except (ValueError, RecursionError) as exc:
-        raise Refusal("malformed", f"not JSON: {exc}") from None
+        raise Refusal("malformed", f"not JSON: {str(exc)[:200]}") from None
     if not isinstance(msg, dict) or not isinstance(msg.get("type"), str):
         raise Refusal("malformed", "expected a JSON object with a string 'type'")
     return msg
@@ -93,7 +101,20 @@ def parse_control(text: str | bytes, max_bytes: int) -> dict[str, Any]:
 def _int_field(msg: dict[str, Any], key: str) -> int:
     v = msg.get(key)
     if isinstance(v, bool) or not isinstance(v, int):
-        raise Refusal("malformed", f"'{key}' must be an integer, got {v!r}")
+        raise Refusal("malformed", f"'{key}' must be an integer, got {str(v)[:40]!r}")
+    if abs(v) > 2**63:                # a JSON integer of hundreds of digits
+        raise Refusal("malformed", f"'{key}' is an integer of {len(str(v))} digits")
+    return v
+
+
+def _epoch_field(msg: dict[str, Any]) -> int:
+    """The sender's instance id; 0 when absent (an older peer: every connection is then
+    taken as a new instance, the safe reading)."""
+    if "epoch" not in msg:
+        return 0
+    v = _int_field(msg, "epoch")
+    if not 0 <= v <= MAX_EPOCH:
+        raise Refusal("malformed", f"'epoch' must be in [0, {MAX_EPOCH}], got {v}")
     return v
 
 
@@ -134,12 +155,13 @@ def check_hello(msg: dict[str, Any], *, my_site: int, peers: Iterable[int], fing
                                       f"not dial it (lower ids dial higher ids)")
     _check_fingerprint(_str_field(msg, "session"), fingerprint)
     name = msg.get("name", "")
-    return Hello(version, site, fingerprint, name if isinstance(name, str) else "")
+    return Hello(version, site, fingerprint, name if isinstance(name, str) else "",
+                 _epoch_field(msg))
 
 
-def check_accept(msg: dict[str, Any], *, expected_site: int, fingerprint: str) -> None:
-    """Validate the acceptor's answer at the dialing site; raises :class:`Refusal`
-    (with the acceptor's own reason when it refused)."""
+def check_accept(msg: dict[str, Any], *, expected_site: int, fingerprint: str) -> int:
+    """Validate the acceptor's answer at the dialing site; its epoch (0: not given).
+    Raises :class:`Refusal` (with the acceptor's own reason when it refused)."""
     kind = msg.get("type")
     if kind == "refuse":
         reason = msg.get("reason")
@@ -153,3 +175,4 @@ def check_accept(msg: dict[str, Any], *, expected_site: int, fingerprint: str) -
     if site != expected_site:
         raise Refusal("site", f"dialed site {expected_site} but site {site} answered")
     _check_fingerprint(_str_field(msg, "session"), fingerprint)
+    return _epoch_field(msg)

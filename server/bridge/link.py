@@ -64,6 +64,8 @@ class Link:
         self.last_error: str | None = None
         self.rejected: Counter[str] = Counter()
         self.tx_frames = self.tx_unconnected = self.tx_queue_full = 0
+        self.peer_epoch: int | None = None      # the peer instance's id from the handshake
+        self.epoch_changes = 0
 
     @property
     def connected(self) -> bool:

@@ -28,6 +28,9 @@ class BridgeRuntime(Protocol):
     def deliver_peer_packet(self, data: bytes) -> None:
         """Hand one peer packet (as received) to the loop."""
 
+    def reset_peer_order(self, peer_id: int) -> None:
+        """``peer_id`` is a new instance: its next packet is taken whatever its number."""
+
     def set_prediction_horizon(self, peer_id: int, horizon_s: float) -> None:
         """Set the predictor's look-ahead for ``peer_id`` (thesis eq. 5.5)."""
 

@@ -10,11 +10,25 @@ from __future__ import annotations
 
 from typing import Any, Protocol
 
-__all__ = ["Closed", "Socket", "ServerSocket", "ClientSocket"]
+__all__ = ["Closed", "Socket", "ServerSocket", "ClientSocket", "CLOSE_MESSAGE_TOO_BIG"]
+
+
+CLOSE_MESSAGE_TOO_BIG = 1009
 
 
 class Closed(Exception):
-    """The websocket is gone (closed by either side, or the connection was lost)."""
+    """The websocket is gone (closed by either side, or the connection was lost);
+    ``code`` is the close code when one is known (1009: a frame was too big)."""
+
+    def __init__(self, detail: str, code: int | None = None) -> None:
+        super().__init__(detail)
+        self.code = code
+
+
+def _close_code(exc: Any) -> int | None:
+    """The close code of a ``websockets`` ConnectionClosed (ours if we sent one)."""
+    frame = exc.sent or exc.rcvd
+    return frame.code if frame is not None else None
 
 
 class Socket(Protocol):
@@ -48,7 +62,7 @@ class ServerSocket:
         except Exception as exc:
             raise Closed(str(exc)) from None
         if msg.get("type") == "websocket.disconnect":
-            raise Closed(f"closed by peer ({msg.get('code')})")
+            raise Closed(f"closed by peer ({msg.get('code')})", msg.get("code"))
         data = msg.get("bytes")
         if data is not None:
             return data
@@ -76,7 +90,7 @@ class ClientSocket:
         try:
             await self.ws.send(data)
         except ConnectionClosed as exc:
-            raise Closed(str(exc)) from None
+            raise Closed(str(exc), _close_code(exc)) from None
 
     async def recv(self) -> bytes | str:
         """The next frame; :class:`Closed` once the connection is closed."""
@@ -85,7 +99,7 @@ class ClientSocket:
         try:
             return await self.ws.recv()
         except ConnectionClosed as exc:
-            raise Closed(str(exc)) from None
+            raise Closed(str(exc), _close_code(exc)) from None
 
     async def close(self, code: int, reason: str) -> None:
         """Close with ``code``; never raises."""

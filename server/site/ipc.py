@@ -28,7 +28,7 @@ from .shm import STAT_NAMES, SeqlockBlock, SnapshotLayout, SnapshotReader, Trace
 __all__ = [
     "Channel", "channel_pair", "IpcError", "Message", "MESSAGES", "encode", "decode",
     "PeerPacketIn", "DeviceSample", "SetHorizon", "BrowserHand", "DeviceLink", "SessionChange",
-    "RecordStart", "RecordStop", "Quit", "PeerPacketOut", "DeviceForce", "LogLine",
+    "RecordStart", "RecordStop", "Quit", "PeerRestarted", "PeerPacketOut", "DeviceForce", "LogLine",
     "DeviceStatus", "SeqlockBlock", "SnapshotLayout", "SnapshotReader", "TraceRing",
     "STAT_NAMES", "MAX_MESSAGE_BYTES", "MAX_TEXT_BYTES",
 ]
@@ -234,6 +234,14 @@ class RecordStop(Message):
 @dataclass(frozen=True, slots=True)
 class Quit(Message):
     """Exit the loop cleanly."""
+
+
+@_message(b"E")
+@dataclass(frozen=True, slots=True)
+class PeerRestarted(Message):
+    """The bridge met a new instance (epoch) of ``peer_id``: its packet numbering starts
+    again, so the receiver's ordering must forget the old one (thesis 9.2's newest-wins)."""
+    peer_id: int
 
 
 # ---------------------------------------------------------------- loop -> main

@@ -159,6 +159,8 @@ class HapticLoop:
             case ipc.DeviceSample():
                 self.hip.on_sample(msg.seq, msg.t_s, msg.position_m, msg.velocity_m_per_s,
                                    msg.received_s)
+            case ipc.PeerRestarted(peer_id=j):
+                self.site.reset_peer_order(j)
             case ipc.SetHorizon(peer_id=j, horizon_s=h):
                 if j in self.site.links:
                     self.site.set_prediction_horizon(j, h)

@@ -266,6 +266,11 @@ class SiteRuntime:
             return
         self._send(ipc.PeerPacketIn(data), "peer")
 
+    def reset_peer_order(self, peer_id: int) -> None:
+        """The bridge met a new instance of ``peer_id``: the loop takes its next packet
+        whatever its sequence number (posted before that connection's packets)."""
+        self._send(ipc.PeerRestarted(peer_id), "command")
+
     def set_outgoing_handler(self, handler: Callable[[int, bytes], None]) -> None:
         self._outgoing = handler
 

@@ -57,6 +57,9 @@ class FakeRuntime:
         self.delivered += 1
         self.inbox.append(data)
 
+    def reset_peer_order(self, peer_id: int) -> None:
+        self.ve.reset_peer_order(peer_id)
+
     def set_prediction_horizon(self, peer_id: int, horizon_s: float) -> None:
         self.horizons[peer_id] = horizon_s
         self.ve.set_prediction_horizon(peer_id, horizon_s)

@@ -95,8 +95,8 @@ def test_frame_round_trip():
     (lambda f: f + b"x", "size"),
     (lambda f: b"\x07" + f[1:], "kind"),
     (lambda f: f[:1] + b"\x09" + f[2:], "version"),
-    (lambda f: f[:8] + struct.pack("<d", math.nan) + f[16:], "non_finite"),
-    (lambda f: f[:24] + struct.pack("<d", -1.0) + f[32:], "range"),
+    (lambda f: f[:12] + struct.pack("<d", math.nan) + f[20:], "non_finite"),
+    (lambda f: f[:28] + struct.pack("<d", -1.0) + f[36:], "range"),
 ])
 def test_bad_frames_are_named(mutate, reason):
     frame = encode_packet_frame(1, 1.0, -1.0, 0.0, _packet_bytes())
