@@ -58,7 +58,10 @@ def _num(field_name: str, value: Any, *, minimum: float | None = 0.0, positive: 
     """A finite float, optionally bounded below; the error names the field."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SessionError(field_name, f"must be a number, got {value!r}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:           # an integer of hundreds of digits
+        raise SessionError(field_name, f"must be finite, got an integer of {len(str(value))} digits") from None
     if not math.isfinite(x):
         raise SessionError(field_name, f"must be finite, got {value!r}")
     if positive and x <= 0.0:
@@ -89,7 +92,9 @@ def _vec3(field_name: str, value: Any, *, positive: bool = False) -> tuple[float
 
 
 def _reject_unknown(where: str, table: Mapping[str, Any], known: Iterable[str]) -> None:
-    extra = sorted(set(table) - set(known))
+    if not isinstance(table, Mapping):
+        raise SessionError(where.rstrip(".") or "session", "must be a table")
+    extra = sorted(map(str, set(table) - set(known)))
     if extra:
         raise SessionError(f"{where}{extra[0]}", "unknown field")
 
