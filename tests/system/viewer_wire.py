@@ -34,6 +34,7 @@ class WireViewerClient:
         self.url = f"ws://{host}:{port}"
         self.components: dict[str, dict[str, Any]] = {}     # label -> create message
         self.positions: dict[str, list[tuple[float, tuple[float, ...]]]] = {}
+        self.controls: dict[str, dict[str, Any]] = {}       # transform controls by name
         self.messages = 0
         self.error: str | None = None
         self._lock = threading.Lock()
@@ -93,6 +94,8 @@ class WireViewerClient:
                 props = m.get("props")
                 if kind.startswith("Gui") and isinstance(props, dict) and "label" in props:
                     self.components[str(props["label"])] = m
+                elif kind == "TransformControlsMessage":
+                    self.controls[m["name"]] = m
                 elif kind == "SetPositionMessage":
                     self.positions.setdefault(m["name"], []).append((now, tuple(m["position"])))
 
@@ -131,3 +134,30 @@ class WireViewerClient:
 
     def click(self, label: str) -> None:
         self.set_value(label, True)
+
+    def _send(self, msg: Any) -> None:
+        import msgspec
+
+        data = msgspec.msgpack.encode(msg.as_serializable_dict())
+        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._loop).result(10.0)
+
+    def drag(self, name: str, position: tuple[float, float, float],
+             timeout_s: float = 30.0) -> None:
+        """Drag the transform control ``name`` to ``position`` (start, move, end), as a
+        browser does when the user drags the gizmo."""
+        from viser import _messages
+
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                created = self.controls.get(name)
+            if created is not None:
+                break
+            time.sleep(0.05)
+        else:
+            raise AssertionError(f"no transform control {name!r} (have {sorted(self.controls)})")
+        owner = str(created.get("owner", ""))
+        self._send(_messages.TransformControlsDragStartMessage(name=name, owner=owner))
+        self._send(_messages.TransformControlsUpdateMessage(
+            name=name, wxyz=(1.0, 0.0, 0.0, 0.0), position=tuple(position), owner=owner))
+        self._send(_messages.TransformControlsDragEndMessage(name=name, owner=owner))

@@ -1,0 +1,158 @@
+"""The viewer in a process of its own, against a real ``cohaptic site``.
+
+A wire-protocol viewer client (:mod:`viewer_wire`, what a browser sends and receives)
+drives the viewer process. It must be a child process that draws the loop's snapshot
+(the avatar it draws is where the loop's HIP is, after the hand was dragged through the
+viewer process), while the main process never loads viser's or scipy's code; a scheme
+chosen in the viewer must reach the haptic loop and a refused one must not; and the main
+process's event loop must not stall under live changes (its lag probe against the same
+probe in this test process, under the same machine load).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+
+from cohaptic.site.lag_probe import LagProbe
+from site_helpers import TOKEN, free_port, site_process, wait_until
+from viewer_wire import WireViewerClient
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def _maps(pid: int, fragment: str) -> bool:
+    """Whether ``fragment`` is in a path the process has mapped (its loaded C code)."""
+    return fragment in Path(f"/proc/{pid}/maps").read_text()
+
+
+def _viewer(site) -> dict:
+    return site.get("/api/metrics")["viewer"]
+
+
+def _unlocked(site, client: WireViewerClient) -> None:
+    client.wait_for("Scheme")
+    if client.find("Token") is not None:           # the viewer's lock: unlock this tab
+        client.set_value(client.find("Token"), TOKEN)
+        client.click("Unlock")
+        wait_until(lambda: _viewer(site).get("access", {}).get("unlocked_clients", 0) >= 1,
+                   30, "the viewer tab did not unlock")
+
+
+def test_the_viewer_is_a_process_of_its_own_that_draws_the_loops_snapshot(tmp_path):
+    vport = free_port()
+    with site_process(tmp_path, session="two-user-prediction", site=1, device="ws",
+                      viewer=True, extra_args=["--viewer-port", str(vport)]) as site:
+        v = _viewer(site)
+        assert v["process"] == "running" and v["pid"] != site.proc.pid
+        assert psutil.Process(v["pid"]).ppid() == site.proc.pid
+        # viser's C code (msgspec) is loaded by the viewer process only, scipy's by the
+        # analysis worker only: the main process carries the API and the bridge
+        children = [p.pid for p in psutil.Process(site.proc.pid).children()]
+        assert _maps(v["pid"], "/msgspec/") and not _maps(site.proc.pid, "/msgspec/")
+        wait_until(lambda: any(_maps(c, "/site-packages/scipy/") for c in children
+                               if psutil.pid_exists(c)), 120, "no analysis worker with scipy")
+        assert not _maps(site.proc.pid, "/site-packages/scipy/")
+        with WireViewerClient(vport) as client:
+            _unlocked(site, client)
+            target = (0.04, -0.045, 0.0)             # clear of the box and the wall
+
+            def at_target() -> bool:
+                hip = site.get("/api/state")["hip_pos"]
+                return bool(np.linalg.norm(np.subtract(hip, target)) < 1e-3)
+
+            # the hand goes viewer process -> main process -> loop: the loop's HIP goes there
+            # (drag again if the first came before the gizmo's handler was attached)
+            for _ in range(10):
+                client.drag("/browser_hand", target)
+                deadline = time.monotonic() + 3.0
+                while not at_target() and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                if at_target():
+                    break
+            assert at_target(), "the browser hand did not move the loop's HIP"
+            assert site.get("/api/state")["device"]["browser_hand"] is True
+            # and what the viewer draws is the loop's snapshot: the avatar where the HIP is
+            hip = np.asarray(site.get("/api/state")["hip_pos"])
+
+            def drawn_at_hip() -> bool:
+                track = client.track("/avatars/site1")
+                return bool(track) and np.linalg.norm(np.subtract(track[-1][1], hip)) < 2e-4
+
+            wait_until(drawn_at_hip, 20, f"the avatar drawn is not at the HIP {hip}")
+            track = client.track("/avatars/site1")
+            assert len(track) > 10                   # a stream of frames, not one message
+            start = np.asarray(track[0][1])
+            assert np.linalg.norm(start - hip) > 5e-3  # it was drawn moving there
+        v = _viewer(site)
+        loop_ticks = site.get("/api/metrics")["loop"]["ticks"]
+        assert v["errors"] == 0 and v["snapshot_reads"] > 50
+        assert 0 <= loop_ticks - v["last_tick"] < 3000      # frames of the live loop
+        assert v["hand_posts"] >= 1
+
+
+def test_a_scheme_chosen_in_the_viewer_process_reaches_the_loop(tmp_path):
+    vport = free_port()
+    with site_process(tmp_path, session="two-user-prediction", site=1, device="sim",
+                      viewer=True, extra_args=["--viewer-port", str(vport)]) as site:
+        assert site.get("/api/state")["scheme"] == "predictive"
+        with WireViewerClient(vport) as client:
+            _unlocked(site, client)
+            client.set_value("Scheme", "centralized")       # refused: the box changes owner
+            time.sleep(1.0)
+            assert site.get("/api/session")["session"]["scheme"] == "predictive"
+            client.set_value("Scheme", "ff-predictive")
+            wait_until(lambda: site.get("/api/state")["scheme"] == "ff-predictive", 60,
+                       "the scheme chosen in the viewer did not reach the loop")
+            assert site.get("/api/session")["session"]["scheme"] == "ff-predictive"
+            assert _viewer(site)["requests"] == 2
+        assert "session applied (scheme ff-predictive" in site.log()
+
+
+class _ReferenceProbe:
+    """The site's lag probe on an idle event loop in this process: the machine's share."""
+
+    def __init__(self) -> None:
+        self.probe = LagProbe()
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
+
+    def __enter__(self) -> LagProbe:
+        self._thread.start()
+        self._loop.call_soon_threadsafe(self.probe.start, self._loop)
+        return self.probe
+
+    def __exit__(self, *exc: object) -> None:
+        self._loop.call_soon_threadsafe(self.probe.stop)
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(5.0)
+
+
+def test_no_event_loop_stall_at_start_or_under_live_changes(tmp_path):
+    """Generous: at most 100 ms, or three times this process's own worst lag when the
+    machine is loaded; an analysis import on the main process's GIL stalls it for
+    hundreds of ms, and scipy must not be there at all."""
+    with _ReferenceProbe() as reference, \
+            site_process(tmp_path, session="two-user-prediction", site=1, device="sim",
+                         viewer=True) as site:
+        wait_until(lambda: "analysis ready" in site.log(), 120, f"no analysis:\n{site.log()}")
+        changes = [("scheme", {"scheme": "ff-predictive"}), ("scheme", {"scheme": "predictive"}),
+                   ("gains", {"site": 1, "peer": 2, "copy_stiffness_n_per_m": 5000.0}),   # 409
+                   ("gains", {"site": 1, "local_damping_n_s_per_m": 21.0})]
+        codes = [site.put(f"/api/session/{what}", body).status_code for what, body in changes]
+        assert codes == [200, 200, 409, 200]
+        lag = site.get("/api/metrics")["event_loop"]
+        assert not _maps(site.proc.pid, "/site-packages/scipy/")
+    bound_ms = max(100.0, 3.0 * reference.max_s * 1e3)
+    report = (f"site: worst lag {lag['max_since_start_ms']:.0f} ms at {lag['max_at_s']:.1f} s, "
+              f"{lag['stalls_over_20ms']} over 20 ms; this process: {reference.max_s * 1e3:.0f} ms")
+    print(report)
+    assert lag["samples"] > 500
+    assert lag["lag_max_ms"] < bound_ms, report          # the last 10 s: the changes
+    assert lag["max_since_start_ms"] < bound_ms, report  # and the start
