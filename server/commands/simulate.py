@@ -114,13 +114,14 @@ def simulate(session, scenario: str, *, engine: str = "fast", duration_s: float 
 
 def _simulate(session, scenario: str, *, engine: str, duration_s: float | None, seed: int,
               users: str, repeat: int) -> tuple[dict[str, Any], list]:
-    from ..engine.fast import run_batch
+    from ..engine.fast import fast_unavailable_reason, run_batch, warm_up
     from ..engine.fast.batch import batch_summary
 
     if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
         raise CohapticError(f"--repeat: must be a whole number >= 1, got {repeat!r}")
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
         raise CohapticError(f"--duration-s: must be > 0, got {duration_s}")
+    startup = warm_up() if engine == "fast" and not fast_unavailable_reason(session) else 0.0
     t0 = time.perf_counter()
     results, note = run_batch(session, scenario, seeds=[seed + r for r in range(repeat)],
                               engine=engine, duration_s=duration_s, user_model=users)
@@ -130,6 +131,7 @@ def _simulate(session, scenario: str, *, engine: str, duration_s: float | None, 
     runs = [r.summary() for r in results]
     summary = runs[0] if repeat == 1 else batch_summary(runs)
     summary["wall_seconds"] = wall
+    summary["startup_seconds"] = startup     # the fast kernel's compile or cache load
     summary["realtime_factor"] = summary["sim_seconds"] / wall if wall > 0 else 0.0
     summary["engine"] = "reference" if note or engine == "reference" else "fast"
     summary["engine_note"] = note

@@ -5,6 +5,6 @@ when a session uses something the kernel does not model it says so and the refer
 runs instead. Why and how it is built: ``docs/engine.md`` (Fast engine).
 """
 
-from .run import ENGINES, fast_unavailable_reason, run_batch, run_scenario
+from .run import ENGINES, fast_unavailable_reason, run_batch, run_scenario, warm_up
 
-__all__ = ["ENGINES", "fast_unavailable_reason", "run_batch", "run_scenario"]
+__all__ = ["ENGINES", "fast_unavailable_reason", "run_batch", "run_scenario", "warm_up"]

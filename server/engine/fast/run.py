@@ -21,7 +21,7 @@ from ..simulator import run_scenario as reference_run_scenario
 from ..trace import TraceRecorder
 from .support import objects_reason, session_reason
 
-__all__ = ["ENGINES", "run_scenario", "run_batch", "fast_unavailable_reason"]
+__all__ = ["ENGINES", "run_scenario", "run_batch", "fast_unavailable_reason", "warm_up"]
 
 ENGINES = ("fast", "reference")
 
@@ -33,6 +33,24 @@ def fast_unavailable_reason(session: Session) -> str:
     except ImportError as exc:                       # pragma: no cover - numba is a dependency
         return f"numba is not importable ({exc})"
     return session_reason(session)
+
+
+def warm_up() -> float:
+    """Compile the kernel (or load it from numba's on-disk cache) now; returns seconds.
+
+    Every run passes the kernel arrays of the same types, so one call on empty arrays
+    readies it for all sessions; callers that time runs call this first.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    from . import kernel as K
+
+    f, i = np.zeros, np.int64
+    K.run_kernel(0, f(K.N_G), f((1, K.N_SF)), f(1, dtype=i), f((1, 1, K.N_LF)),
+                 f((1, 1, K.N_LI), dtype=i), f(2, dtype=i), f(0, dtype=i), f(0, dtype=i),
+                 f((1, 2, K.N_P)), f((1, K.N_P)), f((1, 1, 9)), f((0, 1 + K.T_PER_SITE)))
+    return time.perf_counter() - t0
 
 
 def _reference_sim(session: Session, scenario: str, seed: int, user_model: str) -> Simulator:
