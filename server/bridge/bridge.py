@@ -212,7 +212,7 @@ class PeerBridge:
             except Exception as exc:   # refused, unreachable, HTTP error, timeout, TLS
                 from ..site.tls import explain_tls_error
 
-                reason = explain_tls_error(exc)
+                reason = explain_tls_error(exc, over_tls=bool(tls))
                 if reason is not None and reason != link.last_error:   # once per new reason
                     log.warning("site %d: link to site %d: %s", self.site_id, link.peer_id, reason)
                 link.last_error = reason or f"connect: {type(exc).__name__}: {exc}"

@@ -129,6 +129,7 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Fas
                 ctx.runtime.rejected["peer:tls"] += 1
                 log.warning("site %d refused a peer: no client certificate from the session "
                             "CA (this site runs with --tls-ca)", ctx.runtime.site_id)
+                await websocket.accept()      # then close: the dialer is told why
                 await websocket.close(code=1008, reason="tls: a client certificate from the "
                                                         "session CA is required")
                 return

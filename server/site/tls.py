@@ -151,9 +151,19 @@ _HINTS = (          # most specific first: OpenSSL's reason inside CERTIFICATE_V
 )
 
 
-def explain_tls_error(exc: BaseException) -> str | None:
-    """A plain reason for a TLS failure (None if ``exc`` is no TLS error)."""
+_CLOSED_AFTER_HANDSHAKE = (
+    "the peer closed the connection right after the TLS handshake: it most likely refused "
+    "this site's certificate (not signed by the CA it trusts; both sites need certificates "
+    "from the same cohaptic certs run)")
+
+
+def explain_tls_error(exc: BaseException, *, over_tls: bool = False) -> str | None:
+    """A plain reason for a TLS failure (None if ``exc`` is no TLS error). ``over_tls``:
+    the connection was ``wss://``; under TLS 1.3 a server that refuses the client's
+    certificate just closes after the handshake, and the client sees no HTTP answer."""
     text = f"{type(exc).__name__}: {exc}"
+    if over_tls and "did not receive a valid HTTP response" in text:
+        return f"TLS: {_CLOSED_AFTER_HANDSHAKE} [{text}]"
     seen = exc
     for _ in range(4):                # websockets wraps the SSL error as a cause
         if isinstance(seen, (ssl.SSLError, ssl.CertificateError)):
