@@ -285,6 +285,7 @@ def _board_process(conn, realtime: bool) -> None:
     emu.stats.reply_to_torque_s.clear()
     conn.recv()
     conn.send(list(emu.stats.reply_to_torque_s))
+    conn.recv()                      # the host has stopped: now unplug
     emu.stop()
 
 
@@ -302,6 +303,7 @@ def bench_adapter_haply(seconds: float, realtime: bool = False) -> dict[str, obj
         r = _adapter_run(Haply2DIY(path, cfg, record_latency=True), seconds, _probe_loop,
                          on_start=lambda: ours.send("start"), on_end=lambda: ours.send("end"))
         r["device_ms"] = _ms(ours.recv())
+        ours.send("bye")
     finally:
         board.join(5)
         if board.is_alive():
