@@ -47,6 +47,8 @@ log = logging.getLogger("cohaptic.bridge")
 
 HANDSHAKE_TIMEOUT_S = 3.0
 IDLE_TIMEOUT_S = 5.0            # no frame for this long on an open link: close and redial
+REDIAL_CAP_S = 2.0              # a restarted peer is redialed within 2.4 s of answering
+                                # (a refused connect on a dead port costs next to nothing)
 MAINTENANCE_PERIOD_S = 0.1      # horizon updates and idle checks
 SEND_QUEUE_FRAMES = 512         # per link; a full queue drops (and counts) the frame
 CLOSE_NORMAL, CLOSE_GOING_AWAY = 1000, 1001
@@ -219,7 +221,7 @@ class PeerBridge:
             else:
                 if await self._dial_handshake(link, ClientSocket(ws)):
                     attempt = 0
-            await asyncio.sleep(backoff_delay_s(attempt, self._rng))
+            await asyncio.sleep(backoff_delay_s(attempt, self._rng, cap_s=REDIAL_CAP_S))
             attempt += 1
 
     async def _dial_handshake(self, link: Link, sock: ClientSocket) -> bool:
