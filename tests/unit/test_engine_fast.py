@@ -103,6 +103,50 @@ def test_sync_guard_trips_and_refused_packets_agree():
     assert sum(fast.guard_trips.values()) > 0
 
 
+def test_a_receiver_that_resets_its_packet_order_agrees():
+    # Long bursts and 0.3 s jitter: only older-numbered packets for longer than a silence,
+    # so the receiver takes one anyway (peer.py's restarted-sender rule).
+    session = load_session("two-user-ff-prediction").with_channel(
+        jitter_s=0.3, loss=0.2, loss_model="gilbert", mean_burst_packets=40.0)
+    sim = reference(session, "push-together", 3.0, seed=2)
+    assert sum(ln.order_resets for s in sim.sites.values() for ln in s.links.values()) > 0
+    assert_same(session, "push-together", 3.0, seed=2)
+
+
+def _variant(name: str) -> Session:
+    from cohaptic.engine.session import parse_session
+
+    doc = load_session("three-user").to_dict()
+    if name == "3-D (not planar)":
+        doc["planar"] = False
+    elif name == "force clipped at 0.5 N":
+        doc["sites"] = [dict(x, max_force_n=0.5) for x in doc["sites"]]
+    elif name == "no onset impulse":
+        doc["contact_impulse_samples"] = 0
+    elif name == "star around site 3":
+        doc["topology"], doc["hub"] = "star", 3
+        doc["links"] = [ln for ln in doc["links"] if 3 in ln["sites"]]
+    elif name == "centralized, hub 2":
+        doc["scheme"], doc["hub"] = "centralized", 2
+    elif name == "asymmetric delays, 4 ms packets, per-site gains":
+        doc["links"] = [dict(ln, reverse_delay_s=0.02, packet_period_s=0.004,
+                             at_site={str(ln["sites"][1]): {"copy_stiffness_n_per_m": 80.0}})
+                        for ln in doc["links"]]
+    elif name == "kfb, kff, Tc 2 ms, box off centre":
+        doc.update(feedback_gain=0.7, feedforward_gain=0.3, control_period_s=0.002)
+        doc["links"] = [dict(ln, one_way_delay_s=0.04) for ln in doc["links"]]
+        doc["box"] = dict(doc["box"], initial_position_m=[0.05, 0.01, 0.0])
+    return parse_session(doc)
+
+
+@pytest.mark.parametrize("name", ["3-D (not planar)", "force clipped at 0.5 N", "no onset impulse",
+                                  "star around site 3", "centralized, hub 2",
+                                  "asymmetric delays, 4 ms packets, per-site gains",
+                                  "kfb, kff, Tc 2 ms, box off centre"])
+def test_session_variants_agree(name):
+    assert_same(_variant(name), "push-to-wall", 3.0)
+
+
 def test_eight_sites_agree():
     assert_same(mesh_session(8), "push-together", 1.5)
 
