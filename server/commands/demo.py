@@ -4,7 +4,9 @@ Each site is a real ``cohaptic site`` (its own haptic loop process, REST API, pe
 and, unless ``--headless``, its viewer) with a simulated user acting out the scenarios in
 a loop (``--device sim``) and the thesis's delays applied to its outgoing peer packets in
 the application (``--emulate-links``: 176/80/112 ms round trips, Ch 8). They share a
-random session token kept in a private temporary file.
+random session token kept in a private temporary file. With ``--tls`` the demo makes a
+session CA and site certificates in that directory (``cohaptic certs``) and the sites
+link over ``wss://`` and serve their APIs over https, as sites across the internet would.
 
 Supervision is what this command is about: every child runs in its own process group, so
 stopping it also stops its loop process; on Ctrl-C, SIGTERM, SIGHUP, a child's death or
@@ -21,6 +23,7 @@ import importlib.util
 import os
 import random
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -59,6 +62,9 @@ def register(subparsers: Any) -> None:
                    help="site i serves its API on P + i - 1 (default 8001)")
     p.add_argument("--viewer-port-base", type=int, default=8081, metavar="P",
                    help="site i serves its viewer on P + i - 1 (default 8081)")
+    p.add_argument("--tls", action="store_true",
+                   help="TLS between the sites: a session CA and certificates are made, peers "
+                        "link over wss:// and the APIs serve https")
     p.set_defaults(func=run)
 
 
@@ -68,26 +74,34 @@ class SiteCommand:
     api_port: int
     viewer_port: int | None
     argv: tuple[str, ...]
+    tls: bool = False
 
     @property
     def api_url(self) -> str:
-        return f"http://127.0.0.1:{self.api_port}"
+        return f"{'https' if self.tls else 'http'}://127.0.0.1:{self.api_port}"
 
 
-def site_commands(token_file: Path, api_base: int, viewer_base: int | None) -> list[SiteCommand]:
-    """The ``cohaptic site`` command lines of the three sites (full mesh, loopback)."""
+def site_commands(token_file: Path, api_base: int, viewer_base: int | None,
+                  certs_dir: Path | None = None) -> list[SiteCommand]:
+    """The ``cohaptic site`` command lines of the three sites (full mesh, loopback); with
+    ``certs_dir`` (``cohaptic certs`` output) over TLS."""
     out = []
     for i in SITE_IDS:
         api = api_base + i - 1
         argv = [sys.executable, "-m", "cohaptic.cli", "site", "--session", SESSION,
                 "--site", str(i), "--api-port", str(api), "--device", "sim",
                 "--token-file", str(token_file), "--emulate-links"]
+        if certs_dir is not None:
+            argv += ["--tls-cert", str(certs_dir / f"site{i}.pem"),
+                     "--tls-key", str(certs_dir / f"site{i}.key"),
+                     "--tls-ca", str(certs_dir / "ca.pem")]
+        scheme = "ws" if certs_dir is None else "wss"
         for j in SITE_IDS:
             if j != i:
-                argv += ["--peer", f"{j}=ws://127.0.0.1:{api_base + j - 1}"]
+                argv += ["--peer", f"{j}={scheme}://127.0.0.1:{api_base + j - 1}"]
         viewer = viewer_base + i - 1 if viewer_base is not None else None
         argv += ["--no-viewer"] if viewer is None else ["--viewer-port", str(viewer)]
-        out.append(SiteCommand(i, api, viewer, tuple(argv)))
+        out.append(SiteCommand(i, api, viewer, tuple(argv), tls=certs_dir is not None))
     return out
 
 
@@ -175,9 +189,12 @@ def free_port_block(n: int = 3, *, rng: random.Random | None = None) -> int:
     raise CohapticError(f"found no {n} consecutive free ports on 127.0.0.1")
 
 
-def _healthy(url: str) -> bool:
+def _healthy(url: str, ca: Path | None = None) -> bool:
+    import ssl
+
+    context = ssl.create_default_context(cafile=str(ca)) if ca is not None else None
     try:
-        with urllib.request.urlopen(url + "/api/health", timeout=1.0) as r:
+        with urllib.request.urlopen(url + "/api/health", timeout=1.0, context=context) as r:
             return r.status == 200
     except (urllib.error.URLError, OSError, ValueError):
         return False
@@ -212,8 +229,14 @@ def run(args: argparse.Namespace) -> int:
     token_file = workdir / "token"
     token_file.touch(mode=0o600)
     token_file.write_text(token + "\n")
+    certs_dir: Path | None = None
+    if args.tls:
+        from ..site.certificates import make_session_certificates
+
+        certs_dir = workdir / "certs"
+        make_session_certificates(certs_dir, SITE_IDS)
     sites = site_commands(token_file, args.api_port_base,
-                          None if headless else args.viewer_port_base)
+                          None if headless else args.viewer_port_base, certs_dir)
     sup = ProcessGroupSupervisor()
     code = 0
     try:
@@ -221,13 +244,16 @@ def run(args: argparse.Namespace) -> int:
             proc = sup.spawn(f"site {s.site_id}", s.argv, workdir / f"site{s.site_id}.log")
             print(f"started site {s.site_id} (pid {proc.pid}), log {workdir}/site{s.site_id}.log")
         sys.stdout.flush()
-        code = _wait_ready(sites, sup, stop, workdir)
+        ca = certs_dir / "ca.pem" if certs_dir is not None else None
+        code = _wait_ready(sites, sup, stop, workdir, ca)
         if code == 0 and not stop.is_set():
-            _print_urls(sites, token, args.duration_s)
+            _print_urls(sites, token, args.duration_s, ca)
             code = _run_until_stopped(sup, stop, args.duration_s, workdir)
     finally:
         codes = sup.stop()
         token_file.unlink(missing_ok=True)
+        if certs_dir is not None:            # the keys go with the sites
+            shutil.rmtree(certs_dir, ignore_errors=True)
         for s, h in previous.items():
             signal.signal(s, h)
     reason = why[0] if why else ("duration" if code == 0 else "failure")
@@ -246,14 +272,14 @@ def _report_dead(sup: ProcessGroupSupervisor, workdir: Path, when: str) -> bool:
 
 
 def _wait_ready(sites: list[SiteCommand], sup: ProcessGroupSupervisor, stop: threading.Event,
-                workdir: Path) -> int:
+                workdir: Path, ca: Path | None = None) -> int:
     deadline = time.monotonic() + HEALTH_TIMEOUT_S
     pending = {s.site_id: s for s in sites}
     while pending and not stop.is_set():
         if _report_dead(sup, workdir, "during start"):
             return 1
         for sid, s in list(pending.items()):
-            if _healthy(s.api_url):
+            if _healthy(s.api_url, ca):
                 del pending[sid]
         if time.monotonic() > deadline:
             print(f"sites {sorted(pending)} not healthy within {HEALTH_TIMEOUT_S:g} s",
@@ -263,13 +289,22 @@ def _wait_ready(sites: list[SiteCommand], sup: ProcessGroupSupervisor, stop: thr
     return 0
 
 
-def _print_urls(sites: list[SiteCommand], token: str, duration_s: float | None) -> None:
-    print("\ncohaptic demo: three-user session, links emulated at 176/80/112 ms round trip")
+def _print_urls(sites: list[SiteCommand], token: str, duration_s: float | None,
+                ca: Path | None = None) -> None:
+    from ..viewer.access import viewer_key
+
+    print("\ncohaptic demo: three-user session, links emulated at 176/80/112 ms round trip"
+          + (", over TLS (wss://)" if ca is not None else ""))
     for s in sites:
         print(f"  site {s.site_id}: dashboard {s.api_url}/   api {s.api_url}/api/state   "
               f"docs {s.api_url}/docs" + (f"   viewer http://127.0.0.1:{s.viewer_port}/"
                                            if s.viewer_port is not None else ""))
     print(f"  token (for PUT /api/session/...): {token}")
+    if any(s.viewer_port is not None for s in sites):
+        print(f"  the viewers are read-only until unlocked (Access, at the top of the panel) "
+              f"with the token or the viewer key {viewer_key(token)}")
+    if ca is not None:
+        print(f"  session CA: {ca}   (e.g. curl --cacert {ca} {sites[0].api_url}/api/peers)")
     print("ready: " + (f"stopping in {duration_s:g} s" if duration_s else "Ctrl-C stops all sites"))
     sys.stdout.flush()
 

@@ -193,3 +193,40 @@ def test_peer_clients_need_a_session_certificate_and_devices_use_wss(tmp_path):
               "device not seen")
     finally:
         s2.stop()
+
+
+def test_demo_runs_its_three_sites_over_tls(tmp_path):
+    import re
+
+    from cohaptic.commands.demo import free_port_block
+
+    base = free_port_block()
+    proc = subprocess.Popen([sys.executable, "-m", "cohaptic.cli", "demo", "--tls", "--headless",
+                             "--api-port-base", str(base), "--duration-s", "60"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        lines: list[str] = []
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("ready:") or len(lines) > 200:
+                break
+        text = "".join(lines)
+        assert "over TLS (wss://)" in text, text
+        ca = Path(re.search(r"session CA: (\S+)", text).group(1))
+        client = httpx.Client(base_url=f"https://127.0.0.1:{base}", timeout=10.0,
+                              verify=ssl.create_default_context(cafile=str(ca)))
+
+        def mesh_up() -> bool:
+            peers = client.get("/api/peers").json()
+            return len(peers) == 2 and all(p["connected"] and (p["rx_hz"] or 0) > 60
+                                           for p in peers)
+
+        _wait(mesh_up, 60, f"site 1's links over TLS: {client.get('/api/peers').text}")
+        assert all(p["url"] is None or p["url"].startswith("wss://")
+                   for p in client.get("/api/peers").json())
+        client.close()
+    finally:
+        proc.send_signal(2)
+        assert proc.wait(30) == 0
+    assert not ca.parent.exists()          # the certificates and keys went with the sites
