@@ -22,15 +22,18 @@ from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 from ..engine.errors import CohapticError
 from .device_config import DeviceConfig
 from .force_safety import safe_force
+from ..engine.vec import Vec3
 
 __all__ = ["DeviceSample", "DeviceAdapter", "AdapterCore", "MissingDeviceSupport", "DeviceLost"]
 
 log = logging.getLogger("cohaptic.devices")
 
-Vec3 = tuple[float, float, float]
 _ZERO: Vec3 = (0.0, 0.0, 0.0)
 RATE_WINDOW_S = 0.5
-REFRESH_LEAD_S = 0.0003      # a request/answer device is asked for a reading this long before the loop's tick
+# A request/answer device is asked for a reading this long before the loop's tick: the
+# site's loop spins (holding the interpreter) for up to 0.2 ms before its deadline, and
+# the exchange must be done by then, or the reading misses the tick.
+REFRESH_LEAD_S = 0.0005
 
 
 @dataclass(frozen=True, slots=True)
