@@ -8,7 +8,9 @@ websocket device client streaming samples at 1 kHz, and a client doing
   the first second (the loop's own histogram, 10 µs bins), and the loop's tick rate;
 * CPU of the site (main process and loop process, psutil), as a share of one core;
 * device-to-force latency: from sending a sample to receiving the first force that
-  echoes its ``seq`` (one clock, the client's).
+  echoes its ``seq`` (one clock, the client's);
+* the bare reference loop (:mod:`bench.bare_loop`) run beside each configuration, with
+  the site's since-start p99 as a ratio to the bare loop's.
 
 Targets (issue 4): p99 <= 0.5 ms and <= 1 % late without --realtime, p99 <= 0.1 ms
 with it, <= 30 % of a core per site, device-to-force p99 <= 3 ms.
@@ -34,6 +36,7 @@ import httpx
 import psutil
 import websockets
 
+from bench.bare_loop import BareLoop
 from bench.common import percentiles, write_report
 from cohaptic.devices.ws_protocol import encode_hello, encode_sample
 
@@ -146,6 +149,8 @@ def run_config(session: str, realtime: bool, seconds: float, api_rps: float,
                 return await asyncio.gather(_device(port, seconds), _api_load(port, api_rps, seconds))
 
             w0 = time.monotonic()
+            bare = BareLoop(seconds, realtime=realtime,
+                            spin_s=spin_us * 1e-6 if spin_us is not None else None).start()
             if loaded:
                 lat, api = asyncio.run(both())
             else:
@@ -154,6 +159,7 @@ def run_config(session: str, realtime: bool, seconds: float, api_rps: float,
             cpu = [p.cpu_percent(None) for p in procs]
             m = httpx.get(f"http://127.0.0.1:{port}/api/metrics").json()
             tick1, w1 = m["loop"]["ticks"], time.monotonic()
+            bare_result = bare.result()
         finally:
             proc.terminate()
             proc.wait(15)
@@ -177,6 +183,9 @@ def run_config(session: str, realtime: bool, seconds: float, api_rps: float,
         "api": api,
         "rejected": m["rejected"],
         "load_average": os.getloadavg(),
+        "bare_loop": bare_result,
+        "lateness_p99_ratio_to_bare": (total["p99_ms"] / bare_result["lateness_total_ms"]["p99"]
+                                       if bare_result["lateness_total_ms"]["p99"] else None),
     }
 
 
@@ -201,6 +210,9 @@ def main(argv: list[str] | None = None) -> None:
               f"(loop {100 * r['cpu_core_share']['loop']:.0f} %)  device->force p50 "
               f"{d2f['p50']:.2f} p99 {d2f['p99']:.2f} ms  (realtime granted: {r['realtime_granted']}, "
               f"load {r['load_average'][0]:.1f})")
+        b = r["bare_loop"]["lateness_total_ms"]
+        print(f"{'':14s} bare loop beside it: p99 {b['p99']:.3f} max {b['max']:.3f} ms; "
+              f"site p99 / bare p99 = {r['lateness_p99_ratio_to_bare'] or float('nan'):.2f}")
     write_report("loop", results)
 
 

@@ -21,8 +21,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..engine.errors import CohapticError, PacketError
-from ..engine.packet import PeerPacket
+from ..engine.errors import CohapticError
+from ..engine.packet import PACKET_SIZE
 from ..engine.session import Session
 from ..engine.site import SiteSnapshot
 from ..engine.trace import write_csv
@@ -258,11 +258,12 @@ class SiteRuntime:
         return True
 
     def deliver_peer_packet(self, data: bytes) -> None:
-        """Validate a peer packet and post it to the loop (counted by reason if bad)."""
-        try:
-            PeerPacket.from_bytes(data)
-        except PacketError as exc:
-            self.rejected[f"peer:{exc.reason}"] += 1
+        """Post a peer packet to the loop. The bridge has checked it whole (format, finite
+        numbers, sender, epoch, plausible ranges; refusals counted by reason) and the loop
+        decodes it again at its process boundary, so only the size is checked here: a
+        second full decode cost 16 µs of the event loop per packet on the bridge's path."""
+        if len(data) != PACKET_SIZE:
+            self.rejected["peer:size"] += 1
             return
         self._send(ipc.PeerPacketIn(data), "peer")
 
