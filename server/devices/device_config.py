@@ -24,10 +24,9 @@ from typing import Any, Mapping, Sequence
 from ..engine import defaults as D
 from ..engine.errors import CohapticError
 from .serial_protocol import PROTOCOLS
+from ..engine.vec import Vec3
 
 __all__ = ["DeviceConfigError", "DeviceConfig", "load_device_config", "parse_device_config"]
-
-Vec3 = tuple[float, float, float]
 
 
 class DeviceConfigError(CohapticError, ValueError):

@@ -30,12 +30,12 @@ from .adapter import DeviceSample
 from .device_config import DeviceConfig
 from .force_safety import safe_force
 from .serial_protocol import SEQ_MODULUS, Frame, encode_frame, make_decoder
+from ..engine.vec import Vec3
 
 __all__ = ["DeviceSample", "SerialDevice"]
 
 log = logging.getLogger("cohaptic.devices")
 
-Vec3 = tuple[float, float, float]
 _ZERO: Vec3 = (0.0, 0.0, 0.0)
 READ_TIMEOUT_S = 0.01        # a quiet line this long ends any partial frame (truncated)
 WRITE_TIMEOUT_S = 0.05

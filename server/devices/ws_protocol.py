@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 from ..engine.errors import CohapticError
+from ..engine.vec import Vec3
 
 __all__ = [
     "MAX_FRAME_BYTES",
@@ -74,8 +75,6 @@ class DeviceMessageError(CohapticError, ValueError):
         self.detail = detail
         super().__init__(f"{reason}: {detail}")
 
-
-Vec3 = tuple[float, float, float]
 
 
 @dataclass(frozen=True)

@@ -17,10 +17,9 @@ from typing import Sequence
 from . import defaults as D
 from .packet import PeerPacket
 from .session import Session
+from .vec import Vec3
 
 __all__ = ["Limits", "limits_for", "packet_violation", "in_box", "clamp_into"]
-
-Vec3 = tuple[float, float, float]
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ import struct
 from dataclasses import dataclass
 
 from .errors import PacketError
+from .vec import Vec3
 
 __all__ = ["PeerPacket", "PROTOCOL_VERSION", "PACKET_SIZE"]
 
@@ -33,7 +34,6 @@ _STRUCT = struct.Struct("<4sBBHIddd22d")
 PACKET_SIZE = _STRUCT.size
 _F_CONTACT, _F_PREDICTED = 1, 2
 
-Vec3 = tuple[float, float, float]
 Energy4 = tuple[float, float, float, float]
 _Z: Vec3 = (0.0, 0.0, 0.0)
 _Z4: Energy4 = (0.0, 0.0, 0.0, 0.0)

@@ -39,10 +39,9 @@ from .peer import PeerLink
 from .predictor import predict
 from .recovery import Resync, consensus
 from .session import PairGains, Session
+from .vec import Vec3
 
 __all__ = ["SiteVE", "SiteSnapshot", "PeerSnapshot"]
-
-Vec3 = tuple[float, float, float]
 
 
 def _t(v: Sequence[float]) -> Vec3:

@@ -20,10 +20,9 @@ from typing import Protocol, Sequence
 
 from . import defaults as D
 from .integrator import zoh_step
+from .vec import ZERO3, Vec3
 
 __all__ = ["Vec3", "HandCommand", "Behaviour", "SimulatedHand", "ZERO3", "hold", "Steerable"]
-
-from .vec import ZERO3, Vec3
 
 
 @dataclass(frozen=True)

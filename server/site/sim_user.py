@@ -35,14 +35,13 @@ from typing import Callable, Sequence
 from ..engine.scenarios import DEFAULT_DURATION_S, SCENARIOS, make_behaviours, min_jerk
 from ..engine.session import Session
 from ..engine.users import HandCommand, SimulatedHand
+from ..engine.vec import Vec3
 
 __all__ = ["SimUser", "TRANSITION_S", "BACKOFF_M"]
 
 TRANSITION_S = 2.0      # the move between scenarios; each scenario's clock starts after it
 BACKOFF_M = 0.03        # the ring round the box passes its corners this far out
 _ABSOLUTE_Y = frozenset({"push-to-wall"})   # scenarios whose vertical target is the wall
-
-Vec3 = tuple[float, float, float]
 
 
 class SimUser:

@@ -32,11 +32,11 @@ from .history import SnapshotHistory
 from .palette import site_css
 from .seams import ViewerRuntime
 from .session_changes import GAIN_FIELDS, LOCAL_FIELDS, SessionChanges
+from ..engine.vec import Vec3
 
 __all__ = ["ControlPanel", "links_markdown", "camera_pose"]
 
 PLOT_HEIGHT_PX = 170
-Vec3 = tuple[float, float, float]
 
 
 def _fmt(value: Any, spec: str, unit: str = "") -> str:

@@ -35,7 +35,6 @@ AVATAR_RADIUS_M = 0.005
 TRAIL_SAMPLES = 45              # 1.5 s at 30 updates/s
 WALL_THICKNESS_M = 0.01
 NO_SHADOW = {"cast_shadow": False, "receive_shadow": False}   # shadows double the render cost
-Vec3 = tuple[float, float, float]
 
 
 def arrow_segment(origin: Sequence[float], force_n: Sequence[float],

@@ -15,6 +15,7 @@ EXAMPLES = [
     ipc.DeviceSample(3, 0.5, (1.0, -2.0, 3.5), None, 7.25),
     ipc.DeviceSample(4, 0.6, (1.0, -2.0, 3.5), (0.1, 0.2, -0.3), 7.5),
     ipc.SetHorizon(2, 0.0815),
+    ipc.PeerRestarted(3),
     ipc.BrowserHand(None),
     ipc.BrowserHand((0.01, 0.02, -0.03)),
     ipc.DeviceLink(True, 3.3),
