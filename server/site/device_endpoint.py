@@ -51,6 +51,7 @@ HELLO_TIMEOUT_S = 5.0
 MAX_CONSECUTIVE_BAD = 20
 MAX_BAD_FRAMES = 200
 CLOSE_TRY_AGAIN = 1013
+CLOSE_MESSAGE_TOO_BIG = 1009
 YIELD_EVERY_FRAMES = 16       # a flooding client gives the event loop back this often
 
 
@@ -130,8 +131,9 @@ async def device_websocket(websocket: WebSocket) -> None:
                                                  max_force_n=limit))
         await _receive_samples(websocket, rt, SampleGate(hello.workspace_m,
                                                          D.PLAUSIBLE_SPEED_M_PER_S))
-    except WebSocketDisconnect:
-        pass
+    except WebSocketDisconnect as exc:
+        if exc.code == CLOSE_MESSAGE_TOO_BIG:      # the server cut a frame over its limit
+            rt.rejected["device:oversized"] += 1
     finally:
         sender.cancel()
         with contextlib.suppress(BaseException):

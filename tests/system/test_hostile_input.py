@@ -196,3 +196,23 @@ def test_half_open_connections_are_closed_and_the_api_keeps_answering(tmp_path):
         rej = _rejected(sp)
         assert rej.get("http:head_timeout", 0) + rej.get("http:connection_limit", 0) >= 300
         assert sp.get("/api/health")["status"] == "ok"
+
+
+def test_oversized_websocket_frames_are_counted(tmp_path):
+    """Defect 7: frames over the 64 KiB limit were closed with 1009 but not counted."""
+    with site_process(tmp_path, session=SESSION, site=1, device="ws") as sp:
+
+        async def send_big(path: str, hello: str | None) -> int | None:
+            async with websockets.connect(sp.ws_url(path), max_size=None) as ws:
+                if hello is not None:
+                    await ws.send(hello)
+                    await ws.recv()
+                await ws.send("x" * (128 * 1024))
+                with contextlib.suppress(websockets.ConnectionClosed):
+                    await asyncio.wait_for(ws.recv(), 10)
+                return ws.close_code
+
+        assert asyncio.run(send_big("/ws/peer", None)) == 1009
+        assert asyncio.run(send_big("/ws/device", _hello())) == 1009
+        wait_until(lambda: _rejected(sp).get("peer:oversized", 0) == 1
+                   and _rejected(sp).get("device:oversized", 0) == 1, 10, "both counted")
