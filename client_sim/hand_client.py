@@ -18,6 +18,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import random
 import signal
 import time
 from dataclasses import dataclass, field
@@ -26,10 +27,11 @@ from typing import Callable
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
-from cohaptic.devices.force_safety import safe_force
+from cohaptic.devices.force_safety import RAMP_S, STALE_AFTER_S, safe_force
 from cohaptic.devices.ws_protocol import (CLOSE_POLICY_VIOLATION, MAX_FRAME_BYTES, DeviceMessageError,
                                         Force, Welcome, encode_hello, encode_sample, parse_site_message)
 from cohaptic.engine import defaults as D
+from cohaptic.engine.backoff import backoff_delay_s
 from cohaptic.engine.errors import CohapticError
 from cohaptic.engine.session import Session
 from cohaptic.engine.users import Behaviour, SimulatedHand
@@ -42,8 +44,6 @@ log = logging.getLogger("cohaptic.client")
 
 HANDSHAKE_TIMEOUT_S = 5.0
 MAX_CATCH_UP_STEPS = 50        # woke this many periods late: stop catching up, resync the clock
-FORCE_STALE_AFTER_S = 0.02     # the device-side watchdog, like the serial adapter's
-FORCE_RAMP_S = 0.02
 # Flow control: a haptic stream wants the newest sample, not a queue of old ones. Samples
 # the site has not answered yet (by echoing their seq in a force) are "in flight"; past
 # this much device time in flight, samples are skipped (the hand is still simulated) and
@@ -129,13 +129,17 @@ class HandClient:
     # ------------------------------------------------------------------ connection loop
     async def run(self) -> ClientStats:
         o = self.options
-        backoff = o.initial_backoff_s
+        rng = random.Random()
+        attempt = 0
+        backoff = backoff_delay_s(attempt, rng, initial_s=o.initial_backoff_s, cap_s=o.max_backoff_s)
         while not self._stop.is_set() and not self._done():
             try:
                 async with connect(o.site_url, open_timeout=HANDSHAKE_TIMEOUT_S, compression=None,
                                    max_size=MAX_FRAME_BYTES, ping_interval=None) as ws:
                     await self._handshake(ws)
-                    backoff = o.initial_backoff_s
+                    attempt = 0
+                    backoff = backoff_delay_s(attempt, rng, initial_s=o.initial_backoff_s,
+                                              cap_s=o.max_backoff_s)
                     await self._stream(ws)
                     if self._stop.is_set() or self._done():
                         await ws.close()
@@ -154,7 +158,9 @@ class HandClient:
                 await asyncio.wait_for(self._stop.wait(), backoff)
             except asyncio.TimeoutError:
                 pass
-            backoff = min(backoff * 2.0, o.max_backoff_s)
+            attempt += 1
+            backoff = backoff_delay_s(attempt, rng, initial_s=o.initial_backoff_s,
+                                      cap_s=o.max_backoff_s)
         return self.stats
 
     def _done(self) -> bool:
@@ -254,7 +260,7 @@ class HandClient:
     def _step(self, hand: SimulatedHand, behaviour: Behaviour, period: float, at_s: float) -> None:
         limit = self.stats.max_force_n or 0.0
         f = safe_force(self._force_n, limit, at_s - self._force_at_s,
-                       stale_after_s=FORCE_STALE_AFTER_S, ramp_s=FORCE_RAMP_S)
+                       stale_after_s=STALE_AFTER_S, ramp_s=RAMP_S)
         f = self._planar(f)
         hand.step(behaviour.command(self._behaviour_t_s), f, period)
         if self.options.dof == 2:

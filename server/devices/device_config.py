@@ -23,6 +23,7 @@ from typing import Any, Mapping, Sequence
 
 from ..engine import defaults as D
 from ..engine.errors import CohapticError
+from .force_safety import RAMP_S, STALE_AFTER_S
 from .serial_protocol import PROTOCOLS
 from ..engine.vec import Vec3
 
@@ -57,8 +58,8 @@ class DeviceConfig:
     baudrate: int = 115200                         # ignored by USB CDC devices
     workspace_m: tuple[Vec3, Vec3] = ((-0.15, -0.15, -0.15), (0.15, 0.15, 0.15))
     workspace_margin_m: float = 0.05               # readings further out are rejected
-    stale_after_s: float = 0.02                    # no position this long: ramp force down
-    ramp_s: float = 0.02                           # ... to zero over this time
+    stale_after_s: float = STALE_AFTER_S           # no position this long: ramp force down
+    ramp_s: float = RAMP_S                         # ... to zero over this time
     velocity_cutoff_hz: float = 40.0               # low-pass of the differentiated velocity
     name: str = "serial device"
     _axes: tuple[int, int, int] = field(init=False, repr=False, compare=False)
