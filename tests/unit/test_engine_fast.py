@@ -176,6 +176,24 @@ def test_an_option_the_kernel_lacks_falls_back_with_a_note():
     assert note == ""
 
 
+def test_new_state_in_the_reference_site_sends_runs_to_the_reference(monkeypatch):
+    # Someone adds a feature to SiteVE that the kernel has not been taught: the fast
+    # engine must notice it (not silently differ) and let the reference run.
+    import cohaptic.engine.site as site_module
+
+    init = site_module.SiteVE.__init__
+
+    def with_feature(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self.new_filter_state = [0.0, 0.0, 0.0]
+
+    monkeypatch.setattr(site_module.SiteVE, "__init__", with_feature)
+    fast, note = run_scenario(load_session("three-user"), "hands-off", duration_s=0.5)
+    assert "new_filter_state" in note
+    ref = reference_run(load_session("three-user"), "hands-off", duration_s=0.5)
+    np.testing.assert_array_equal(fast.trace.table, ref.trace.table)
+
+
 def test_batch_run_r_is_the_single_run_with_seed_s_plus_r():
     session = load_session("three-user").with_channel(jitter_s=0.01, loss=0.05)
     runs, note = run_batch(session, "push-together", seeds=[5, 6, 7], duration_s=1.5)

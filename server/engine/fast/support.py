@@ -111,8 +111,14 @@ def _unknown(obj: Any) -> str:
     known = _KNOWN_STATE.get(kind, set())
     for name, value in _state(obj).items():
         if name not in known and not _off_state(value):
-            return f"the reference {kind} has state {name!r} that the fast engine does not model"
+            return (f"the reference {kind} has state {name!r} = {_short(value)} that the fast "
+                    "engine does not model (kernel.py; then list it in fast/support.py)")
     return ""
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _off_state(value: Any) -> bool:
