@@ -62,6 +62,7 @@ MAX_RATE_HZ = 20_000.0
 MAX_SEQ = 2**63 - 1                # a sequence number is an int64 from here on (the IPC)
 WORKSPACE_MARGIN_M = 0.005         # a reading this far past the hello's workspace is noise
 JUMP_NOISE_M = 0.002               # sensor noise allowed between samples of one instant
+REANCHOR_SAMPLES = 3               # this many agreeing samples after a jump: a real re-homing
 MAX_TOKEN_CHARS = 1024
 MAX_NAME_CHARS = 128
 
@@ -280,9 +281,11 @@ def parse_site_message(text: str | bytes) -> SiteMessage:
 class SampleGate:
     """Checks each sample of one connection against its hello's workspace and a plausible
     speed: a well-formed sample can still be a teleport (1 m jumps at 1 kHz threw the box
-    metres away and split the mesh). The speed is measured between consecutive samples
-    received, accepted or not, so one genuine discontinuity costs one sample, while a
-    stream of jumps is refused whole (and the force then ramps out on stale data)."""
+    metres away and split the mesh). A sample must be reachable from the last accepted
+    one at the plausible speed; a genuine discontinuity (a re-homed device) is accepted
+    once :data:`REANCHOR_SAMPLES` samples in a row agree with each other, so it costs a
+    few samples, while a stream of jumps is refused whole (and the force then ramps out
+    on stale data)."""
 
     def __init__(self, workspace_m: tuple[Vec3, Vec3], max_speed_m_per_s: float,
                  margin_m: float = WORKSPACE_MARGIN_M) -> None:
@@ -290,25 +293,37 @@ class SampleGate:
         self.lo = tuple(c - margin_m for c in lo)
         self.hi = tuple(c + margin_m for c in hi)
         self.max_speed_m_per_s = max_speed_m_per_s
-        self._prev: tuple[float, float, Vec3] | None = None    # (device t, received t, pos)
+        self.accepted: tuple[float, float, Vec3] | None = None   # (device t, received t, pos)
+        self._prev: tuple[float, float, Vec3] | None = None      # the last received
+        self._agreeing = 0
+        self.reanchors = 0
+
+    def _reachable(self, frm: tuple[float, float, Vec3], t_s: float, rx_s: float, p: Vec3) -> bool:
+        """``p`` at ``t_s`` is reachable from ``frm`` at the plausible speed. The time is
+        the device's, but never more than what the site saw pass (plus 0.1 s of
+        buffering), so a forged clock cannot excuse a jump."""
+        t0, r0, p0 = frm
+        dt = min(t_s - t0, rx_s - r0 + 0.1)
+        return math.dist(p, p0) <= self.max_speed_m_per_s * max(dt, 0.0) + JUMP_NOISE_M
 
     def check(self, sample: Sample, received_s: float) -> None:
-        """Raise :class:`DeviceMessageError` (``workspace`` or ``jump``) if implausible.
-        The time between samples is the device's, but never more than what the site
-        saw pass (plus 0.1 s of buffering), so a forged clock cannot excuse a jump."""
-        p = sample.position_m
-        prev, self._prev = self._prev, (sample.t_s, received_s, p)
+        """Raise :class:`DeviceMessageError` (``workspace`` or ``jump``) if implausible."""
+        p, t = sample.position_m, sample.t_s
+        prev, self._prev = self._prev, (t, received_s, p)
         if not all(self.lo[a] <= p[a] <= self.hi[a] for a in range(3)):
+            self._agreeing = 0
             raise DeviceMessageError("workspace", f"position {p} m is outside the hello's "
                                      f"workspace {self.lo}..{self.hi}")
-        if prev is None:
-            return
-        t0, r0, p0 = prev
-        dt = min(sample.t_s - t0, received_s - r0 + 0.1)
-        d = math.dist(p, p0)
-        if d > self.max_speed_m_per_s * max(dt, 0.0) + JUMP_NOISE_M:
-            raise DeviceMessageError("jump", f"moved {d:.3g} m in {max(dt, 0.0):.3g} s "
-                                     f"(more than {self.max_speed_m_per_s:g} m/s)")
+        if self.accepted is not None and not self._reachable(self.accepted, t, received_s, p):
+            agrees = prev is not None and self._reachable(prev, t, received_s, p)
+            self._agreeing = self._agreeing + 1 if agrees else 0
+            if self._agreeing < REANCHOR_SAMPLES:
+                raise DeviceMessageError("jump", f"{math.dist(p, self.accepted[2]):.3g} m from the "
+                                         f"last accepted sample: faster than "
+                                         f"{self.max_speed_m_per_s:g} m/s")
+            self.reanchors += 1
+        self._agreeing = 0
+        self.accepted = (t, received_s, p)
 
 
 # --------------------------------------------------------------------------- encoders

@@ -89,6 +89,7 @@ def test_a_teleporting_device_is_refused_and_the_mesh_stays_together(tmp_path):
         wait_until(lambda: s1.get("/api/state")["peers"][0]["weight"] == 1.0, 40, "link up")
         out = asyncio.run(_device(s1.ws_url("/ws/device"),
                                   lambda k: _sample(k, 0.25 if k % 2 else -0.25), 3.0, 1000.0))
+        print(f"teleporting device: {out}, rejected at site 1: {_rejected(s1)}")
         assert out["close_code"] == 1008           # a device that only teleports is cut off
         assert _rejected(s1).get("device:jump", 0) >= 20
         assert _rejected(s1).get("device:disconnected", 0) == 1
@@ -112,6 +113,8 @@ def test_a_flooding_device_keeps_the_force_stream_at_the_loop_rate(tmp_path):
         calm = asyncio.run(_device(url, lambda k: _sample(k, 0.01 * (k % 100) / 100), 3.0, 1000.0))
         flood = asyncio.run(_device(url, lambda k: _sample(k, 0.01 * (k % 100) / 100, k * 2e-4),
                                     3.0, 5000.0))
+        print(f"forces/s: calm {calm['forces_per_s']:.0f}, flood {flood['forces_per_s']:.0f} "
+              f"({flood['sent'] / 3:.0f} samples/s); rejected {_rejected(sp)}")
         assert flood["sent"] > 3 * calm["sent"]
         assert _rejected(sp).get("device:coalesced", 0) > flood["sent"] // 2
         # before: 11-443 forces/s against 1000 (a ratio under 0.45); the sender shares
@@ -192,6 +195,7 @@ def test_half_open_connections_are_closed_and_the_api_keeps_answering(tmp_path):
         waited = time.monotonic() - t0
         for s in socks:
             s.close()
+        print(f"{closed} of {len(socks)} half-open connections closed after {waited:.1f} s")
         assert closed == len(socks) and waited < HEAD_TIMEOUT_S + 8
         rej = _rejected(sp)
         assert rej.get("http:head_timeout", 0) + rej.get("http:connection_limit", 0) >= 300

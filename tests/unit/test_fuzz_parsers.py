@@ -161,26 +161,53 @@ def test_device_frames_of_any_text_raise_only_device_errors(text):
 @given(st.lists(st.tuples(st.floats(-1e3, 1e3), st.floats(-1.0, 1.0), st.floats(0.0, 1e-2)),
                 min_size=2, max_size=30))
 def test_the_sample_gate_passes_only_plausible_motion(steps):
-    """Whatever the stream, every accepted sample is inside the workspace and moved from
-    the previous one no faster than the plausible speed allows (plus the noise floor)."""
+    """Whatever the stream, every accepted sample is inside the workspace and reachable
+    from the last accepted one at the plausible speed, unless it ends a run of samples
+    that agree with each other (a re-homed device), which is counted."""
     gate = SampleGate(((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3)), 5.0)
-    prev = None
+    last = None
     t = rx = 0.0
     for k, (dt_dev, x, dt_rx) in enumerate(steps):
         t += dt_dev * 1e-3
         rx += dt_rx
-        s = Sample(k, t, (x, 0.0, 0.0))
+        before = gate.reanchors
         try:
-            gate.check(s, rx)
+            gate.check(Sample(k, t, (x, 0.0, 0.0)), rx)
         except DeviceMessageError as exc:
             assert exc.reason in ("workspace", "jump")
-        else:
-            assert -0.305 <= x <= 0.305
-            if prev is not None:
-                (pt, prx, px) = prev
-                allowed = 5.0 * max(0.0, min(t - pt, rx - prx + 0.1)) + 0.002
-                assert abs(x - px) <= allowed + 1e-12
-        prev = (t, rx, x)
+            continue
+        assert -0.305 <= x <= 0.305
+        if last is not None and gate.reanchors == before:
+            (pt, prx, px) = last
+            allowed = 5.0 * max(0.0, min(t - pt, rx - prx + 0.1)) + 0.002
+            assert abs(x - px) <= allowed + 1e-12
+        last = (t, rx, x)
+
+
+def test_a_device_alternating_between_two_places_never_gets_a_jump_through():
+    gate = SampleGate(((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3)), 5.0)
+    accepted = []
+    for k in range(200):
+        x = 0.25 if k % 2 else -0.25
+        try:
+            gate.check(Sample(k, k * 1e-3, (x, 0.0, 0.0)), k * 1e-3)
+            accepted.append(x)
+        except DeviceMessageError as exc:
+            assert exc.reason == "jump"
+    assert set(accepted) == {accepted[0]} and gate.reanchors == 0
+
+
+def test_a_re_homed_device_is_followed_after_a_few_samples():
+    gate = SampleGate(((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3)), 5.0)
+    fates = []
+    for k in range(20):
+        x = 0.0 if k < 10 else 0.2 + 1e-4 * k
+        try:
+            gate.check(Sample(k, k * 1e-3, (x, 0.0, 0.0)), k * 1e-3)
+            fates.append(True)
+        except DeviceMessageError:
+            fates.append(False)
+    assert fates[:10] == [True] * 10 and fates[10:13] == [False] * 3 and all(fates[13:])
 
 
 # --------------------------------------------------------------------------- serial frames
