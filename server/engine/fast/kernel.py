@@ -2,11 +2,12 @@
 
 A line-by-line port of one :class:`~cohaptic.engine.simulator.Simulator` tick (site.py's
 steps 1–4, peer.py's receiver and sync guard, contact.py's couplers, predictor.py's
-eq 5.5, the hands' ZOH of eq A.5), on flat float arrays, compiled by numba (no compiler
-step: numba ships LLVM in its wheel). Every floating-point expression keeps the
-reference's order of operations, so the two engines agree to the last bit in practice
-and to 1e-9 by test. The channel is not here: packet fates do not depend on the state,
-so :mod:`.layout` draws them beforehand with the reference's own channel objects.
+eq 5.5, limits.py's packet ranges, the hands' ZOH of eq A.5) on flat float arrays,
+compiled by numba (no compiler step: numba ships LLVM in its wheel). Every floating-point
+expression keeps the reference's order of operations, so the engines agree to the last
+bit in practice and to 1e-9 by test. Re-synchronisation (recovery.py) is detected, not
+modelled: the kernel stops on the tick it would begin. Packet fates do not depend on the
+state, so :mod:`.layout` draws them beforehand with the reference's own channels.
 """
 
 from __future__ import annotations
