@@ -4,7 +4,7 @@ The sync guard (:mod:`.peer`) cuts couplers that diverge, but it cannot bring a 
 back: a box flung out of the workspace (by a hostile packet, a device fault) or copies
 drifted farther apart than the engage limit never re-engage, and the VE stays split for
 good. A site in that state moves its box kinematically along a minimum-jerk path
-(smoothstep in time: zero velocity and force steps at both ends) to the robust
+(:mod:`.min_jerk`: zero velocity and acceleration at both ends) to the robust
 consensus of the mesh: the component-wise median of its live peers' copies (one bad copy
 of three cannot move it), or its start when no peer is usable; at most
 ``RECOVERY_SPEED_M_PER_S``. Then the ordinary dynamics (eq A.5) and the links' fade-in
@@ -16,6 +16,7 @@ from __future__ import annotations
 from typing import Sequence
 
 from . import defaults as D
+from .min_jerk import min_jerk
 
 __all__ = ["median", "consensus", "blend_duration_s", "Resync"]
 
@@ -74,8 +75,8 @@ class Resync:
             self.active = False
             return True
         u = max(0.0, u)
-        s = u * u * (3.0 - 2.0 * u)
-        ds = 6.0 * u * (1.0 - u) / self.duration_s
+        s, ds_du = min_jerk(u)
+        ds = ds_du / self.duration_s
         x0 = self.start_pos
         for a in range(3):
             out_pos[a] = x0[a] + s * (target[a] - x0[a])

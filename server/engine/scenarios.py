@@ -21,6 +21,7 @@ import bisect
 import math
 from dataclasses import dataclass
 
+from .min_jerk import min_jerk
 from .session import Session
 from .users import Behaviour, HandCommand, Vec3
 
@@ -44,16 +45,6 @@ PUSH_N = 1.0           # a deliberate push (of the order of Fig 7.4's user force
 LIGHT_TOUCH_N = 0.3    # keeps contact without driving the box
 AMPLITUDE_M = 0.015    # push-together: the box travels between ±15 mm
 STANDOFF_M = 0.03      # how far a hand withdraws from the face when it lets go
-
-
-def min_jerk(tau: float) -> tuple[float, float]:
-    """Minimum-jerk blend s(τ) and ds/dτ for τ in [0, 1] (clamped outside)."""
-    if tau <= 0.0:
-        return 0.0, 0.0
-    if tau >= 1.0:
-        return 1.0, 0.0
-    t2 = tau * tau
-    return t2 * tau * (10.0 - 15.0 * tau + 6.0 * t2), 30.0 * t2 * (1.0 - 2.0 * tau + t2)
 
 
 @dataclass(frozen=True)

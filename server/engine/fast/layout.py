@@ -16,6 +16,7 @@ import numpy as np
 
 from .. import defaults as D
 from ..metrics import WORKSPACE_LIMIT_M
+from ..min_jerk import min_jerk_array
 from ..peer import _STALE_RESET_PACKETS
 from ..scenarios import Keyframes, ScriptedBehaviour
 from ..simulator import Simulator
@@ -163,10 +164,7 @@ def _keyframes(kf: Keyframes, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     dv = vs[k] - v_a
     span = ts[k] - t_a
     tau = (ti - t_a) / span
-    tau_c = np.clip(tau, 0.0, 1.0)
-    t2 = tau_c * tau_c
-    s = np.where(tau <= 0.0, 0.0, np.where(tau >= 1.0, 1.0, t2 * tau_c * (10.0 - 15.0 * tau_c + 6.0 * t2)))
-    ds = np.where((tau <= 0.0) | (tau >= 1.0), 0.0, 30.0 * t2 * (1.0 - 2.0 * tau_c + t2))
+    s, ds = min_jerk_array(tau)
     flat = dv == 0.0
     value[inside] = np.where(flat, v_a, v_a + s * dv)
     rate[inside] = np.where(flat, 0.0, ds * dv / span)
