@@ -1,4 +1,28 @@
-"""Typed errors of the engine, in one place (python-control's ``exception.py`` habit)."""
+"""Typed errors, rooted in one place (python-control's ``exception.py`` habit).
+
+Every error cohaptic raises on purpose is a :class:`CohapticError`; catching it catches
+them all, and the ones that are bad values are also ``ValueError``. The tree below lists
+where each lives.
+"""
+
+# CohapticError
+# ├── SessionError (ValueError)          engine.errors: a session field is invalid
+# ├── PacketError (ValueError)           engine.errors: a peer packet does not decode (reason)
+# ├── IpcError (ValueError)              site.ipc: a loop message does not decode
+# ├── SiteRuntimeError                   site.runtime: the loop cannot start / be commanded
+# ├── UnstableChange                     site.session_control: the analysis refuses a change
+# ├── TokenError                         site.tokens: token file missing or unusable
+# ├── TlsError, CertificateError         site.tls, site.certificates
+# ├── AnalysisUnavailable                site.analysis_worker: the worker cannot answer
+# ├── Refusal                            bridge.handshake: a handshake that must not go on
+# ├── BridgeConfigError (ValueError)     bridge.bridge: peers/emulation that cannot work
+# ├── DeviceConfigError (ValueError)     devices.device_config: a bad device file
+# ├── DeviceMessageError (ValueError)    devices.ws_protocol: a bad /ws/device message
+# ├── MissingDeviceSupport (RuntimeError)  devices.adapter: a vendor library is missing
+# ├── DeviceLost (RuntimeError)          devices.adapter: the device stopped answering
+# ├── LinkError                          viewer.remote: the viewer process lost the site
+# ├── ClientError                        client_sim.hand_client: the site refused the client
+# └── BehaviourError (ValueError)        client_sim.behaviours: a bad behaviour script
 
 from __future__ import annotations
 

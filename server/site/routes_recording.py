@@ -14,7 +14,7 @@ import time
 from fastapi import APIRouter, Body, Depends, HTTPException, Request
 
 from .auth import require_token
-from .runtime import RuntimeError_
+from .runtime import SiteRuntimeError
 
 __all__ = ["router"]
 
@@ -36,7 +36,7 @@ def start(request: Request, body: dict | None = Body(default=None)) -> dict:
     path = (ctx.recordings_dir / name).resolve()
     try:
         rt.recording_start(str(path))
-    except RuntimeError_ as exc:
+    except SiteRuntimeError as exc:
         raise HTTPException(409, str(exc)) from None
     return {"recording": True, "path": str(path)}
 
@@ -45,5 +45,5 @@ def start(request: Request, body: dict | None = Body(default=None)) -> dict:
 def stop(request: Request) -> dict:
     try:
         return request.app.state.ctx.runtime.recording_stop()
-    except RuntimeError_ as exc:
+    except SiteRuntimeError as exc:
         raise HTTPException(409, str(exc)) from None

@@ -30,7 +30,7 @@ from ..engine.vec import vec3
 from . import ipc
 from .loop import DEFAULT_SPIN_S, LoopConfig, run_loop
 
-__all__ = ["SiteRuntime", "RuntimeError_", "MAX_RECORDING_S", "MAX_HAND_ABS_M"]
+__all__ = ["SiteRuntime", "SiteRuntimeError", "MAX_RECORDING_S", "MAX_HAND_ABS_M"]
 
 log = logging.getLogger("cohaptic.site")
 
@@ -41,7 +41,7 @@ MAX_RECORDING_S = 600.0        # a recording stops growing after ten minutes
 MAX_HAND_ABS_M = 1.0           # the viewer's hand must stay within a metre of the origin
 
 
-class RuntimeError_(CohapticError):
+class SiteRuntimeError(CohapticError):
     """The loop process could not be started or commanded (message says why)."""
 
 
@@ -52,7 +52,7 @@ class SiteRuntime:
                  realtime: bool = False, spin_s: float = DEFAULT_SPIN_S,
                  trace_capacity: int = 16384, device_config: Any = None) -> None:
         if site_id not in session.site_ids:
-            raise RuntimeError_(f"site {site_id} is not in session {session.name!r} "
+            raise SiteRuntimeError(f"site {site_id} is not in session {session.name!r} "
                                 f"(sites {', '.join(map(str, session.site_ids))})")
         self.session = session
         self.site_id = site_id
@@ -104,9 +104,9 @@ class SiteRuntime:
         try:
             while self._block.read() is None:
                 if not self._process.is_alive():
-                    raise RuntimeError_(f"the loop process exited at start (code {self._process.exitcode})")
+                    raise SiteRuntimeError(f"the loop process exited at start (code {self._process.exitcode})")
                 if time.monotonic() > deadline:
-                    raise RuntimeError_(f"the loop process did not start within {START_TIMEOUT_S:g} s")
+                    raise SiteRuntimeError(f"the loop process did not start within {START_TIMEOUT_S:g} s")
                 await asyncio.sleep(0.01)
         except BaseException:
             await self.stop()           # a failed start frees its shared memory too
@@ -356,12 +356,12 @@ class SiteRuntime:
         Thread-safe (the viewer calls it from its own threads)."""
         with self._rec_lock:
             if self._rec_path is not None:
-                raise RuntimeError_(f"already recording to {self._rec_path}")
+                raise SiteRuntimeError(f"already recording to {self._rec_path}")
             if self._trace is None or self._loop is None:
-                raise RuntimeError_("the site is not running")
+                raise SiteRuntimeError("the site is not running")
             target = Path(path)
             if not target.parent.is_dir():
-                raise RuntimeError_(f"directory {target.parent} does not exist")
+                raise SiteRuntimeError(f"directory {target.parent} does not exist")
             self._rec_path = target
             self._rec_rows = []
             self._rec_lost = 0
@@ -391,7 +391,7 @@ class SiteRuntime:
         """Stop, write the CSV, and say what was written (thread-safe)."""
         with self._rec_lock:
             if self._rec_path is None:
-                raise RuntimeError_("not recording")
+                raise SiteRuntimeError("not recording")
             self._send(ipc.RecordStop(), "command")
             time.sleep(0.003)                   # the loop sees the stop on its next tick
             self._drain_trace()
