@@ -37,9 +37,6 @@ class FaceContact:
     def touching(self) -> bool:
         return self.axis >= 0
 
-    def reset(self) -> None:
-        self.axis, self.side, self._prev_rel = -1, 0.0, None
-
     def update(self, rel: list[float], half: tuple[float, float, float]) -> bool:
         """Detect contact from the point's position relative to the box centre.
 

@@ -237,9 +237,6 @@ class SiteVE:
             raise ValueError(f"horizon_s must be finite and >= 0, got {horizon_s!r}")
         self.horizon_s[peer_id] = horizon_s
 
-    def set_gains(self, peer_id: int, gains: PairGains) -> None:
-        self.gains[peer_id] = gains
-
     def apply_session(self, new: Session) -> None:
         """Swap in a new scheme and gains live, keeping every state (no jolt: the forces
         change, the positions do not). Masses, periods, sites and topology must not

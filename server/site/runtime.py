@@ -72,7 +72,6 @@ class SiteRuntime:
         self._force_handler: Callable[[int, float, tuple[float, float, float]], None] | None = None
         self._last: tuple[SiteSnapshot, dict[str, float]] | None = None
         self._serial_status: tuple[float, dict[str, Any]] | None = None   # (received, status)
-        self._started_wall = 0.0
         self.logs: collections.deque[str] = collections.deque(maxlen=50)
         # recording
         self._rec_path: Path | None = None
@@ -113,7 +112,6 @@ class SiteRuntime:
             raise
         finally:
             loop_end.close()            # the child holds its own copy now
-        self._started_wall = time.monotonic()
         log.info("site %d: loop process %d running (device %s)", self.site_id,
                  self._process.pid, self.device)
 
@@ -347,10 +345,6 @@ class SiteRuntime:
                     log.warning("site %d: %s", self.site_id, text)
 
     # ------------------------------------------------------------------ recording
-    @property
-    def recording_path(self) -> str | None:
-        return str(self._rec_path) if self._rec_path is not None else None
-
     def recording_start(self, path: str) -> None:
         """Record this site's trace (``cohaptic.engine.trace`` format) until stopped.
         Thread-safe (the viewer calls it from its own threads)."""
