@@ -10,36 +10,37 @@
 ARG BASE_IMAGE=python:3.11-slim-bookworm
 FROM ${BASE_IMAGE}
 
+# Every instruction is a layer, and on a copy-on-write-less storage driver (vfs, as in
+# docker/compose-test.sh) each one copies the whole image: so the metadata and the user
+# come first, while the image is small, and only the source follows the dependencies.
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 \
+    COHAPTIC_RUN_AS=cohaptic
+EXPOSE 8000 8080
+ENTRYPOINT ["/opt/cohaptic/docker/netem-entrypoint.sh"]
+CMD ["cohaptic", "--help"]
+WORKDIR /opt/cohaptic
+COPY pyproject.toml ./
+
 # iproute2: tc and ip for the netem entrypoint (setpriv comes with the base's util-linux);
 # skipped when the base already has them. Unpinned on purpose: the base's Debian release
-# fixes the version.
+# fixes the version. The user the sites run as (COHAPTIC_RUN_AS).
 # hadolint ignore=DL3008
 RUN if ! command -v tc >/dev/null || ! command -v ip >/dev/null; then \
       apt-get update \
       && apt-get install -y --no-install-recommends iproute2 \
       && rm -rf /var/lib/apt/lists/*; \
-    fi
-
-ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
-WORKDIR /opt/cohaptic
-
-# Dependencies first, from pyproject.toml alone, so a source edit does not reinstall them.
-COPY pyproject.toml ./
-RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
+    fi \
+ && useradd --create-home --uid 10001 --user-group cohaptic \
+ && python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
  && pip install -r /tmp/requirements.txt \
  && rm /tmp/requirements.txt
 
 # The project from the source tree (.dockerignore keeps out the venv, git and any secret).
-# Editable, so the code finds its static assets beside it as in a checkout.
+# Editable, so the code finds its static assets beside it as in a checkout. The
+# dependencies above come from pyproject.toml alone, so a source edit does not reinstall
+# them. out/ is where a site writes (recordings), the one place the site's user may write.
 COPY . .
-# out/ is where a site writes (recordings), the one place the site's user may write here.
 RUN pip install --no-deps -e . \
  && chmod 755 docker/netem-entrypoint.sh \
- && useradd --create-home --uid 10001 --user-group cohaptic \
  && mkdir -p out \
  && chown cohaptic:cohaptic out
-
-ENV COHAPTIC_RUN_AS=cohaptic
-EXPOSE 8000 8080
-ENTRYPOINT ["/opt/cohaptic/docker/netem-entrypoint.sh"]
-CMD ["cohaptic", "--help"]
