@@ -3,8 +3,9 @@
 ``cohaptic.analysis`` pulls in scipy. Imported in a thread of the site's main process, the
 import held the GIL for 150–450 ms at a time, again and again for seconds (C extension
 initialisation does not yield), and the event loop that carries the peer bridge and the
-API stalled with it. So the analysis lives in one spawned worker process, niced so that
-its import yields the cores to the haptic loops; the main process only pickles a
+API stalled with it. So the analysis lives in one spawned worker process (not niced: at
+load 20 a worker at nice +10 had not finished its import after 30 s; it is a second or
+two of CPU, which the loops, waking every millisecond, preempt anyway); the main process only pickles a
 :class:`Session` to it and waits (in a worker thread, never on the event loop) for the
 spectral radius of the packet-rate closed loop (thesis Ch 6 B, ``is_stable``).
 """
@@ -14,7 +15,6 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import multiprocessing
-import os
 import threading
 import time
 from concurrent.futures.process import BrokenProcessPool
@@ -23,11 +23,10 @@ from typing import Any
 from ..engine.errors import CohapticError, SessionError
 from ..engine.session import Session
 
-__all__ = ["AnalysisWorker", "AnalysisUnavailable", "WORKER_NICE"]
+__all__ = ["AnalysisWorker", "AnalysisUnavailable"]
 
 log = logging.getLogger("cohaptic.site")
 
-WORKER_NICE = 10              # the worker yields the cores to the loops and the bridge
 READY_TIMEOUT_S = 180.0       # the import takes 1-10 s; a change waits at most this long
 CALL_TIMEOUT_S = 60.0         # one stability check (a few ms of linear algebra)
 
@@ -37,13 +36,6 @@ class AnalysisUnavailable(CohapticError):
 
 
 # ---------------------------------------------------------------- in the worker process
-def _init_worker() -> None:
-    try:
-        os.nice(WORKER_NICE)
-    except OSError:
-        pass
-
-
 def _warm_up() -> tuple[bool, float, float, str]:
     """(available, DEFAULT_DELTA, import seconds, why not): import the analysis once."""
     t0 = time.monotonic()
@@ -86,8 +78,7 @@ class AnalysisWorker:
     def _spawn(self) -> None:
         self._ready.clear()
         self._pool = pool = concurrent.futures.ProcessPoolExecutor(
-            max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_worker)
+            max_workers=1, mp_context=multiprocessing.get_context("spawn"))
         pool.submit(_warm_up).add_done_callback(self._on_warm)
 
     def _on_warm(self, fut: concurrent.futures.Future) -> None:

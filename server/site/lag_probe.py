@@ -3,9 +3,11 @@
 The site's main process carries the peer bridge on one asyncio loop; anything that holds
 that loop (or the GIL under it) delays every peer frame by as long. A timer on absolute
 deadlines measures it directly: its lateness is the loop's stall, whatever caused it
-(a long callback, an import holding the GIL, a process starved of CPU). The summary is
-in ``GET /api/metrics`` (``event_loop``): the recent window and the maximum since the
-probe started, which is the start of the site.
+(a long callback, an import holding the GIL, a process starved of CPU). To tell those
+apart, each lag is also charged with the CPU this process used meanwhile (all threads):
+a lag the process spent working (``busy``) is its own, one it spent waiting for a core
+is the machine's. The summary is in ``GET /api/metrics`` (``event_loop``): the recent
+window and the maximum since the probe started, which is the start of the site.
 """
 
 from __future__ import annotations
@@ -35,6 +37,10 @@ class LagProbe:
         self.max_s = 0.0
         self.max_at_s: float | None = None      # seconds after start of the worst lag
         self.stalls = 0
+        self.busy_max_s = 0.0                   # the worst lag this process's own work explains
+        self.busy_max_at_s: float | None = None
+        self.busy_stalls = 0
+        self._cpu = 0.0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._handle: asyncio.TimerHandle | None = None
         self._due = 0.0
@@ -51,6 +57,7 @@ class LagProbe:
         self._loop = loop or asyncio.get_running_loop()
         gc.callbacks.append(self._on_gc)
         self._t0 = self._loop.time()
+        self._cpu = time.process_time()
         self._due = self._t0 + self.interval_s
         self._handle = self._loop.call_at(self._due, self._fire)
 
@@ -76,15 +83,23 @@ class LagProbe:
         loop = self._loop
         assert loop is not None
         now = loop.time()
-        self.record(now - self._due, now - self._t0)
+        cpu = time.process_time()
+        self.record(now - self._due, now - self._t0, cpu - self._cpu)
+        self._cpu = cpu
         self._due += self.interval_s
         if self._due <= now:                 # missed whole periods: start again from now
             self._due = now + self.interval_s
         self._handle = loop.call_at(self._due, self._fire)
 
-    def record(self, lag_s: float, at_s: float) -> None:
-        """One lateness sample (``at_s`` after the start)."""
+    def record(self, lag_s: float, at_s: float, cpu_s: float = 0.0) -> None:
+        """One lateness sample (``at_s`` after the start), with the CPU seconds this
+        process used since the previous one: ``min(lag, cpu)`` of it was its own work."""
         lag_s = max(0.0, lag_s)
+        busy = min(lag_s, max(0.0, cpu_s))
+        if busy > self.busy_max_s:
+            self.busy_max_s, self.busy_max_at_s = busy, at_s
+        if busy > STALL_S:
+            self.busy_stalls += 1
         self.window.append(lag_s)
         self.samples += 1
         if lag_s > self.max_s:
@@ -105,6 +120,8 @@ class LagProbe:
                 "lag_max_ms": w[-1] * 1e3 if n else None,
                 "max_since_start_ms": self.max_s * 1e3,
                 "max_at_s": self.max_at_s, "stalls_over_20ms": self.stalls,
+                "busy_max_ms": self.busy_max_s * 1e3, "busy_max_at_s": self.busy_max_at_s,
+                "busy_stalls_over_20ms": self.busy_stalls,
                 "gc_max_ms": self.gc_max_s * 1e3, "gc_max_generation": self.gc_max_generation,
                 "gc_over_20ms": self.gc_slow,
                 "running_s": (self._loop.time() - self._t0) if self._loop else 0.0,

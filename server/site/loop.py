@@ -4,7 +4,8 @@ Each tick: drain the inbound messages without waiting (:mod:`.ipc`); set the HIP
 (:mod:`.hip_input`: device, browser hand, simulated user or hold) and step the engine once
 with the fixed Tc, whatever the wall-clock jitter (the engine's time is ``tick × Tc``,
 Ch 3.3, Appendix A); emit the packets due and the device force, record a trace row if
-recording, publish the snapshot and timing statistics (:mod:`.shm`). The deadlines and
+recording, and every :data:`PUBLISH_EVERY_TICKS` ticks publish the snapshot and timing
+statistics (:mod:`.shm`). The deadlines and
 statistics are :mod:`.timing`'s. Why a process, and the measured timing: ``docs/site.md``.
 """
 
@@ -39,6 +40,9 @@ _set_timer_slack_ns, _request_fifo = set_timer_slack_ns, request_fifo
 _MAX_MESSAGES_PER_TICK = 256
 _STAT_INDEX = {name: k for k, name in enumerate(ipc.STAT_NAMES)}
 STATUS_EVERY_TICKS = 100    # a serial device's status() goes to the main process at 10 Hz
+PUBLISH_EVERY_TICKS = 4     # the snapshot at 250 Hz, 5x the viewer's 50 Hz: writing it every
+                            # tick was a third of the loop's work, and CPU a loop uses is
+                            # lateness on a contended machine (the scheduler favours the idle)
 
 
 @dataclass(frozen=True)
@@ -282,7 +286,8 @@ class HapticLoop:
             self.counters["resyncs"] = deadlines.resyncs
             self.drain()
             self.tick()
-            self.publish(woke)
+            if deadlines.k % PUBLISH_EVERY_TICKS == 0:
+                self.publish(woke)
             work = clock() - woke
             if self.serial is not None and deadlines.k % STATUS_EVERY_TICKS == 0:
                 self.send_device_status()      # in the slack after the tick, never before it

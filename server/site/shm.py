@@ -1,6 +1,6 @@
 """Shared memory between the haptic loop and its readers: snapshot block and trace ring.
 
-The loop writes the newest :class:`SiteSnapshot` and its timing statistics every tick into
+The loop writes the newest :class:`SiteSnapshot` and its timing statistics every few ticks into
 a float64 block guarded by a seqlock (:class:`SeqlockBlock`); any process can read it with
 :class:`SnapshotReader` without ever making the loop wait. The block's layout is derived
 from the fields of :class:`SiteSnapshot` and :class:`PeerSnapshot`, not written by hand.

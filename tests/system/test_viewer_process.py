@@ -135,24 +135,31 @@ class _ReferenceProbe:
 
 
 def test_no_event_loop_stall_at_start_or_under_live_changes(tmp_path):
-    """Generous: at most 100 ms, or three times this process's own worst lag when the
-    machine is loaded; an analysis import on the main process's GIL stalls it for
-    hundreds of ms, and scipy must not be there at all."""
+    """scipy is never in the main process (an import there held its GIL for 50-650 ms,
+    again and again); from the start on, no lag the main process spent working (its own
+    CPU, :class:`LagProbe`'s ``busy``) over 50 ms; and, generous for a loaded machine,
+    the worst lag of the last 2000 probe samples (10 s, the live changes) under 150 ms or
+    four times this process's worst over its own last 2000 (a lag spent waiting for a
+    core is the machine's, and this process waits too)."""
     with _ReferenceProbe() as reference, \
             site_process(tmp_path, session="two-user-prediction", site=1, device="sim",
                          viewer=True) as site:
         wait_until(lambda: "analysis ready" in site.log(), 120, f"no analysis:\n{site.log()}")
+        wait_until(lambda: site.get("/api/metrics")["event_loop"]["samples"] > 2100, 90,
+                   "the lag probe did not run")                # the start is out of the window
         changes = [("scheme", {"scheme": "ff-predictive"}), ("scheme", {"scheme": "predictive"}),
                    ("gains", {"site": 1, "peer": 2, "copy_stiffness_n_per_m": 5000.0}),   # 409
                    ("gains", {"site": 1, "local_damping_n_s_per_m": 21.0})]
         codes = [site.put(f"/api/session/{what}", body).status_code for what, body in changes]
         assert codes == [200, 200, 409, 200]
         lag = site.get("/api/metrics")["event_loop"]
+        ref_window_ms = max(reference.window) * 1e3
         assert not _maps(site.proc.pid, "/site-packages/scipy/")
-    bound_ms = max(100.0, 3.0 * reference.max_s * 1e3)
-    report = (f"site: worst lag {lag['max_since_start_ms']:.0f} ms at {lag['max_at_s']:.1f} s, "
-              f"{lag['stalls_over_20ms']} over 20 ms; this process: {reference.max_s * 1e3:.0f} ms")
+    bound_ms = max(150.0, 4.0 * ref_window_ms)
+    report = (f"site: last 10 s worst lag {lag['lag_max_ms']:.0f} ms (this process "
+              f"{ref_window_ms:.0f} ms); since start {lag['max_since_start_ms']:.0f} ms at "
+              f"{lag['max_at_s']:.1f} s, of it the process's own work {lag['busy_max_ms']:.0f} ms "
+              f"(this process's worst: {reference.max_s * 1e3:.0f} ms)")
     print(report)
-    assert lag["samples"] > 500
-    assert lag["lag_max_ms"] < bound_ms, report          # the last 10 s: the changes
-    assert lag["max_since_start_ms"] < bound_ms, report  # and the start
+    assert lag["lag_max_ms"] < bound_ms, report
+    assert lag["busy_max_ms"] < 50.0, report
