@@ -25,11 +25,13 @@ if TYPE_CHECKING:
 
 __all__ = ["ClientControls", "LOCKED_TEXT", "UNLOCKED_TEXT"]
 
-LOCKED_TEXT = ("🔒 **Read-only.** Changing the scheme, the gains, the recording or "
-               "dragging the hand needs the **session token** (the `--token-file`'s first "
-               "line, or the token `cohaptic site` printed) or this **viewer's key** (printed "
-               "next to the viewer URL). Enter it here and press **Unlock**.")
-UNLOCKED_TEXT = "🔓 **Unlocked** for this browser tab: the controls below change the session."
+LOCKED_TEXT = ("**Read-only** until unlocked: changing the scheme, the gains or the recording, "
+               "or dragging the hand, needs the **session token** (the first line of the "
+               "site's `--token-file`, or the token `cohaptic site` printed) or this "
+               "**viewer's key** (printed next to the viewer URL). Enter it here and press "
+               "**Unlock**.")
+UNLOCKED_TEXT = ("**Unlocked** for this browser tab: the controls below change the session, "
+                 "and the gizmo at your avatar is your hand.")
 
 
 class ClientControls:

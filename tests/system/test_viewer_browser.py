@@ -3,7 +3,7 @@
 The page must receive the GUI over viser's websocket, draw the 3-D scene (a screenshot
 of the canvas is not blank), show the simulated user's avatar moving (two screenshots
 differ while ``GET /api/state`` reports the HIP moved), and the browser-hand gizmo, when
-dragged, must become this site's hand: the API then reports the browser hand in charge
+dragged (once the tab is unlocked with the session token), must become this site's hand: the API then reports the browser hand in charge
 and a drag of the gizmo moves the HIP by the distance dragged on the screen.
 """
 
@@ -15,12 +15,13 @@ import time
 import numpy as np
 import pytest
 
-from site_helpers import free_port, site_process
+from site_helpers import TOKEN, free_port, site_process
 from viewer_browser import TOP_CAMERA, browser_page, camera_query, image, project
 
 pytestmark = pytest.mark.timeout(240)
 
 WIDTH, HEIGHT = 800, 520
+TOKEN_INPUT = "xpath=//*[text()='Token or key']/ancestor::*[.//input][1]//input"
 SCENE_COLS = slice(0, 440)          # left of the GUI panel
 SCENE_CANVAS_JS = """() => {            // the 3-D canvas: the largest (uPlot draws on canvases too)
     let best = null, area = 0;
@@ -59,6 +60,10 @@ def test_viewer_draws_moves_and_takes_the_browser_hand(tmp_path):
             # the GUI arrives over the websocket
             page.get_by_text("copy position y (mm)").first.wait_for()
             page.get_by_text("Links", exact=True).first.wait_for()
+            # the tab is read-only (no hand gizmo) until unlocked with the session token
+            page.locator(TOKEN_INPUT).first.fill(TOKEN)
+            page.get_by_role("button", name="Unlock").click()
+            page.get_by_text("Unlocked").first.wait_for()
 
         open_viewer()
 

@@ -147,3 +147,54 @@ def test_origin_rule():
     assert origin_allowed("http://proxy.example", "127.0.0.1:8081", ["http://proxy.example"])
     assert viewer_key("abc-token-1") == viewer_key("abc-token-1") != viewer_key("abc-token-2")
     assert "abc-token-1" not in viewer_key("abc-token-1")
+
+
+# --------------------------------------------------------------------------- a real site
+TOKEN_INPUT = "xpath=//*[text()='Token or key']/ancestor::*[.//input][1]//input"
+
+
+def test_a_real_site_refuses_the_measured_attack_and_chromium_shows_how_to_unlock(tmp_path):
+    from site_helpers import TOKEN as SITE_TOKEN
+    from site_helpers import site_process
+    from viewer_browser import browser_page
+
+    viewer_port = _free_port()
+    with site_process(tmp_path, session="two-user-prediction", site=1, device="sim",
+                      viewer=True, extra_args=["--viewer-port", str(viewer_port)]) as site:
+        assert f"viewer key {viewer_key(SITE_TOKEN)}" in site.log()
+
+        def scheme() -> str:
+            return site.get("/api/state")["scheme"]
+
+        async def attack() -> None:
+            async with RawGuiClient(viewer_port) as c:
+                dropdown = await c.element("Scheme", timeout_s=60.0)
+                await c.update(dropdown, value="ff-predictive")
+                await asyncio.sleep(2.0)
+                assert scheme() == "predictive"           # refused: nothing reached the site
+                assert await _until(lambda: c.values[dropdown] == "predictive")
+                await _unlock(c, SITE_TOKEN)
+                assert await _until(lambda: c.props[dropdown]["disabled"] is False)
+                await c.update(dropdown, value="ff-predictive")
+                assert await _until(lambda: scheme() == "ff-predictive", 30.0)
+
+        asyncio.run(attack())
+
+        with browser_page(1000, 800) as page:
+            page.goto(f"http://127.0.0.1:{viewer_port}/")
+            page.get_by_text("Read-only").first.wait_for()
+            page.get_by_text("session token").first.wait_for()   # says how to unlock
+            assert page.get_by_role("button", name="Unlock").is_visible()
+            scheme_select = page.get_by_role("combobox").last
+            assert scheme_select.is_disabled()
+            page.locator(TOKEN_INPUT).first.fill("not-the-token")
+            page.get_by_role("button", name="Unlock").click()
+            page.get_by_text("neither the session token").first.wait_for()
+            assert page.get_by_role("combobox").last.is_disabled()
+            page.locator(TOKEN_INPUT).first.fill(viewer_key(SITE_TOKEN))
+            page.get_by_role("button", name="Unlock").click()
+            page.get_by_text("Unlocked").first.wait_for()
+            deadline = time.monotonic() + 20
+            while page.get_by_role("combobox").last.is_disabled():
+                assert time.monotonic() < deadline, "the scheme selector stayed locked"
+                time.sleep(0.2)
