@@ -1,4 +1,4 @@
-"""Speed of the linear analysis against issue 3's targets, with the optimiser's results.
+"""Speed of the linear analysis against its targets, with the optimiser's results.
 
 Targets: one full evaluation (f1–f3 free and contact plus the spectral radii) ≤ 0.1 s;
 SLSQP on the six two-user gains ≤ 60 s; the global search ≤ 10 min. Also reports, per

@@ -12,7 +12,7 @@ websocket device client streaming samples at 1 kHz, and a client doing
 * the bare reference loop (:mod:`bench.bare_loop`) run beside each configuration, with
   the site's since-start p99 as a ratio to the bare loop's.
 
-Targets (issue 4): p99 <= 0.5 ms and <= 1 % late without --realtime, p99 <= 0.1 ms
+Targets: p99 <= 0.5 ms and <= 1 % late without --realtime, p99 <= 0.1 ms
 with it, <= 30 % of a core per site, device-to-force p99 <= 3 ms.
 
     .venv/bin/python -m bench.bench_loop [--seconds 10] [--api-rps 100] [--session NAME]

@@ -14,7 +14,7 @@ ideals g_ideal = 1/(m_eq s² + bw s + kw), h_ideal = s·g_ideal (eq 4.2, 4.4).
 
 The weights w_i(ω) = l(ω)/|ideal| of eq 4.9 leave l(ω) unspecified and integrate over
 [0, π]; the reading that reproduces Tables 6.3 and 8.3 is a *uniform average over
-Ω ∈ (0, 10] rad/s* (digest §5), which is the default :class:`Band`. Both the band and
+Ω ∈ (0, 10] rad/s* (Ch 4.2), which is the default :class:`Band`. Both the band and
 l(ω) are parameters.
 """
 

@@ -9,7 +9,7 @@ through n-step delay lines of packets (Appendix A.4). The same construction cove
 ``predictive`` (sent copy state predicted n packets ahead, eq 5.5) and ``ff-predictive``
 (feedforward of the local interaction force plus feedback, §5.2.2, eq 5.8).
 
-Everything is in one common world frame (digest §2): Appendix A's mirrored coordinates
+Everything is in one common world frame (Appendix A): Appendix A's mirrored coordinates
 (x_o1 + x_o2) become plain differences (x_o2 − x_o1).
 
 Fast-rate equations of site i at tick t (eq A.5–A.8):
@@ -79,7 +79,7 @@ def environment_impedance(session: Session, environment: str) -> tuple[float, fl
 def predictor_damping(session: Session, environment: str) -> float:
     """Damping b of the predictor's mass-damper model (eq 5.2): bw of the environment.
 
-    This is the reading that reproduces Table 6.3 (digest §3): 1 N·s/m in free motion,
+    This is the reading that reproduces Table 6.3 (eq 5.2): 1 N·s/m in free motion,
     10 N·s/m in contact. The engine's predictor must use the same value.
     """
     return environment_impedance(session, environment)[1]
@@ -262,7 +262,7 @@ def _sent_map(session: Session, block: SiteBlock, peer: int, fx: np.ndarray, fu:
     Prediction (eq 5.5): the copy state is replaced by its prediction n_ij packets ahead
     under a constant net force — the force at the send instant minus its −b·v term,
     which the predictor's mass-damper (damping b = :func:`predictor_damping`) already
-    contains (digest §3). Feedforward (§5.2.2):
+    contains (eq 5.2). Feedforward (§5.2.2):
     f_ff = k_ii(x_h − x_o) + b_ii(v_h − v_o), the local interaction force.
     """
     names = _signals(session, block.site, coupled)

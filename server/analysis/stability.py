@@ -3,7 +3,7 @@
 Why: the thesis requires max|eig(A)| < δ < 1 of the slow-rate closed loop in three
 configurations — all users coupled, only the forcing user coupled, no user coupled
 (copies and copy couplers only) — each in free motion and in contact. δ ≈ 0.99 fits its
-designs (digest §5) and keeps a margin against parameter changes.
+designs (Ch 6 B) and keeps a margin against parameter changes.
 
 In free motion (kw = 0) the whole system can translate rigidly: one eigenvalue sits
 exactly at z = 1 whatever the gains. It is not an instability (nothing grows; the box is
@@ -72,7 +72,7 @@ def is_stable(session: Session, delta: float = DEFAULT_DELTA, *,
     highest id, as Ch 8 forces with user 3) and no user coupled, in free motion and in
     contact. ``include_all_users`` adds every user coupled at once: with pure-mass hands
     the thesis's no-prediction design sits just outside the unit circle there (ρ ≈ 1.002,
-    digest §7) although real hands, which are damped, hold it stably.
+    docs/analysis.md) although real hands, which are damped, hold it stably.
     """
     u = max(session.site_ids) if forcing_site is None else forcing_site
     worst = 0.0

@@ -11,7 +11,7 @@ overtake one another exactly as they do on a jittery network, although the webso
 underneath (TCP) keeps the order it is handed.
 
 Impairments come from the session's link settings (sender → receiver direction) or from
-a named network profile of the thesis's Table 2.1 (digest §8): half the profile's RTT each
+a named network profile of the thesis's Table 2.1: half the profile's RTT each
 way, its jitter RMS as σ, no loss; the packet rate stays the session's (as the docker
 netem profiles do).
 

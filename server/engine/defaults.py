@@ -1,4 +1,4 @@
-"""Defaults in one place: the thesis's constants (Tables 4.1, 6.1, 8.1; digest §1).
+"""Defaults in one place: the thesis's constants (Tables 4.1, 6.1, 8.1).
 
 Every number here is SI. Sessions override them; nothing else should hard-code them.
 """

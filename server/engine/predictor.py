@@ -37,7 +37,7 @@ def predict_axis(x: float, v: float, f: float, *, mass_kg: float, damping_n_s_pe
     """Position and velocity ``horizon_s`` ahead under constant force ``f`` (eq 5.5).
 
     ``f`` is the net force on the copy *without* its own damping term −b·v: the model
-    already contains it (digest §3).
+    already contains it (eq 5.2).
     """
     if horizon_s <= 0.0:
         return x, v

@@ -5,7 +5,7 @@ links (one-way delay, packet period, channel impairments). The same file feeds t
 simulator, the analysis (linear model, optimiser) and the site servers, and its
 fingerprint is what two sites compare in the peer handshake.
 
-Gain naming follows the thesis (Ch 3.3, 8.1, digest §2): at site ``i`` for remote site
+Gain naming follows the thesis (Ch 3.3, 8.1): at site ``i`` for remote site
 ``j``, ``k_ij, b_ij`` couple the *remote user* j's hand to copy i (feedback, eq 5.6) and
 ``ko_ij, bo_ij`` couple copy i to copy j. ``k_ii, b_ii`` are site i's local coupler.
 """

@@ -3,7 +3,7 @@
 The thesis models each user and device as a point mass mh driven by the exogenous force
 f_h (Ch 3.3, Appendix A.1–A.2). A real hand also has impedance: it is pulled toward where
 the person wants it and damps its own motion. With a pure mass, the no-prediction design
-of Table 6.2 is marginally unstable when both users hold the box (digest §7), while real
+of Table 6.2 is marginally unstable when both users hold the box (the linear model finds ρ ≈ 1.002, docs/analysis.md), while real
 hands are not; so the default simulated user has arm stiffness and damping toward an
 intended trajectory (defaults in :mod:`cohaptic.engine.defaults`), and the ``linear`` user
 (``stiffness = damping = 0``) is exactly the thesis's model, for cross-checks.

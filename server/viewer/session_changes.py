@@ -4,7 +4,7 @@ The REST API (``PUT /api/session/…``) and the viewer must refuse the same thin
 the viewer calls the site's :class:`cohaptic.site.session_control.SessionControl`
 (``change_scheme``, ``change_gains``): a bad value is refused naming its field, gains
 the linear model finds unstable (spectral radius ≥ δ of the slow-rate closed loop,
-digest §5) are refused with that radius unless forced, and an accepted session is
+Ch 6 B) are refused with that radius unless forced, and an accepted session is
 applied to this site's loop and broadcast to every peer. Without a ``SessionControl``
 (the offline :class:`~cohaptic.viewer.sim_runtime.SimulatedRuntime`) the same module
 functions ``validate_scheme_change``/``validate_gain_change`` check the change and it is

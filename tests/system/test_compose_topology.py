@@ -31,7 +31,7 @@ SESSION = "three-user"
 API_PORT, VIEWER_PORT = 8000, 8080          # inside each container
 TOKEN_FILE = "/run/secrets/cohaptic_token"
 
-# Thesis Table 2.1 (digest §8): round trip and jitter RMS, seconds.
+# Thesis Table 2.1: round trip and jitter RMS, seconds.
 NETWORK_PROFILES_S = {
     "bristol": (14.3e-3, 0.34e-3),
     "amsterdam": (27.6e-3, 4.54e-3),

@@ -1,6 +1,6 @@
-"""Hostile and unlucky input at a real site's edges, as the user feels it (issue: trust at
-the edges, defects 4-7): a teleporting device, a device flooding samples, integers of
-hundreds of digits, half-open HTTP connections, and oversized bodies sent without a token.
+"""Hostile and unlucky input at a real site's edges, as the user feels it: a teleporting
+device, a device flooding samples, integers of hundreds of digits, half-open HTTP
+connections, and oversized bodies sent without a token.
 
 Each test starts real ``cohaptic site`` processes on free loopback ports and talks to them
 over real sockets. Bounds are generous (the machine is shared) but each one fails on the

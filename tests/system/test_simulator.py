@@ -2,7 +2,7 @@
 
 Stability here is the simulator's verdict (finite, inside the workspace, relative energy
 of the copies not growing), cross-checked where it matters against what the linear model
-says about the same gains (digest §7).
+says about the same gains (docs/analysis.md).
 """
 
 from __future__ import annotations

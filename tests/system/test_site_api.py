@@ -72,7 +72,7 @@ def test_state_has_box_avatars_forces_and_every_peer(site):
 
 
 def test_loop_runs_at_1khz(site):
-    """The issue's requirement: loop rate >= 990 Hz, from the loop's own tick counter."""
+    """The loop keeps its rate: >= 990 Hz, from the loop's own tick counter."""
     a, ta = loop_clock(site)
     time.sleep(2.0)
     b, tb = loop_clock(site)

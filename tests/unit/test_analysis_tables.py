@@ -1,6 +1,6 @@
 """The thesis's published measures, reproduced from its published gains (Tables 6.3, 8.3).
 
-Reading choices (digest §3–§5, docs/reproduction.md): uniform average over Ω ∈ (0, 10]
+Reading choices (eq 5.2, Ch 4.2, docs/reproduction.md): uniform average over Ω ∈ (0, 10]
 rad/s, forcing user only coupled for h and g, no user for d, predictor damping = bw of
 the environment, feedforward of the local interaction force.
 """
@@ -45,7 +45,7 @@ def test_published_designs_meet_the_thesis_stability_constraint(preset):
 
 def test_no_prediction_design_is_just_unstable_with_both_pure_mass_users_coupled():
     r = spectral_radii(load_session("two-user-no-prediction"))
-    assert 1.0 < r["free"]["all_users"] < 1.01       # digest §7: ρ ≈ 1.002
+    assert 1.0 < r["free"]["all_users"] < 1.01       # pure-mass hands, both coupled: ρ ≈ 1.002
     assert r["contact"]["all_users"] < 1.0
 
 

@@ -1,8 +1,8 @@
-"""The engine in its linear configuration against the thesis's linear model (digest §2).
+"""The engine in its linear configuration against the thesis's linear model (Ch 3.3, Appendix A).
 
 With ``grasp`` couplers, pure-mass (linear) users and no force limit, every site's VE is
 the linear multi-rate system of Appendix A. This test writes that system down a second
-time, directly from the digest's equations in a common 1-D frame (array code, no engine
+time, directly from Appendix A's equations in a common 1-D frame (array code, no engine
 import), and steps both tick by tick from rest under a force step on one user's hand.
 They must agree to rounding, for every scheme, 2 and 3 sites.
 """

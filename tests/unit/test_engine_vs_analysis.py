@@ -1,4 +1,4 @@
-"""The engine and the analysis check each other (issue 3): the engine in its linear
+"""The engine and the analysis check each other: the engine in its linear
 configuration (grasp couplers, pure-mass users, no force limit) against the multi-rate
 model's step response, sample by sample at the packet instants, free and in contact."""
 
