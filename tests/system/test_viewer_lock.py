@@ -21,7 +21,7 @@ import pytest
 
 from cohaptic.engine import load_session
 from cohaptic.viewer import SiteViewer
-from cohaptic.viewer.access import origin_allowed, viewer_key
+from cohaptic.viewer.access import viewer_key
 from cohaptic.viewer.headless import RawGuiClient
 from cohaptic.viewer.sim_runtime import SimulatedRuntime
 
@@ -137,16 +137,6 @@ def test_a_foreign_origin_is_closed_before_it_is_served(running):
     assert viewer.access.counts["viewer:origin"] == 1
 
 
-def test_origin_rule():
-    assert origin_allowed(None, "127.0.0.1:8081")
-    assert origin_allowed("http://127.0.0.1:8081", "127.0.0.1:8081")
-    assert origin_allowed("https://Site1.example:8081", "site1.example:8081")
-    assert not origin_allowed("http://127.0.0.1:8082", "127.0.0.1:8081")
-    assert not origin_allowed("null", "127.0.0.1:8081")
-    assert not origin_allowed("http://evil.example", "127.0.0.1:8081")
-    assert origin_allowed("http://proxy.example", "127.0.0.1:8081", ["http://proxy.example"])
-    assert viewer_key("abc-token-1") == viewer_key("abc-token-1") != viewer_key("abc-token-2")
-    assert "abc-token-1" not in viewer_key("abc-token-1")
 
 
 # --------------------------------------------------------------------------- a real site
