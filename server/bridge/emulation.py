@@ -1,27 +1,12 @@
 """In-application link emulation for single-machine runs (``--emulate-links``).
 
-This kernel has no ``netem``, so each site delays, jitters and drops its *outgoing*
-frames itself, per link, before they reach the websocket: the same impairment model as
-the simulator's channel (``cohaptic.engine.channel``, Ch 2 and 9.2): a one-way delay
-``d``, a normal jitter of standard deviation ``σ`` truncated at zero extra delay below
-``−d`` (a frame never leaves before it was sent), Bernoulli or Gilbert–Elliott loss
-(p_enter_bad = loss·r/(1−loss), r = 1/mean burst), and duplicates. Delays are continuous
-here (not rounded to Tc). Since the jitter gives each frame its own due time, frames
-overtake one another exactly as they do on a jittery network, although the websocket
-underneath (TCP) keeps the order it is handed.
-
-Impairments come from the session's link settings (sender → receiver direction) or from
-a named network profile of the thesis's Table 2.1: half the profile's RTT each
-way, its jitter RMS as σ, no loss; the packet rate stays the session's (as the docker
-netem profiles do).
-
-:class:`LinkEmulator` never blocks: :meth:`LinkEmulator.submit` draws the frame's fate and
-schedules its release with ``loop.call_at`` (asyncio's timer heap); the release callback
-hands the frame to the link's send queue. Event-loop timers fire late (uvloop's timers
-have millisecond resolution, and a busy loop adds more), so the emulator learns its own
-mean lateness (EWMA) and schedules that much earlier, at most
-:data:`MAX_TIMER_LEAD_S`: the *mean* release time is then the due time, which is what a
-delay emulator must get right; single frames may leave up to about a millisecond early.
+Where the kernel has no ``netem``, each site delays, jitters, drops and duplicates its
+*outgoing* frames per link: the simulator's channel model (:mod:`cohaptic.engine.channel`,
+Ch 2, 9.2) with continuous delays, from the session's link settings or a named profile of
+the thesis's Table 2.1. :class:`LinkEmulator` never blocks: each frame's fate is drawn at
+:meth:`~LinkEmulator.submit` and its release scheduled on the event loop's timers, led by
+their learnt mean lateness (at most :data:`MAX_TIMER_LEAD_S`) so the mean release time is
+the due time. Details and profiles: ``docs/bridge.md`` (link emulation).
 """
 
 from __future__ import annotations

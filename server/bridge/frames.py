@@ -1,23 +1,12 @@
-"""The peer bridge's binary wire frame: a 32-byte link header + the 180-byte peer packet.
+"""The peer bridge's binary wire frame: a 36-byte link header + the 180-byte peer packet.
 
-The engine's :class:`~cohaptic.engine.packet.PeerPacket` is stamped with the *loop's* clock
-(tick × Tc), which the bridge in the main process cannot read without a round trip
-through the IPC. So the bridge wraps each packet, unchanged, in its own header stamped
-with its own monotonic clock (``time.monotonic``): a per-connection sequence number, the
-sender's epoch (its instance id from the handshake, so a frame is bound to the instance
-that sent it), the send time, and the echo of the newest frame received from the
-destination plus how long it was held. The receiving bridge measures the link from the header alone (RTT by
-timestamp echo, rtt = now − echo_time − echo_hold, like NTP; RFC 3550 jitter from the
-send times; loss and reordering from the sequence numbers) and hands the 180 bytes to
-its loop as they came.
-
-Header (little-endian, 36 bytes): kind u8 (1 = packet), version u8 (2), reserved u16,
-seq u32, epoch u32, send_time_s f64, echo_time_s f64 (< 0: nothing received yet),
-echo_hold_s f64.
-
-Decoding never raises anything but :class:`~cohaptic.engine.errors.PacketError`, whose
-``reason`` (``size``, ``kind``, ``version``, ``non_finite``, ``range``) is what the bridge
-counts rejections by.
+The packet's own stamps are the *loop's* clock (tick × Tc), which the bridge cannot read
+without a round trip through the IPC, so the bridge wraps each packet, unchanged, in a
+header on its own monotonic clock: per-connection sequence number, the sender's epoch,
+the send time, and the echo of the newest frame received from the destination with how
+long it was held (RTT by timestamp echo, like NTP). Layout: ``docs/bridge.md`` (wire
+format). Decoding raises only :class:`~cohaptic.engine.errors.PacketError`, whose
+``reason`` (``size``, ``kind``, ``version``, ``non_finite``, ``range``) counts rejections.
 """
 
 from __future__ import annotations

@@ -1,23 +1,12 @@
 """The peer handshake: who may join a site's mesh, and why a link is refused.
 
-The dialing site (the lower id) opens the websocket and sends ``hello``; the accepting
-site answers ``accept`` or ``refuse`` with a reason, then closes with 1008 (policy
-violation). A link carries packets only between sites that run the same protocol, hold
-the session token, are peers in the session's topology, and agree on the session
-fingerprint: masses, periods, scheme and gains (:meth:`Session.fingerprint`), because
-copies coupled with different gains do not converge to one VE (Ch 3.3).
-
-Messages are JSON text frames::
-
-    {"type": "hello",  "protocol": 1, "site": 1, "session": "<fingerprint>", "token": "…",
-     "name": "three-user", "epoch": 2736712873}
-    {"type": "accept", "protocol": 1, "site": 2, "session": "<fingerprint>", "epoch": 918273}
-    {"type": "refuse", "reason": "fingerprint", "detail": "…"}
-
-The token is compared with :func:`hmac.compare_digest` (constant time), and it is checked
-before anything about the session is revealed. ``epoch`` is the sender's instance id, drawn
-at each start (u32, 0 = not given): a peer that comes back with a new one has restarted, and
-its packets' sequence numbers start again, so the receiver's ordering must too.
+The dialing site (the lower id) sends ``hello``; the accepting site answers ``accept`` or
+``refuse`` with a reason and closes with 1008 (policy violation). A link carries packets
+only between sites that run the same protocol, hold the session token (compared in
+constant time, before anything about the session is revealed), are peers in the
+session's topology, and agree on the session fingerprint (masses, periods, scheme, gains:
+copies coupled with different gains do not converge to one VE, Ch 3.3). ``epoch`` is the
+sender's instance id, new at each start. Messages and order of checks: ``docs/bridge.md``.
 """
 
 from __future__ import annotations

@@ -1,22 +1,11 @@
 """Per-link measurements from the bridge's frame headers (thesis 9.2: time-stamped packets,
 delay estimation), pure: every time is passed in, so the numbers can be checked by hand.
 
-- **RTT** by timestamp echo: ``rtt = now − echo_time − echo_hold`` (both stamps on this
-  site's clock); smoothed like TCP's SRTT (RFC 6298, α = 1/8).
-- **One-way delay** estimate ``RTT/2`` (a symmetric link), through a slower EWMA
-  (α = 1/32): it drives the predictor horizon (eq 5.5), which must not jump.
-- **Interarrival jitter** of RFC 3550 §6.4.1: for consecutive arrivals i−1, i (in arrival
-  order) ``D = (R_i − R_{i−1}) − (S_i − S_{i−1})`` and ``J += (|D| − J)/16``; S is the
-  sender's clock, R ours, so clock offsets cancel.
-- **Loss** from sequence gaps, cumulative as in RFC 3550: ``expected = highest − first + 1``,
-  ``lost = expected − received`` (duplicates not counted as received), as a fraction.
-- **Reordering**: frames that arrive after a higher sequence number did.
-- **Receive rate**: arrivals in the last ``window_s``, divided by ``window_s``.
-- **Median RTT** of the last :data:`RTT_MEDIAN_SAMPLES` samples: robust to the scheduling
-  spikes of a loaded machine, which the EWMA follows for a while.
-
-Sequence numbers are the bridge's per-connection u32 counters; a new connection starts a
-new :class:`LinkStats`, so a restarted peer is not counted as a huge gap.
+RTT by timestamp echo (smoothed like TCP's SRTT, RFC 6298), its median, minimum and low
+percentile over recent samples; the one-way delay estimate RTT/2 through a slower EWMA;
+RFC 3550 interarrival jitter and cumulative loss; reordering, duplicates and the receive
+rate. Sequence numbers are the bridge's per-connection counters, so a new connection
+starts a new :class:`LinkStats`. Formulas: ``docs/bridge.md`` (link measurements).
 """
 
 from __future__ import annotations

@@ -1,29 +1,12 @@
 """``--device sim``: a simulated person at this site, stepped inside the haptic loop.
 
-The engine's :class:`SimulatedHand` (mass mh with arm impedance, eq A.5) follows the
-site's own behaviour of the engine's scenarios (:func:`make_behaviours`), and feels the
-force the site rendered on the previous tick (the one-sample computation delay of
-eq A.6–A.7), exactly as in :class:`cohaptic.engine.simulator.Simulator`.
-
-The scenarios play one after another in a loop. Their phase comes from the wall clock
-(Unix time modulo the cycle), so separate site processes on one machine (or
-NTP-synchronised machines) act out the same scenario at the same moment without talking
-to each other. Two things a simulator run never needs but an endless loop does:
-
-* **Getting there.** Between scenarios the hand must not pass through the box (from the
-  −y face to the top, say). It moves straight out from the box *where the box is now*
-  (the loop passes the mean of this site's copy and the peers' copies, so all sites'
-  users see nearly one box) onto a ring round it, along the ring, and straight in to the
-  next scenario's start, by minimum-jerk segments, pushing nothing on the way. This
-  move takes TRANSITION_S at every site, and each scenario's own clock starts after it
-  (the last TRANSITION_S of its slot are cut), so the users stay in step.
-* **Where it acts.** A scenario is written for the box at its initial position; after
-  push-to-wall the box rests on the wall, out of reach of those paths (no gravity, no
-  pulling in push mode). So each scenario is acted out at the height where the box is
-  when it starts (the same mean of the copies), except push-to-wall, whose target is
-  the wall itself: that one resets the height every cycle, so the scenarios' pushes
-  cannot add up to a drift. Sideways (x) the paths stay world-fixed: with three users
-  the third one's light touch on the −x face would otherwise walk the box away.
+The engine's :class:`SimulatedHand` (mass mh with arm impedance, eq A.5) follows this
+site's behaviour in the engine's scenarios (:func:`make_behaviours`) and feels the force
+rendered on the previous tick (eq A.6–A.7), as in the simulator. The scenarios play in an
+endless cycle whose phase comes from the wall clock, so separate site processes act out
+the same scenario at the same moment without talking. Between scenarios the hand moves
+around the box (minimum-jerk segments over a ring) to the next start, and each scenario
+is acted out where the copies' mean box is: ``docs/site.md`` (the simulated user).
 """
 
 from __future__ import annotations
