@@ -102,10 +102,17 @@ class BareLoop:
         return bare_summary(raw)
 
 
-def _bare_event_loop_main(seconds: float, out: Any) -> None:
+def _bare_event_loop_main(seconds: float, realtime: bool, out: Any) -> None:
     import asyncio
+    import os
 
     from cohaptic.site.lag_probe import LagProbe
+
+    if realtime:                     # as a --realtime-bridge site's main process
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        except OSError:
+            pass
 
     async def go() -> dict[str, Any]:
         probe = LagProbe()
@@ -120,11 +127,12 @@ def _bare_event_loop_main(seconds: float, out: Any) -> None:
 class BareEventLoop:
     """The lag probe on an idle asyncio loop in a spawned process, for ``seconds``."""
 
-    def __init__(self, seconds: float) -> None:
+    def __init__(self, seconds: float, *, realtime: bool = False) -> None:
         self.seconds = seconds
         ctx = multiprocessing.get_context("spawn")
         self._queue = ctx.Queue()
-        self._proc = ctx.Process(target=_bare_event_loop_main, args=(seconds, self._queue),
+        self._proc = ctx.Process(target=_bare_event_loop_main,
+                                 args=(seconds, realtime, self._queue),
                                  name="cohaptic-bare-event-loop", daemon=True)
 
     def start(self) -> "BareEventLoop":

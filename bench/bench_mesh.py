@@ -23,14 +23,16 @@ them for the same seconds. It reports:
   per-direction figure; targets p50 ≤ 0.5 ms, p99 ≤ 3 ms;
 - API latency of the 100 req/s load.
 
-``.venv/bin/python -m bench.bench_mesh [--seconds 20]``; the JSON goes to
-``bench/results/mesh.json``.
+``.venv/bin/python -m bench.bench_mesh [--seconds 20] [--realtime]``; the JSON goes to
+``bench/results/mesh.json`` (``mesh_realtime.json`` with ``--realtime``: every site's loop
+and the bare loop under SCHED_FIFO).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import importlib.util
 import multiprocessing
 import os
@@ -179,7 +181,8 @@ def _roles(metrics: dict[str, Any]) -> dict[int, str]:
     return out
 
 
-async def _run(seconds: float) -> dict[str, Any]:
+async def _run(seconds: float, realtime: bool = False,
+               realtime_bridge: bool = False) -> dict[str, Any]:
     viewer = importlib.util.find_spec("cohaptic.viewer") is not None
     api_base = free_port_block()
     viewer_base = free_port_block() if viewer else None
@@ -187,6 +190,10 @@ async def _run(seconds: float) -> dict[str, Any]:
     token_file = workdir / "token"
     token_file.write_text(TOKEN + "\n")
     sites = site_commands(token_file, api_base, viewer_base)
+    if realtime:                     # every loop, the bare one too, under SCHED_FIFO
+        sites = [dataclasses.replace(s, argv=(*s.argv, "--realtime")) for s in sites]
+    if realtime_bridge:              # every main process (bridge + API) under SCHED_FIFO 10
+        sites = [dataclasses.replace(s, argv=(*s.argv, "--realtime-bridge")) for s in sites]
     sup = ProcessGroupSupervisor()
     procs = [sup.spawn(f"site {s.site_id}", s.argv, workdir / f"site{s.site_id}.log") for s in sites]
     urls = [s.api_url for s in sites]
@@ -197,8 +204,8 @@ async def _run(seconds: float) -> dict[str, Any]:
             start_metrics = [(await client.get(u + "/api/metrics")).json() for u in urls]
             start_loop = [m["loop"] for m in start_metrics]
             roles = [_roles(m) for m in start_metrics]
-            bare = BareLoop(seconds).start()
-            bare_events = BareEventLoop(seconds).start()
+            bare = BareLoop(seconds, realtime=realtime).start()
+            bare_events = BareEventLoop(seconds, realtime=realtime_bridge).start()
             cpu0 = [_cpu_seconds(p.pid, r) for p, r in zip(procs, roles)]
             t0 = time.monotonic()
             stop = asyncio.Event()
@@ -398,14 +405,22 @@ def frame_costs_us(n: int = 20000) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--realtime", action="store_true",
+                    help="sites and bare loop under SCHED_FIFO (report: mesh_realtime.json)")
+    ap.add_argument("--realtime-bridge", action="store_true",
+                    help="the sites' main processes under SCHED_FIFO 10 too (and the bare "
+                         "event loop): the report's name gains _bridge")
     args = ap.parse_args(argv)
     costs = frame_costs_us()
     print(f"bridge CPU per frame: wrap {costs['encode_us']:.1f} us, check + measure "
           f"{costs['receive_us']:.1f} us")
-    results = asyncio.run(_run(args.seconds))
+    results = asyncio.run(_run(args.seconds, args.realtime, args.realtime_bridge))
+    results["realtime_requested"] = args.realtime
+    results["realtime_bridge_requested"] = args.realtime_bridge
     results["frame_costs_us"] = costs
     _print(results)
-    write_report("mesh", results)
+    write_report("mesh" + ("_realtime" if args.realtime else "")
+                 + ("_bridge" if args.realtime_bridge else ""), results)
     return 0
 
 

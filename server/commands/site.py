@@ -59,6 +59,10 @@ def register(subparsers: Any) -> None:
                         f"and jitter (thesis Table 2.1) instead of the session's ({', '.join(LINK_PROFILES)})")
     link_shaping.add_arguments(p)
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO for the haptic loop")
+    p.add_argument("--realtime-bridge", action="store_true",
+                   help="ask for SCHED_FIFO priority 10 (under the loop's 50) for the main "
+                        "process: the peer bridge and the API (the viewer and the analysis "
+                        "worker stay normal)")
     p.add_argument("--viewer-host", default="127.0.0.1", metavar="H")
     p.add_argument("--viewer-port", type=int, default=None, metavar="P", help="default 8080 + site id")
     p.add_argument("--no-viewer", action="store_true", help="do not start the 3-D viewer")
@@ -179,6 +183,8 @@ def _make_viewer(runtime: Any, host: str, port: int, control: Any, token: str,
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # kill -USR1 <pid>: dump stacks
+    if args.realtime_bridge:         # first, so every thread of this process inherits it
+        _request_main_fifo()
     import uvicorn
 
     from ..engine import load_session
@@ -245,6 +251,25 @@ def run(args: argparse.Namespace) -> int:
     server = _server_class()(config)
     server.run()
     return 0
+
+
+MAIN_FIFO_PRIORITY = 10      # under the haptic loop's 50: the loop always wins a core
+
+
+def _request_main_fifo() -> bool:
+    """``--realtime-bridge``: SCHED_FIFO for this process and its threads. On a loaded
+    machine the bridge's frames wait for a core as long as any other task's time slice;
+    measured in ``bench.bench_mesh``, that, not the bridge's own work, sets its added
+    latency. Children reset themselves to the normal policy (the viewer, the analysis
+    worker: :func:`cohaptic.site.timing.normal_scheduling`; the loop asks for its own with
+    ``--realtime``)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(MAIN_FIFO_PRIORITY))
+    except (PermissionError, OSError, AttributeError) as exc:
+        print(f"warning: --realtime-bridge: SCHED_FIFO refused ({exc}); the bridge runs with "
+              "the normal scheduler", file=sys.stderr)
+        return False
+    return True
 
 
 def _server_class() -> Any:

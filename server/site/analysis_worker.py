@@ -22,6 +22,7 @@ from typing import Any
 
 from ..engine.errors import CohapticError, SessionError
 from ..engine.session import Session
+from .timing import normal_scheduling
 
 __all__ = ["AnalysisWorker", "AnalysisUnavailable"]
 
@@ -78,7 +79,8 @@ class AnalysisWorker:
     def _spawn(self) -> None:
         self._ready.clear()
         self._pool = pool = concurrent.futures.ProcessPoolExecutor(
-            max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+            initializer=normal_scheduling)
         pool.submit(_warm_up).add_done_callback(self._on_warm)
 
     def _on_warm(self, fut: concurrent.futures.Future) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import gc
+import os
 import time
 from typing import Any
 
@@ -23,6 +24,15 @@ __all__ = ["LagProbe", "PROBE_INTERVAL_S", "STALL_S"]
 PROBE_INTERVAL_S = 0.005      # one timer every 5 ms (epoll rounds timeouts up to 1 ms)
 WINDOW_SAMPLES = 2000         # the recent window: the last 10 s
 STALL_S = 0.020               # a lag beyond this counts as a stall
+
+
+def _fifo() -> bool:
+    """Whether this thread (the event loop's, where the summary is usually asked from a
+    request's worker thread: it inherits the policy) runs under SCHED_FIFO."""
+    try:
+        return os.sched_getscheduler(0) == os.SCHED_FIFO
+    except (OSError, AttributeError):
+        return False
 
 
 class LagProbe:
@@ -122,6 +132,7 @@ class LagProbe:
                 "max_at_s": self.max_at_s, "stalls_over_20ms": self.stalls,
                 "busy_max_ms": self.busy_max_s * 1e3, "busy_max_at_s": self.busy_max_at_s,
                 "busy_stalls_over_20ms": self.busy_stalls,
+                "sched_fifo": _fifo(),
                 "gc_max_ms": self.gc_max_s * 1e3, "gc_max_generation": self.gc_max_generation,
                 "gc_over_20ms": self.gc_slow,
                 "running_s": (self._loop.time() - self._t0) if self._loop else 0.0,

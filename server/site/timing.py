@@ -20,7 +20,7 @@ from typing import Any, Callable
 import numpy as np
 
 __all__ = ["Deadlines", "LatenessStats", "RESYNC_S", "DEFAULT_SPIN_S", "WINDOW_TICKS", "LATE_S",
-           "set_parent_death_signal", "set_timer_slack_ns", "request_fifo"]
+           "set_parent_death_signal", "set_timer_slack_ns", "request_fifo", "normal_scheduling"]
 
 RESYNC_S = 1.0              # further behind than this: re-base the deadlines
 DEFAULT_SPIN_S = 0.0002     # busy-wait at most the last 200 µs before a deadline
@@ -179,3 +179,14 @@ def request_fifo(log: Callable[[str], None]) -> bool:
         return False
     log("realtime: running under SCHED_FIFO priority 50")
     return True
+
+
+def normal_scheduling() -> None:
+    """In a child of a site whose main process runs under SCHED_FIFO (``--realtime-bridge``):
+    back to the normal policy, so the viewer or the analysis worker never outranks other
+    work (a spawned child inherits its parent's policy). A no-op when already normal."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (PermissionError, OSError, AttributeError):
+        pass

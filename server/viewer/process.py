@@ -308,6 +308,9 @@ def run_viewer(config: ViewerConfig, sock: socket.socket) -> None:
     until the site's main process goes, or on SIGTERM."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)          # the site stops us
     _die_with_parent()
+    from ..site.timing import normal_scheduling
+
+    normal_scheduling()                                    # never SCHED_FIFO like the bridge
     try:
         os.nice(VIEWER_NICE)
     except OSError:

@@ -12,6 +12,7 @@ probe in this test process, under the same machine load).
 from __future__ import annotations
 
 import asyncio
+import os
 import threading
 import time
 from pathlib import Path
@@ -163,3 +164,27 @@ def test_no_event_loop_stall_at_start_or_under_live_changes(tmp_path):
     print(report)
     assert lag["lag_max_ms"] < bound_ms, report
     assert lag["busy_max_ms"] < 50.0, report
+
+
+def test_realtime_bridge_raises_the_main_process_only(tmp_path):
+    """``--realtime-bridge``: the main process (bridge + API) and its threads under
+    SCHED_FIFO, below the loop's priority; the viewer process and the analysis worker
+    back under the normal policy (a spawned child inherits its parent's)."""
+    with site_process(tmp_path, session="two-user-prediction", site=1, device="sim",
+                      viewer=True, extra_args=["--realtime", "--realtime-bridge"]) as site:
+        if "SCHED_FIFO refused" in site.log():
+            pytest.skip("this machine refuses SCHED_FIFO")
+        wait_until(lambda: "analysis ready" in site.log(), 120, f"no analysis:\n{site.log()}")
+        m = site.get("/api/metrics")
+        assert m["event_loop"]["sched_fifo"] is True
+        main = site.proc.pid
+        assert os.sched_getscheduler(main) == os.SCHED_FIFO
+        assert os.sched_getparam(main).sched_priority < os.sched_getparam(
+            m["loop"]["loop_pid"]).sched_priority                 # the loop always wins
+        others = [p.pid for p in psutil.Process(main).children()
+                  if p.pid != m["loop"]["loop_pid"]]
+        assert m["viewer"]["pid"] in others
+        worker = [p for p in others if _maps(p, "/site-packages/scipy/")]
+        assert worker, "no analysis worker"
+        for pid in (m["viewer"]["pid"], *worker):
+            assert os.sched_getscheduler(pid) == os.SCHED_OTHER, pid
