@@ -1,6 +1,7 @@
 """Benchmark of one site's haptic loop in a real ``cohaptic site`` process.
 
-Per configuration (without / with ``--realtime``): a site with ``--device ws``, a
+Per configuration (without / with ``--realtime``, and with ``--realtime
+--realtime-bridge``, the main process too): a site with ``--device ws``, a
 websocket device client streaming samples at 1 kHz, and a client doing
 ``--api-rps`` GETs of ``/api/state`` per second. Reported:
 
@@ -13,7 +14,7 @@ websocket device client streaming samples at 1 kHz, and a client doing
   the site's since-start p99 as a ratio to the bare loop's.
 
 Targets: p99 <= 0.5 ms and <= 1 % late without --realtime, p99 <= 0.1 ms
-with it, <= 30 % of a core per site, device-to-force p99 <= 3 ms.
+with it, <= 30 % of a core per site, device-to-force p99 <= 2 ms.
 
     .venv/bin/python -m bench.bench_loop [--seconds 10] [--api-rps 100] [--session NAME]
 """
@@ -50,7 +51,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start_site(tmp: Path, session: str, realtime: bool, spin_us: float | None,
+def _start_site(tmp: Path, session: str, realtime: bool | str, spin_us: float | None,
                 device: str = "ws") -> tuple[subprocess.Popen, int]:
     port = _free_port()
     tok = tmp / "token"
@@ -59,6 +60,8 @@ def _start_site(tmp: Path, session: str, realtime: bool, spin_us: float | None,
             "--api-port", str(port), "--device", device, "--token-file", str(tok), "--no-viewer"]
     if realtime:
         args.append("--realtime")
+    if realtime == "bridge":         # the main process (device websocket, API) too
+        args.append("--realtime-bridge")
     env = dict(os.environ)
     if spin_us is not None:
         env["COHAPTIC_LOOP_SPIN_US"] = str(spin_us)
@@ -129,7 +132,7 @@ async def _api_load(port: int, rps: float, seconds: float) -> dict[str, Any]:
             "latency_ms": {k: v * 1e3 if k != "n" else v for k, v in percentiles(times).items()}}
 
 
-def run_config(session: str, realtime: bool, seconds: float, api_rps: float,
+def run_config(session: str, realtime: bool | str, seconds: float, api_rps: float,
                spin_us: float | None, loaded: bool = True) -> dict[str, Any]:
     """One site; ``loaded``: a 1 kHz websocket device and ``api_rps`` API GETs/s, else
     the simulated user and no clients (the loop alone)."""
@@ -149,7 +152,7 @@ def run_config(session: str, realtime: bool, seconds: float, api_rps: float,
                 return await asyncio.gather(_device(port, seconds), _api_load(port, api_rps, seconds))
 
             w0 = time.monotonic()
-            bare = BareLoop(seconds, realtime=realtime,
+            bare = BareLoop(seconds, realtime=bool(realtime),
                             spin_s=spin_us * 1e-6 if spin_us is not None else None).start()
             if loaded:
                 lat, api = asyncio.run(both())
@@ -199,6 +202,7 @@ def main(argv: list[str] | None = None) -> None:
     results: dict[str, Any] = {"session": args.session, "seconds": args.seconds,
                                "api_rps": args.api_rps, "cpus": os.cpu_count()}
     for name, rt, loaded in (("normal", False, True), ("realtime", True, True),
+                             ("realtime_bridge", "bridge", True),
                              ("alone", False, False), ("alone_realtime", True, False)):
         r = run_config(args.session, rt, args.seconds, args.api_rps, args.spin_us, loaded)
         results[name] = r
