@@ -1,10 +1,10 @@
 """The fast engine against the reference engine: whole traces, tick by tick, to 1e-9.
 
 Every scheme, scenario and interaction mode, both user models, impaired channels (jitter,
-bursty loss, duplicates), the sync guard tripping, implausible packets refused, eight
-sites; and the cases the fast kernel does not model (re-synchronisation, beyond-thesis
-options) must come back from the reference engine, equal, with a note. Runs are short
-(1.5-3 s simulated) so that the reference side stays within seconds.
+bursty loss, duplicates), the sync guard tripping, implausible packets refused,
+re-synchronisation, eight sites; and what the fast kernel does not model (beyond-thesis
+options, new reference state) must come back from the reference engine, equal, with a
+note. Runs are short (mostly 1.5-3 s simulated) so the reference side stays in seconds.
 """
 
 from __future__ import annotations
@@ -151,14 +151,22 @@ def test_eight_sites_agree():
     assert_same(mesh_session(8), "push-together", 1.5)
 
 
-def test_a_recovery_goes_to_the_reference_engine_with_a_note():
-    # Pure-mass users do not follow the plan: the pushed box leaves the workspace and
-    # the reference re-synchronises it (recovery.py), which the kernel does not model.
-    session = load_session("two-user-no-prediction")
-    sim = reference(session, "single-push", 6.0, users="linear")
+@pytest.mark.parametrize("case", ["pure-mass users push the box out", "delays doubled, lossy"])
+def test_re_synchronisation_agrees(case):
+    # The reference re-synchronises a copy (recovery.py) and stays silent meanwhile, so
+    # the channels are given fewer packets and every later draw moves: the kernel must
+    # follow both. Pure-mass users do not follow the plan and push the box out of the
+    # workspace; at twice the design delays the copies split.
+    if case.startswith("pure"):
+        session, scenario, duration, users, seed = (load_session("two-user-no-prediction"),
+                                                    "single-push", 6.0, "linear", 0)
+    else:
+        session = load_session("three-user").with_rtt(0.352).with_channel(
+            jitter_s=0.01, loss=0.05, loss_model="gilbert")
+        scenario, duration, users, seed = "push-together", 6.0, "impedance", 4
+    sim = reference(session, scenario, duration, seed=seed, users=users)
     assert sum(s.recoveries for s in sim.sites.values()) > 0
-    _, note = assert_same(session, "single-push", 6.0, users="linear", expect_fast=False)
-    assert "re-synchronises" in note and "reference" in note
+    assert_same(session, scenario, duration, seed=seed, users=users)
 
 
 def test_an_option_the_kernel_lacks_falls_back_with_a_note():

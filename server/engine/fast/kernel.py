@@ -2,12 +2,12 @@
 
 A line-by-line port of one :class:`~cohaptic.engine.simulator.Simulator` tick (site.py's
 steps 1–4, peer.py's receiver and sync guard, contact.py's couplers, predictor.py's
-eq 5.5, limits.py's packet ranges, the hands' ZOH of eq A.5) on flat float arrays,
-compiled by numba (no compiler step: numba ships LLVM in its wheel). Every floating-point
-expression keeps the reference's order of operations, so the engines agree to the last
-bit in practice and to 1e-9 by test. Re-synchronisation (recovery.py) is detected, not
-modelled: the kernel stops on the tick it would begin. Packet fates do not depend on the
-state, so :mod:`.layout` draws them beforehand with the reference's own channels.
+eq 5.5, limits.py's packet ranges, recovery.py's re-synchronisation, the hands' ZOH of
+eq A.5) on flat float arrays, compiled by numba (no compiler step: numba ships LLVM in
+its wheel). Every floating-point expression keeps the reference's order of operations,
+so the engines agree to the last bit in practice and to 1e-9 by test. A channel's draws
+do not depend on the state, so :mod:`.layout` draws every transmit's fate beforehand
+with the reference's own channels; the kernel queues the packets in the heap's order.
 """
 
 from __future__ import annotations
@@ -30,16 +30,17 @@ N_LI = 4
 # Global parameters (``glob``).
 G_DT, G_MASS, G_HX, G_HY, G_HZ, G_BOX_B, G_WALL_Y, G_WALL_K, G_WALL_B, G_KFB, G_KFF, \
     G_PUSH, G_PREDICTIVE, G_PLANAR, G_NC, G_RUN_SPEED, G_RUN_RADIUS, G_X0, G_Y0, G_Z0, \
-    G_WORKSPACE, G_VMAX, G_FMAX, G_STALE_RESET, G_SPLIT_AFTER = range(25)
-G_LO, G_HI = 25, 28           # 3 each: the plausible workspace (limits.py)
-N_G = 31
+    G_WORKSPACE, G_VMAX, G_FMAX, G_STALE_RESET, G_SPLIT_AFTER, G_REC_SPEED, G_REC_MIN, \
+    G_REC_FACTOR = range(28)
+G_LO, G_HI = 28, 31           # 3 each: the plausible workspace (limits.py)
+N_G = 34
 # A packet as stored in flight and as held by a receiver.
 P_HIP, P_HIPV, P_COPY, P_COPYV, P_IF, P_UF, P_CONTACT = 0, 3, 6, 9, 12, 15, 18
 N_P = 19
 # Trace columns per site (trace.py's order).
 T_PER_SITE = 11
 
-ABORT_NONE, ABORT_NONFINITE, ABORT_BEYOND, ABORT_RECOVERY = 0, 1, 2, 3
+ABORT_NONE, ABORT_NONFINITE, ABORT_BEYOND = 0, 1, 2
 
 
 @njit(cache=True, error_model="numpy")
@@ -171,6 +172,72 @@ def _implausible(pk, glob):
 
 
 @njit(cache=True, error_model="numpy")
+def _median(values, n):
+    """recovery.median of values[:n] (the mean of the middle two for an even count)."""
+    v = np.sort(values[:n])
+    return v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
+
+
+@njit(cache=True, error_model="numpy")
+def _recovery_target(s, now, has_anchor, anchor, npeer, lk_f, lk_val, link_f, glob, planar,
+                     target, tvel):
+    """SiteVE._recovery_target into target/tvel: the median of the usable peers' copies
+    (recently heard, within reach; plus our own vote when split), else the start."""
+    P = lk_f.shape[1]
+    pts = np.empty((3, P + 1))
+    vel = np.empty((3, P))
+    n = 0
+    r2 = glob[G_RUN_RADIUS] ** 2
+    for p in range(npeer[s]):
+        if not (now - lk_f[s, p, 0] <= link_f[s, p, LF_SILENT]):
+            continue
+        c0, c1, c2 = lk_val[s, p, P_COPY], lk_val[s, p, P_COPY + 1], lk_val[s, p, P_COPY + 2]
+        if not _in_box(c0, c1, c2, glob, False):
+            continue
+        dx, dy, dz = c0 - glob[G_X0], c1 - glob[G_Y0], c2 - glob[G_Z0]
+        if not (dx * dx + dy * dy + dz * dz <= r2):
+            continue
+        for a in range(3):
+            pts[a, n] = lk_val[s, p, P_COPY + a]
+            vel[a, n] = lk_val[s, p, P_COPYV + a]
+        n += 1
+    if n == 0:
+        target[0], target[1], target[2] = glob[G_X0], glob[G_Y0], glob[G_Z0]
+        tvel[0] = tvel[1] = tvel[2] = 0.0
+        return
+    for a in range(3):
+        tvel[a] = _median(vel[a], n)
+    m = n
+    if has_anchor:
+        for a in range(3):
+            pts[a, n] = anchor[s, a]
+        m = n + 1
+    if planar:
+        tvel[2] = 0.0
+    for a in range(3):
+        target[a] = _median(pts[a], m)
+
+
+@njit(cache=True, error_model="numpy")
+def _enqueue(q_tick, q_seq, q_head, q_len, st, C, tick, seq):
+    """Insert (tick, seq) into stream st's circular queue after every entry due no later:
+    the order of the simulator's heap, (arrival, push order)."""
+    i = q_len[st]
+    while i > 0:
+        prev = (q_head[st] + i - 1) % C
+        if q_tick[st, prev] <= tick:
+            break
+        nxt = (q_head[st] + i) % C
+        q_tick[st, nxt] = q_tick[st, prev]
+        q_seq[st, nxt] = q_seq[st, prev]
+        i -= 1
+    at = (q_head[st] + i) % C
+    q_tick[st, at] = tick
+    q_seq[st, at] = seq
+    q_len[st] += 1
+
+
+@njit(cache=True, error_model="numpy")
 def _trip(lk_f, lk_i, s, p, now, hold_s):
     """PeerLink.trip: lk_f[s, p, 3] = hold until, lk_f[s, p, 4] = engaged reference
     (< 0: none), lk_i[s, p, 3] = trips."""
@@ -182,13 +249,13 @@ def _trip(lk_f, lk_i, s, p, now, hold_s):
 
 
 @njit(cache=True, error_model="numpy")
-def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev_seq, ring,
-               seeds, cmd, trace):
+def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_delay, f_dup,
+               in_flight, seeds, cmd, trace):
     """Run ``n_ticks`` control periods; fill ``trace``; return (rows, abort code, site,
-    guard trips per site, packets sent per stream)."""
+    guard trips and re-synchronisations per site, transmits/drops/duplicates per stream)."""
     S = site_f.shape[0]
     P = link_f.shape[1]
-    NS = ev_off.shape[0] - 1
+    NS = f_off.shape[0] - 1
     dt = glob[G_DT]
     mass = glob[G_MASS]
     hx, hy, hz = glob[G_HX], glob[G_HY], glob[G_HZ]
@@ -241,9 +308,28 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
     ct_f = np.zeros((S, P + 1, 4))                   # side, previous relative position
     hub_uf = np.zeros((S, P, 3))
     pk = np.zeros(N_P)
-    ev_ptr = ev_off[:-1].copy()
+    # ---- the channel: packets in flight per stream (ring by seq), and the delivery
+    # queue in the simulator heap's order (arrival tick, then push order)
+    W = in_flight + 1
+    ring = np.zeros((NS, W, N_P))
+    C = 2 * in_flight
+    q_tick = np.zeros((NS, C), dtype=np.int64)
+    q_seq = np.zeros((NS, C), dtype=np.int64)
+    q_head = np.zeros(NS, dtype=np.int64)
+    q_len = np.zeros(NS, dtype=np.int64)
     sent = np.zeros(NS, dtype=np.int64)
-    W = ring.shape[1]
+    dropped = np.zeros(NS, dtype=np.int64)
+    duplicated = np.zeros(NS, dtype=np.int64)
+    # ---- re-synchronisation (recovery.py's Resync) per site
+    rs_active = np.zeros(S, dtype=np.bool_)
+    rs_start = np.zeros((S, 3))
+    rs_t0 = np.zeros(S)
+    rs_dur = np.zeros(S)
+    rs_anchor = np.zeros((S, 3))
+    rs_has_anchor = np.zeros(S, dtype=np.bool_)
+    rs_count = np.zeros(S, dtype=np.int64)
+    target = np.zeros(3)
+    tvel = np.zeros(3)
     for s in range(S):
         ct_i[s, P, 0] = -1
         for p in range(npeer[s]):
@@ -266,11 +352,10 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
         for r in range(S):
             for q in range(npeer[r]):
                 st = link_i[r, q, LI_IN_STREAM]
-                e = ev_ptr[st]
-                end = ev_off[st + 1]
-                while e < end and ev_tick[e] <= k:
-                    seq = ev_seq[e]
-                    e += 1
+                while q_len[st] > 0 and q_tick[st, q_head[st]] <= k:
+                    seq = q_seq[st, q_head[st]]
+                    q_head[st] = (q_head[st] + 1) % C
+                    q_len[st] -= 1
                     slot = seq % W
                     if _implausible(ring[st, slot], glob):
                         continue                        # SiteVE.receive: out of range
@@ -286,7 +371,6 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
                         lk_pkt[r, q, c] = ring[st, slot, c]
                     for c in range(18):
                         lk_val[r, q, c] = ring[st, slot, c]
-                ev_ptr[st] = e
         # 2-4. every site steps
         for s in range(S):
             has_box = site_f[s, SF_HAS_BOX] != 0.0
@@ -323,11 +407,13 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
             lf0, lf1, lf2 = 0.0, 0.0, 0.0
             nf0 = nf1 = nf2 = 0.0
             if has_box:
-                # ---- _watch_recovery: the kernel does not re-synchronise; it stops so
-                # that the run goes to the reference engine (fast/run.py)
-                begin = False
-                if not _in_box(bp0, bp1, bp2, glob, False):
-                    begin = True
+                # ---- _watch_recovery: left the workspace, or out of reach / split from
+                # every live peer for SPLIT_AFTER_S (checked every 8 ticks)
+                begin = outside = far = False
+                if rs_active[s]:
+                    pass
+                elif not _in_box(bp0, bp1, bp2, glob, False):
+                    begin = outside = True
                 elif k % 8 == 0:
                     dx, dy, dz = bp0 - x00, bp1 - x01, bp2 - x02
                     far = dx * dx + dy * dy + dz * dz > run_radius2
@@ -358,9 +444,27 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
                             away_since[s] = now
                         if not (now - away_since[s] < split_after):
                             begin = True
-                if begin:
-                    abort, abort_site = ABORT_RECOVERY, s
-                    break
+                if begin:                               # Resync.begin
+                    away_since[s] = -1.0
+                    for a in range(3):                  # clamp_into the workspace
+                        c, lo, hi = box_p[s, a], glob[G_LO + a], glob[G_HI + a]
+                        rs_start[s, a] = 0.5 * (lo + hi) if not math.isfinite(c) else min(hi, max(lo, c))
+                    rs_has_anchor[s] = not (outside or far)     # split: our copy votes too
+                    for a in range(3):
+                        rs_anchor[s, a] = rs_start[s, a]
+                    _recovery_target(s, now, rs_has_anchor[s], rs_anchor, npeer, lk_f, lk_val,
+                                     link_f, glob, planar, target, tvel)
+                    rs_active[s] = True
+                    rs_t0[s] = now
+                    d = (0.0 + (target[0] - rs_start[s, 0]) ** 2 + (target[1] - rs_start[s, 1]) ** 2
+                         + (target[2] - rs_start[s, 2]) ** 2) ** 0.5
+                    rs_dur[s] = max(glob[G_REC_MIN], glob[G_REC_FACTOR] * d / glob[G_REC_SPEED])
+                    rs_count[s] += 1
+                    for a in range(3):
+                        box_p[s, a] = rs_start[s, a]
+                        box_v[s, a] = 0.0
+                    bp0, bp1, bp2 = box_p[s, 0], box_p[s, 1], box_p[s, 2]
+                    bv0 = bv1 = bv2 = 0.0
                 # ---- _box_forces: the local user
                 if push:
                     onset, vc, lf0, lf1, lf2 = _face_force(
@@ -463,9 +567,9 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
                 lf2 = -lk_val[s, 0, P_UF + 2] * w
                 contact[s] = lk_pkt[s, 0, P_CONTACT] != 0.0
             lf[s, 0], lf[s, 1], lf[s, 2] = lf0, lf1, lf2
-            # ---- packets due at k (make_packet)
+            # ---- packets due at k (make_packet); none while re-synchronising
             for p in range(npeer[s]):
-                if k % link_i[s, p, LI_PERIOD_TICKS]:
+                if k % link_i[s, p, LI_PERIOD_TICKS] or (has_box and rs_active[s]):
                     continue
                 pk[P_HIP], pk[P_HIP + 1], pk[P_HIP + 2] = hp0, hp1, hp2
                 pk[P_HIPV], pk[P_HIPV + 1], pk[P_HIPV + 2] = hv0, hv1, hv2
@@ -484,8 +588,46 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
                 slot = seq_out[s, p] % W
                 for c in range(N_P):
                     ring[st, slot, c] = pk[c]
+                m = sent[st]                            # Channel.transmit
                 sent[st] += 1
-            if has_box:
+                if m >= f_off[st + 1] - f_off[st]:
+                    continue                            # past the drawn fates (cannot happen)
+                fate = f_off[st] + m
+                if f_drop[fate]:
+                    dropped[st] += 1
+                    continue
+                arrival = k + f_delay[fate]
+                _enqueue(q_tick, q_seq, q_head, q_len, st, C, arrival, seq_out[s, p])
+                if f_dup[fate]:
+                    duplicated[st] += 1
+                    _enqueue(q_tick, q_seq, q_head, q_len, st, C, arrival + 1, seq_out[s, p])
+            if has_box and rs_active[s]:
+                # ---- _resync_step: along the minimum-jerk path to the moving consensus
+                _recovery_target(s, now, rs_has_anchor[s], rs_anchor, npeer, lk_f, lk_val,
+                                 link_f, glob, planar, target, tvel)
+                u = (now + dt - rs_t0[s]) / rs_dur[s]
+                if u >= 1.0:
+                    for a in range(3):
+                        box_p[s, a] = target[a]
+                        box_v[s, a] = tvel[a]
+                    rs_active[s] = False
+                else:
+                    u = max(0.0, u)
+                    sj, dsj = 0.0, 0.0                  # min_jerk(u)
+                    if u >= 1.0:
+                        sj = 1.0
+                    elif u > 0.0:
+                        t2 = u * u
+                        sj = t2 * u * (10.0 - 15.0 * u + 6.0 * t2)
+                        dsj = 30.0 * t2 * (1.0 - 2.0 * u + t2)
+                    ds = dsj / rs_dur[s]
+                    for a in range(3):
+                        x0a = rs_start[s, a]
+                        box_p[s, a] = x0a + sj * (target[a] - x0a)
+                        box_v[s, a] = ds * (target[a] - x0a) + sj * tvel[a]
+                if planar:
+                    box_v[s, 2] = 0.0
+            elif has_box:
                 # ---- _integrate_box (zoh_step)
                 box_p[s, 0] = bp0 + (dt * bv0 + zh * nf0)
                 box_p[s, 1] = bp1 + (dt * bv1 + zh * nf1)
@@ -525,8 +667,6 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
                 u1 *= sc
                 u2 *= sc
             uf[s, 0], uf[s, 1], uf[s, 2] = u0, u1, u2
-        if abort == ABORT_RECOVERY:
-            break
         # the hands: one period under the previous tick's command and device force
         for s in range(S):
             mh, ka, ba = site_f[s, SF_HAND_MASS], site_f[s, SF_ARM_K], site_f[s, SF_ARM_B]
@@ -578,4 +718,4 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, ev_off, ev_tick, ev
     for s in range(S):
         for p in range(npeer[s]):
             trips[s] += lk_i[s, p, 3]
-    return rows, abort, abort_site, trips, sent
+    return rows, abort, abort_site, trips, rs_count, sent, dropped, duplicated

@@ -4,8 +4,8 @@ Everything is read from a freshly built reference :class:`Simulator` (its sites,
 hands and channels), so both engines start from one object graph and one Session. What
 does not depend on the state is computed here, once, in order: the simulated people's
 commands (scenarios.py's minimum-jerk keyframes, vectorised over ticks with numpy in the
-reference's operation order) and every packet's fate (the reference's own seeded
-:class:`Channel` objects, called in send order: loss, jitter, duplicates; thesis 9.2).
+reference's operation order) and every transmit's fate (the reference's own seeded
+:class:`Channel` objects, called in transmit order: loss, jitter, duplicates; thesis 9.2).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from .. import defaults as D
 from ..metrics import WORKSPACE_LIMIT_M
 from ..min_jerk import min_jerk_array
 from ..peer import _STALE_RESET_PACKETS
+from ..recovery import blend_duration_s
 from ..scenarios import Keyframes, ScriptedBehaviour
 from ..simulator import Simulator
 from . import kernel as K
@@ -40,15 +41,13 @@ class Params:
 
 @dataclass
 class Schedule:
-    """Every packet's deliveries, per stream, in the reference heap's order."""
+    """Per stream, the fate of its m-th transmit (offsets into the flat arrays)."""
 
-    ev_off: np.ndarray
-    ev_tick: np.ndarray
-    ev_seq: np.ndarray
-    ring_slots: int
-    send_ticks: list[np.ndarray]        # per stream
-    dropped: list[np.ndarray]           # per stream, per send: bool
-    duplicated: list[np.ndarray]
+    offsets: np.ndarray
+    dropped: np.ndarray
+    delay_ticks: np.ndarray
+    duplicated: np.ndarray
+    in_flight: int                      # most packets of one stream in flight at once
 
 
 def params_of(sim: Simulator) -> Params:
@@ -90,6 +89,10 @@ def params_of(sim: Simulator) -> Params:
     g[K.G_HI:K.G_HI + 3] = lim.workspace_max_m
     g[K.G_STALE_RESET] = _STALE_RESET_PACKETS
     g[K.G_SPLIT_AFTER] = D.SPLIT_AFTER_S
+    g[K.G_REC_SPEED] = D.RECOVERY_SPEED_M_PER_S
+    g[K.G_REC_MIN] = D.RECOVERY_MIN_S
+    # blend_duration_s(d) = max(min_s, factor * d / speed): its factor, read off it
+    g[K.G_REC_FACTOR] = blend_duration_s(1.0, max_speed_m_per_s=1.0, min_s=0.0)
     site_f = np.zeros((S, K.N_SF))
     npeer = np.zeros(S, dtype=np.int64)
     link_f = np.zeros((S, P, K.N_LF))
@@ -211,51 +214,46 @@ def commands_of(sim: Simulator, n_ticks: int) -> np.ndarray:
 
 
 def schedule_of(sim: Simulator, params: Params, n_ticks: int) -> Schedule:
-    """Every packet's arrival ticks, drawn by the reference's channels in send order."""
+    """Every transmit's fate, drawn by the reference's channels in transmit order.
+
+    A channel's draws depend only on how many packets it has been given, not on when
+    (channel.py), so the m-th transmit's fate is known before the run even when a site
+    stays silent for a while (re-synchronisation): it is lost, or it arrives
+    ``delay[m]`` ticks after it is sent, and maybe once more a tick later.
+    """
     P = params.link_f.shape[1]
-    ticks_all, seqs_all, offs = [], [], [0]
-    send_ticks, dropped, duplicated = [], [], []
-    ring = 2
+    offs, drops, delays, dups = [0], [], [], []
+    max_delay = 1
     for st, (i, j) in enumerate(params.streams):
         if i < 0:
-            empty = np.zeros(0, dtype=np.int64)
-            ticks_all.append(empty), seqs_all.append(empty), offs.append(offs[-1])
-            send_ticks.append(empty), dropped.append(np.zeros(0, bool)), duplicated.append(np.zeros(0, bool))
+            offs.append(offs[-1])
             continue
         period = int(params.link_i[st // P, st % P, K.LI_PERIOD_TICKS])
-        sends = np.arange(0, n_ticks, period, dtype=np.int64)
-        seq = np.arange(1, len(sends) + 1, dtype=np.int64)
+        m_max = len(range(0, n_ticks, period))         # at most one transmit per period
         ch = sim.channels[(i, j)]
         cfg = ch.config
         if cfg.jitter_s <= 0.0 and cfg.loss <= 0.0 and cfg.duplicate <= 0.0:
-            arr, aseq = sends + max(1, ch.base_ticks), seq       # no draw at all
-            drop = dup = np.zeros(len(sends), bool)
+            drop = np.zeros(m_max, bool)                 # no draw at all
+            delay = np.full(m_max, max(1, ch.base_ticks), dtype=np.int64)
+            dup = np.zeros(m_max, bool)
         else:
-            arr_l, seq_l = [], []
-            drop = np.zeros(len(sends), bool)
-            dup = np.zeros(len(sends), bool)
+            drop = np.zeros(m_max, bool)
+            delay = np.zeros(m_max, dtype=np.int64)
+            dup = np.zeros(m_max, bool)
             transmit = ch.transmit
-            for m, k in enumerate(sends.tolist()):
-                got = transmit(k)
+            for m in range(m_max):
+                got = transmit(0)                        # arrival ticks after a send at 0
                 if not got:
                     drop[m] = True
-                elif len(got) == 2:
-                    dup[m] = True
-                for a in got:
-                    arr_l.append(a)
-                    seq_l.append(m + 1)
-            arr = np.asarray(arr_l, dtype=np.int64)
-            aseq = np.asarray(seq_l, dtype=np.int64)
-            order = np.lexsort((np.arange(len(arr)), arr))     # (arrival, push order)
-            arr, aseq = arr[order], aseq[order]
-        keep = arr < n_ticks
-        arr, aseq = arr[keep], aseq[keep]
-        if len(arr):                       # packets sent before the read that still fly
-            written = -(-arr // period)    # sends at ticks < arrival: ceil(arrival / period)
-            ring = max(ring, int((written - aseq).max()) + 2)
-        ticks_all.append(arr), seqs_all.append(aseq), offs.append(offs[-1] + len(arr))
-        send_ticks.append(sends), dropped.append(drop), duplicated.append(dup)
-    return Schedule(np.asarray(offs, dtype=np.int64),
-                    np.concatenate(ticks_all).astype(np.int64),
-                    np.concatenate(seqs_all).astype(np.int64), ring,
-                    send_ticks, dropped, duplicated)
+                else:
+                    delay[m] = got[0]
+                    dup[m] = len(got) == 2
+        if m_max:
+            max_delay = max(max_delay, int(delay.max()) + 1)
+        offs.append(offs[-1] + m_max)
+        drops.append(drop), delays.append(delay), dups.append(dup)
+    cat = (lambda parts, dt: np.concatenate(parts).astype(dt) if parts else np.zeros(0, dt))
+    min_period = int(params.link_i[..., K.LI_PERIOD_TICKS][params.link_i[..., K.LI_PERIOD_TICKS] > 0].min())
+    in_flight = max_delay // min_period + 3              # sends within one longest delay
+    return Schedule(np.asarray(offs, dtype=np.int64), cat(drops, np.bool_),
+                    cat(delays, np.int64), cat(dups, np.bool_), in_flight)

@@ -46,10 +46,10 @@ def warm_up() -> float:
     t0 = time.perf_counter()
     from . import kernel as K
 
-    f, i = np.zeros, np.int64
+    f, i, b = np.zeros, np.int64, np.bool_
     K.run_kernel(0, f(K.N_G), f((1, K.N_SF)), f(1, dtype=i), f((1, 1, K.N_LF)),
-                 f((1, 1, K.N_LI), dtype=i), f(2, dtype=i), f(0, dtype=i), f(0, dtype=i),
-                 f((1, 2, K.N_P)), f((1, K.N_P)), f((1, 1, 9)), f((0, 1 + K.T_PER_SITE)))
+                 f((1, 1, K.N_LI), dtype=i), f(2, dtype=i), f(0, dtype=b), f(0, dtype=i),
+                 f(0, dtype=b), 2, f((1, K.N_P)), f((1, 1, 9)), f((0, 1 + K.T_PER_SITE)))
     return time.perf_counter() - t0
 
 
@@ -71,9 +71,8 @@ class _Prepared:
         self.cmd = commands_of(sim, n_ticks)
 
 
-def _run_prepared(prep: _Prepared, sim: Simulator, scenario: str,
-                  seed: int) -> tuple[SimulationResult | None, str]:
-    """One seed on the kernel; (None, why) when the reference must run it instead."""
+def _run_prepared(prep: _Prepared, sim: Simulator, scenario: str, seed: int) -> SimulationResult:
+    """One seed on the kernel."""
     from . import kernel as K
     from .layout import schedule_of
 
@@ -81,14 +80,10 @@ def _run_prepared(prep: _Prepared, sim: Simulator, scenario: str,
     sched = schedule_of(sim, p, n)
     S = p.site_f.shape[0]
     trace = np.zeros((n, 1 + K.T_PER_SITE * S))
-    ring = np.zeros((p.link_f.shape[1] * S, sched.ring_slots, K.N_P))
-    rows, abort, abort_site, trips, _ = K.run_kernel(
-        n, p.glob, p.site_f, p.npeer, p.link_f, p.link_i, sched.ev_off, sched.ev_tick,
-        sched.ev_seq, ring, p.seeds, prep.cmd, trace)
+    rows, abort, abort_site, trips, _, sent, dropped, duplicated = K.run_kernel(
+        n, p.glob, p.site_f, p.npeer, p.link_f, p.link_i, sched.offsets, sched.dropped,
+        sched.delay_ticks, sched.duplicated, sched.in_flight, p.seeds, prep.cmd, trace)
     ids = list(session.site_ids)
-    if abort == K.ABORT_RECOVERY:
-        return None, (f"site {ids[abort_site]} re-synchronises its copy at t = {rows * sim.dt:.3f} s "
-                      "(recovery is not in the fast engine)")
     aborted = ""
     if abort == K.ABORT_NONFINITE:
         aborted = f"site {ids[abort_site]}: non-finite state"
@@ -101,17 +96,12 @@ def _run_prepared(prep: _Prepared, sim: Simulator, scenario: str,
                               [rec.positions("force", i) for i in ids],
                               mass_kg=session.box.mass_kg, dt_s=session.control_period_s,
                               aborted=aborted, guard_trips=sum(trips_by_site.values()))
-    stats = {}
-    for st, (i, j) in enumerate(p.streams):
-        if i < 0:
-            continue
-        done = sched.send_ticks[st] < rows           # sends of the ticks that ran
-        stats[f"{i}->{j}"] = {"sent": int(done.sum()),
-                              "dropped": int(sched.dropped[st][done].sum()),
-                              "duplicated": int(sched.duplicated[st][done].sum())}
+    stats = {f"{i}->{j}": {"sent": int(sent[st]), "dropped": int(dropped[st]),
+                           "duplicated": int(duplicated[st])}
+             for st, (i, j) in enumerate(p.streams) if i >= 0}
     ordered = {f"{i}->{j}": stats[f"{i}->{j}"] for (i, j) in sim.channels}
     return SimulationResult(session, scenario, seed, rec, metrics, rows * sim.dt, 0.0,
-                            ordered, trips_by_site), ""
+                            ordered, trips_by_site)
 
 
 def _check(session: Session, scenario: str, user_model: str) -> None:
@@ -140,19 +130,11 @@ def run_batch(session: Session, scenario: str, *, seeds: Sequence[int], engine: 
                                        user_model=user_model) for s in seeds], note
     n = int(round(duration / first.dt))
     prep = _Prepared(first, n)
-    out, notes = [], []
+    out = []
     for r, s in enumerate(seeds):
         sim = first if r == 0 else _reference_sim(session, scenario, s, user_model)
-        result, why = _run_prepared(prep, sim, scenario, s)
-        if result is None:                  # something the kernel does not model acted
-            notes.append(f"seed {s}: {why}")
-            result = reference_run_scenario(session, scenario, duration_s=duration_s, seed=s,
-                                            user_model=user_model)
-        out.append(result)
-    note = ""
-    if notes:
-        note = f"{len(notes)} of {len(seeds)} runs on the reference engine ({notes[0]})"
-    return out, note
+        out.append(_run_prepared(prep, sim, scenario, s))
+    return out, ""
 
 
 def run_scenario(session: Session, scenario: str, *, engine: str = "fast",

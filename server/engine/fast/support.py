@@ -44,7 +44,7 @@ _KNOWN_STATE = {
                "user_force", "wall", "wall_contact", "wall_force",
                "_pf", "_cf",                   # the passivity backstop's scratch vectors
                "limits", "range_rejections",   # packet range checks: in the kernel
-               "resync", "_away_since_s"},     # recovery: detected, run on the reference
+               "resync", "_away_since_s"},     # re-synchronisation: in the kernel
     "PeerLink": {"remote_id", "packet_period_s", "max_extrapolation_s", "silent_after_s",
                  "fade_s", "packet", "arrival_s", "ramp", "weight", "hip_pos", "hip_vel",
                  "copy_pos", "copy_vel", "interaction_force", "user_force", "received",
