@@ -1,21 +1,11 @@
 """Transparency measures from frequency responses of the linear model (Ch 4.1–4.2, 8.2).
 
-Why: the thesis turns "does it feel right and do the copies agree" into three numbers:
-
-- f1 (eq 4.6, 8.1): admittance error, mean of |h_u − h_ideal| / |h_ideal|;
-- f2 (eq 4.7, 8.2): copy discrepancy under the user's force, mean over j ≠ u of
-  |g_u − g_j| / |g_ideal|;
-- f3 (eq 4.8, 8.3): copy discrepancy under a disturbance on copy u, mean over j ≠ u of
-  |d_u − d_j| / |g_ideal|;
-
-with h_u = v_hu/f_hu and g_i = x_oi/f_hu computed with only the forcing user coupled
-(m_eq = m_h + m_o), d_i = x_oi/f_dist with no user coupled (Fig 4.4), and the continuous
-ideals g_ideal = 1/(m_eq s² + bw s + kw), h_ideal = s·g_ideal (eq 4.2, 4.4).
-
-The weights w_i(ω) = l(ω)/|ideal| of eq 4.9 leave l(ω) unspecified and integrate over
-[0, π]; the reading that reproduces Tables 6.3 and 8.3 is a *uniform average over
-Ω ∈ (0, 10] rad/s* (Ch 4.2), which is the default :class:`Band`. Both the band and
-l(ω) are parameters.
+The thesis turns "does it feel right and do the copies agree" into three numbers: f1
+(eq 4.6, 8.1), the admittance error the forcing user feels; f2 (eq 4.7, 8.2), the copy
+discrepancy under the user's force; f3 (eq 4.8, 8.3), the copy discrepancy under a
+disturbance on one copy, each relative to the continuous ideal (eq 4.2, 4.4) and averaged
+over a frequency band (:class:`Band`; by default uniform over Ω ∈ (0, 10] rad/s, the
+reading that reproduces Tables 6.3 and 8.3). Definitions: ``docs/analysis.md``.
 """
 
 from __future__ import annotations

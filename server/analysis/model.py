@@ -1,31 +1,12 @@
 """The multi-rate linear model of a whole distributed session, at the packet rate.
 
-Why: the thesis chooses coupling gains from a linear model of every site at once (Ch 3.3,
+The thesis chooses coupling gains from a linear model of every site at once (Ch 3.3,
 Appendix A). Each site's fast subsystem (hand, one-sample computation delay, local copy)
-runs at the control period Tc; it is downsampled to the packet period Tt = N·Tc (eq 3.2,
-A.9) with the remote data held constant over each packet period; the sites are then joined
-through n-step delay lines of packets (Appendix A.4). The same construction covers N sites,
-``full`` and ``star`` topologies, and the schemes ``distributed`` (feedback, eq 5.6),
-``predictive`` (sent copy state predicted n packets ahead, eq 5.5) and ``ff-predictive``
-(feedforward of the local interaction force plus feedback, §5.2.2, eq 5.8).
-
-Everything is in one common world frame (Appendix A): Appendix A's mirrored coordinates
-(x_o1 + x_o2) become plain differences (x_o2 − x_o1).
-
-Fast-rate equations of site i at tick t (eq A.5–A.8):
-
-- hand (eq A.5–A.7): ``x_h += Tc·v_h + Tc²/(2 m_h)·f_d``, ``v_h += Tc/m_h·f_d`` and
-  ``f_d ← f_h + k_ii(x_o − x_h) + b_ii(v_o − v_h)``: the hand feels the force computed one
-  tick earlier (the computation delay, state ``f_d``);
-- copy (eq A.8, 5.6–5.8): ``f_o = k_ii(x_h − x_o) + b_ii(v_h − v_o)
-  + Σ_j kfb·[k_ij(x̄_hj − x_o) + b_ij(v̄_hj − v_o)] + Σ_j kff·f̄_ff,j
-  + Σ_j [ko_ij(x̄_oj − x_o) + bo_ij(v̄_oj − v_o)] − kw·x_o − bw·v_o + f_dist``
-  and the copy is integrated by ZOH without delay.
-
-A user whose couplings are switched off (``coupled`` excludes them) has no hand in the
-model at all: a free hand is a decoupled double integrator whose z = 1 Jordan block says
-nothing about the coupled system, and leaving it out keeps the spectral radius meaningful
-for the "forcing user only" and "no user" configurations of Ch 6 B.
+runs at Tc and is downsampled to the packet period Tt = N·Tc (eq 3.2, A.9) with remote
+data held over each packet period; the sites are joined through n-step delay lines of
+packets (Appendix A.4). It covers N sites, ``full`` and ``star`` topologies and the
+schemes ``distributed`` (eq 5.6), ``predictive`` (eq 5.5) and ``ff-predictive`` (eq 5.8).
+The fast-rate equations and the choices behind them: ``docs/analysis.md``.
 """
 
 from __future__ import annotations

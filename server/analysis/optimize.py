@@ -1,21 +1,11 @@
 """Choosing coupling gains: goal programming under a stability constraint (Ch 4.2, 6, 8.2).
 
-Why: the thesis's contribution is a recipe for gains. Minimise the copy discrepancies
-``f2_free + f3_free + f2_contact + f3_contact`` (eq 6.1, 8.5) subject to the admittance
-targets ``f1_free < 0.6``, ``f1_contact < 0.5`` and every spectral radius of the checked
-configurations below δ (Ch 6 B; default δ = 0.99). The thesis ran MATLAB's local solver
-and left global search undone; here a local SLSQP run from a start point and a global
-differential-evolution search (then polished by SLSQP) are both available.
-
-Designs:
-
-- two users (Ch 6): the symmetric vector y = [k11, b11, ko, bo, k12, b12] of Ch 4.2, the
-  same gains at both sites;
-- more users (Ch 8.2): only the new site's gains, y = [k_ss, b_ss, ko_s1, bo_s1, k_s1,
-  b_s1, ko_s2, …], each link symmetric; the other sites keep their gains.
-
-Variables are scaled to [0, 1] by their bounds so that a stiffness of 2000 N/m and a
-damping of 0.2 N·s/m weigh alike in the solver's steps.
+Minimise the copy discrepancies ``f2_free + f3_free + f2_contact + f3_contact`` (eq 6.1,
+8.5) subject to ``f1_free < 0.6``, ``f1_contact < 0.5`` and every spectral radius of the
+checked configurations below δ (Ch 6 B). Two users: the symmetric gains of Ch 4.2; more
+users: only the new site's gains (Ch 8.2). A local SLSQP run from the session's gains, as
+the thesis did, or a global search (Sobol multistart or differential evolution, polished
+by SLSQP), which the thesis left undone. Designs and constraints: ``docs/analysis.md``.
 """
 
 from __future__ import annotations

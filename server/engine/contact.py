@@ -1,21 +1,12 @@
 """Collision detection and penalty couplers (Ch 7.1.2, eq 5.6, 7.1–7.2).
 
-Three interactions, all penalty spring-dampers evaluated from the sampled state:
-
-* **avatar ↔ box, push mode**: unilateral, frictionless contact of a point (the HIP)
-  with the faces of the box. The face is the one the HIP entered through, kept while it
-  stays inside (a proxy on that face: no pop-through to the far face), and the force
-  along its normal is ``max(0, k·depth − b·v_rel,n)``: it pushes, never pulls.
-* **avatar ↔ box, grasp mode**: the bilateral coupler of the thesis's linear model,
-  ``k(x_h − x_o − offset) + b(v_h − v_o)``.
-* **box ↔ wall, avatar ↔ wall**: the static half-space y ≥ surface, the same unilateral
-  penalty law with (kw, bw).
-
-At contact onset the device gets the impulse of eq 7.1–7.2: a force
-F = m_h·v_c/(T_c·N_c) against the approach for N_c samples, so that ∫F dt = m_h·v_c, the
-momentum that a rigid surface would take from the hand.
-
-Everything works on plain lists of 3 floats for the 1 kHz loop.
+Three interactions, all penalty spring-dampers evaluated from the sampled state: the
+avatar and the box in push mode (unilateral, frictionless, on the face the HIP entered
+through: it pushes, never pulls) or grasp mode (the linear model's bilateral coupler), and
+the box or the avatar against the wall (a half-space, the same unilateral law). At
+contact onset the device gets the impulse of eq 7.1–7.2, the momentum a rigid surface
+would take from the hand. Plain lists of 3 floats for the 1 kHz loop; the laws are in
+``docs/engine.md`` (contact).
 """
 
 from __future__ import annotations

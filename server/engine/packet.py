@@ -1,20 +1,11 @@
 """The peer packet: what one site tells another every packet period (Ch 3.1.2, 5, 9.2).
 
 One typed record, used by the simulator and, unchanged, on the wire between site
-servers. It carries the sender's HIP, the copy state it transmits (the predicted state
-under the predictive schemes, eq 5.5), its local interaction force (the feedforward
-term, §5.2.2), its contact flag, and the timestamps needed to measure the link: the send
-time on the sender's clock and an echo of the newest packet received from the
-destination (RTT by timestamp echo, like NTP: rtt = now − echo_time − echo_hold).
-Under the centralized scheme the server's packet also carries the force the client
-must render (``user_force``). With the passivity backstop on (``passivity.py``), it also
-carries the sender's cumulative port energies for this link (zero otherwise).
-
-Wire format (little-endian, fixed 212 bytes; see ``docs/engine.md``):
-magic ``b"CHP1"``, version u8, flags u8 (bit0 contact, bit1 predicted), site_id u16,
-seq u32, send_time_s f64, echo_time_s f64, echo_hold_s f64, then 6 × 3 f64 vectors:
-hip_pos, hip_vel, copy_pos, copy_vel, interaction_force, user_force, then 4 f64 energies
-(J): copy coupler in, out; hand in, out.
+servers: the sender's HIP, the copy state it transmits (predicted under the predictive
+schemes, eq 5.5), its local interaction force (the feedforward term, §5.2.2), its contact
+flag, the timestamps that measure the link (send time, echo of the newest packet received,
+hold), the force a ``centralized`` client renders, and the passivity backstop's port
+energies. Fixed 212-byte little-endian layout: ``docs/engine.md`` (peer packet wire format).
 """
 
 from __future__ import annotations

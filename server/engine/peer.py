@@ -1,20 +1,12 @@
 """What a site knows of one remote site: the newest packet, held, extrapolated, faded.
 
-Packets arrive late, jittered, lost, duplicated and out of order. The receiver keeps the
-newest packet by sequence number (older ones are counted and dropped) and holds it
-between arrivals, which is the zero-order hold of the thesis's multi-rate model (§3.3).
-When a packet is overdue it extrapolates the remote HIP and copy along their velocities
-(lost-packet recovery by extrapolation, thesis 9.2), for at most MAX_EXTRAPOLATION_S.
-A link that stays silent fades its couplers out smoothly (weight 1 → 0) so the site
-carries on alone; when packets return it fades them back in, so the copies re-converge
-without a jolt. All times are the receiving site's clock.
-
-A safety guard covers what no gain design can: delays far beyond the design (an overloaded
-machine, a congested route) can make the coupled copies diverge. If the remote copy is
-more than ``guard_m`` from ours while the link is engaged (and more than twice as far as
-when it started to engage), the link trips: it fades out fast (``guard_fade_s``), stays
-out for ``guard_hold_s``, then fades back in as after a silence. Each site then stays stable on its own (a
-passive VE: box, wall, local user), and the copies re-converge when it re-engages.
+The receiver keeps the newest packet by sequence number and holds it between arrivals
+(the multi-rate model's zero-order hold, §3.3); an overdue packet is extrapolated along its
+velocities for at most MAX_EXTRAPOLATION_S (lost-packet recovery, thesis 9.2). A silent
+link fades its couplers out smoothly and back in when packets return, so the copies
+re-converge without a jolt. A sync guard trips a link whose copies diverge (delays far
+beyond the design): fast fade out, hold, fade back in. All times are the receiving site's
+clock; numbers and reasoning: ``docs/engine.md`` (receiver, sync guard).
 """
 
 from __future__ import annotations
