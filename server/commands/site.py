@@ -44,12 +44,14 @@ def register(subparsers: Any) -> None:
     p.add_argument("--api-port", type=int, default=None, metavar="P", help="default 8000 + site id")
     p.add_argument("--peer", action="append", default=[], metavar="ID=ws://HOST:PORT",
                    help="another site's API address (repeat per peer)")
-    p.add_argument("--device", default="ws", metavar="sim|ws|serial:PATH",
+    p.add_argument("--device", default="ws", metavar="KIND[:TARGET]",
                    help="sim: simulated user acting out the scenarios; ws: wait for a /ws/device "
-                        "client (default); serial:PATH: a serial haptic device")
+                        "client (default); serial:PATH: a serial haptic device (cohaptic's "
+                        "protocol); haply-2diy:PATH; inverse3:ws://HOST:PORT (the Haply "
+                        "Inverse Service); touch[:NAME] (OpenHaptics); forcedimension")
     p.add_argument("--device-file", default=None, metavar="F",
-                   help="TOML device file (its [device] table: protocol, axes, units, force "
-                        "limit; see docs/devices.md) for --device serial:PATH")
+                   help="TOML device file (its [device] table: axes, scale, offset, force "
+                        "limit, ...; see docs/devices.md) for a device the site opens itself")
     p.add_argument("--token-file", default=None, metavar="F",
                    help="file whose first line is the session token (default: a random token, printed)")
     p.add_argument("--emulate-links", action="store_true",
@@ -77,20 +79,23 @@ def register(subparsers: Any) -> None:
 
 
 def parse_device(text: str) -> str:
+    """``sim``, ``ws`` or a hardware device ``KIND[:TARGET]``; for hardware, its Python
+    package and vendor library must be there (one line naming what to install)."""
     if text in ("sim", "ws"):
         return text
-    if text.startswith("serial:") and len(text) > len("serial:"):
-        return text
-    raise CohapticError(f"--device {text!r}: choose sim, ws or serial:PATH")
+    from ..devices.registry import check_support, parse_device_spec
+    check_support(parse_device_spec(text).kind)     # MissingDeviceSupport is a CohapticError
+    return text
 
 
 def _device_config(path: str | None, device: str) -> Any:
     """The ``--device-file``'s :class:`DeviceConfig` (None without the flag); only a
-    serial device reads one, so the flag is refused with any other ``--device``."""
+    device the site opens itself reads one, so the flag is refused with sim and ws."""
     if path is None:
         return None
-    if not device.startswith("serial:"):
-        raise CohapticError(f"--device-file needs --device serial:PATH (got --device {device})")
+    if device in ("sim", "ws"):
+        raise CohapticError(f"--device-file needs a device the site opens (serial:PATH, "
+                            f"haply-2diy:PATH, ...), not --device {device}")
     from ..devices.device_config import load_device_config
 
     return load_device_config(path)      # DeviceConfigError names the field: one line

@@ -11,7 +11,6 @@ statistics are :mod:`.timing`'s. Why a process, and the measured timing: ``docs/
 
 from __future__ import annotations
 
-import dataclasses
 import gc
 import os
 import signal
@@ -51,13 +50,13 @@ class LoopConfig:
 
     session: Session
     site_id: int
-    device: str                  # "sim" | "ws" | "serial:PATH"
+    device: str                  # "sim" | "ws" | "KIND:TARGET" (cohaptic.devices.registry)
     snapshot_name: str
     trace_name: str
     trace_capacity: int
     realtime: bool = False
     spin_s: float = DEFAULT_SPIN_S
-    device_config: Any = None    # serial: a DeviceConfig (--device-file); None: the defaults
+    device_config: Any = None    # hardware: a DeviceConfig (--device-file); None: the kind's default
 
 
 # ---------------------------------------------------------------- the loop
@@ -69,9 +68,8 @@ class HapticLoop:
         session = config.session
         self.dt = session.control_period_s
         self.channel = ipc.Channel(sock)
-        self.mode = "serial" if config.device.startswith("serial:") else config.device
-        self.hip = HipInput(session, config.site_id,
-                            "hardware" if self.mode == "serial" else self.mode)
+        self.mode = config.device if config.device in ("sim", "ws") else "hardware"
+        self.hip = HipInput(session, config.site_id, self.mode)
         self.site = SiteVE(session, config.site_id, hip_pos=self.hip.start)
         self.layout = ipc.SnapshotLayout(config.site_id, self.site.peer_ids)
         self.block = ipc.SeqlockBlock(self.layout.size, name=config.snapshot_name)
@@ -96,8 +94,8 @@ class HapticLoop:
         set_timer_slack_ns(1)
         if self.config.realtime:
             self.realtime = request_fifo(self.log)
-        if self.mode == "serial":
-            self._open_serial(self.config.device[len("serial:"):])
+        if self.mode == "hardware":
+            self._open_device(self.config.device)
         gc.collect()
         gc.freeze()
         gc.disable()
@@ -105,22 +103,27 @@ class HapticLoop:
     def _on_term(self, signum: int, frame: Any) -> None:
         self.running = False
 
-    def _open_serial(self, path: str) -> None:
+    def _open_device(self, device: str) -> None:
+        """The hardware adapter for ``--device KIND:TARGET`` (:mod:`cohaptic.devices.registry`),
+        with the device file's mapping or the kind's default onto the rest position, and
+        the smaller of the device's and the session's force limit."""
+        from ..devices.adapter import MissingDeviceSupport
+        from ..devices.registry import effective_config, make_adapter, parse_device_spec
+        from ..engine.scenarios import rest_position
+
+        spec = parse_device_spec(device)
+        cfg = effective_config(spec.kind, self.config.device_config,
+                               rest_position(self.config.session, self.config.site_id),
+                               self.hip.session_max_force_n)
         try:
-            from ..devices.device_config import DeviceConfig
-            from ..devices.serial_device import SerialDevice
-        except ImportError as exc:
-            self.log(f"serial device support is missing ({exc}); running without a device")
+            adapter = make_adapter(spec, cfg)
+        except MissingDeviceSupport as exc:
+            self.log(f"{exc}; running without a device")
             return
-        given = self.config.device_config
-        limit = self.hip.session_max_force_n
-        if given is None:
-            cfg = DeviceConfig(max_force_n=limit)
-        else:       # the device's own limit, and the session's: the smaller holds
-            cfg = dataclasses.replace(given, max_force_n=min(given.max_force_n, limit))
-        self.serial = SerialDevice(path, cfg).start()
+        self.serial = adapter.start()
         self.hip.attach_hardware(self.serial, cfg.max_force_n)
-        self.log(f"serial device on {path} ({cfg.name}, {cfg.protocol} protocol, "
+        wire = f", {cfg.protocol} protocol" if spec.kind == "serial" else ""
+        self.log(f"{spec.kind} device on {spec.target or 'the first one found'} ({cfg.name}{wire}, "
                  f"max {cfg.max_force_n:g} N): waiting for it to connect")
 
     def log(self, text: str) -> None:

@@ -213,7 +213,7 @@ class SiteRuntime:
             return {"kind": self.device}
         _, s = got
         out = {
-            "kind": "serial" if self.device.startswith("serial:") else self.device,
+            "kind": self.device.partition(":")[0],
             "attached": bool(s["device_attached"]),
             "sample_age_s": s["device_age_s"] if s["device_age_s"] >= 0 else None,
             "force_scale": s["device_scale"],

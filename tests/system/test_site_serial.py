@@ -72,14 +72,14 @@ def test_a_text_protocol_device_file_drives_the_hip(tmp_path):
         emu.wait(10)
 
 
-def test_a_device_file_needs_a_serial_device(tmp_path):
+def test_a_device_file_needs_a_device_the_site_opens(tmp_path):
     rig = tmp_path / "rig.toml"
     rig.write_text(RIG_TOML)
     out = subprocess.run([sys.executable, "-m", "cohaptic.cli", "site", "--session", "two-user-prediction",
                           "--site", "1", "--device", "sim", "--device-file", str(rig), "--no-viewer"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
-    assert "--device-file needs --device serial:PATH" in out.stderr
+    assert "--device-file needs a device the site opens" in out.stderr
     bad = tmp_path / "bad.toml"
     bad.write_text("[device]\nprotocol = 'morse'\n")
     out = subprocess.run([sys.executable, "-m", "cohaptic.cli", "site", "--session", "two-user-prediction",
