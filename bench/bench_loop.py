@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import socket
@@ -132,6 +133,24 @@ async def _api_load(port: int, rps: float, seconds: float) -> dict[str, Any]:
             "latency_ms": {k: v * 1e3 if k != "n" else v for k, v in percentiles(times).items()}}
 
 
+@contextlib.contextmanager
+def _client_fifo(on: bool) -> Any:
+    """With ``--realtime-bridge``, the device client (this process) under SCHED_FIFO 10
+    too, as a haptic device's driver would be: otherwise the latency measured is this
+    client's own wait for a core on a loaded machine."""
+    if not on:
+        yield
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    except OSError:
+        pass
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def run_config(session: str, realtime: bool | str, seconds: float, api_rps: float,
                spin_us: float | None, loaded: bool = True) -> dict[str, Any]:
     """One site; ``loaded``: a 1 kHz websocket device and ``api_rps`` API GETs/s, else
@@ -155,7 +174,8 @@ def run_config(session: str, realtime: bool | str, seconds: float, api_rps: floa
             bare = BareLoop(seconds, realtime=bool(realtime),
                             spin_s=spin_us * 1e-6 if spin_us is not None else None).start()
             if loaded:
-                lat, api = asyncio.run(both())
+                with _client_fifo(realtime == "bridge"):
+                    lat, api = asyncio.run(both())
             else:
                 time.sleep(seconds)
                 lat, api = [], {"requests": 0}
