@@ -180,12 +180,14 @@ def _scripted(b: ScriptedBehaviour, t: np.ndarray, out: np.ndarray) -> None:
     push, _ = _keyframes(b.push_n, t)
     s, ds = _keyframes(b.standoff_m, t)
     n, c, x0 = b.contact.normal, b.contact.offset_m, b.start_m
+    cols = np.empty((9, len(t)))                 # contiguous rows, then one strided copy
     for a in range(3):
-        out[:, a] = x0[a] + c[a] - n[a] * s
-        out[:, 3 + a] = -n[a] * ds
-        out[:, 6 + a] = n[a] * push
-    out[:, b.axis] += d
-    out[:, 3 + b.axis] += dd
+        cols[a] = x0[a] + c[a] - n[a] * s
+        cols[3 + a] = -n[a] * ds
+        cols[6 + a] = n[a] * push
+    cols[b.axis] += d
+    cols[3 + b.axis] += dd
+    out[:] = cols.T
 
 
 def commands_of(sim: Simulator, n_ticks: int) -> np.ndarray:
