@@ -43,6 +43,8 @@ def register(sub: Any) -> None:
                    help="re-optimise the gains at every delay (SLSQP from the session's gains)")
     p.add_argument("--passivity", choices=("on", "off"), default=None,
                    help="passivity backstop in the simulated runs (docs/beyond.md)")
+    p.add_argument("--force-predictor", choices=("constant", "linear", "coupled"), default=None,
+                   help="the predictor's force over the horizon in the simulated runs")
     p.add_argument("--scenario", default="push-together", help="simulated scenario")
     p.add_argument("--duration-s", type=float, default=6.0, help="simulated time per point")
     p.add_argument("--seed", type=int, default=0)
@@ -88,7 +90,8 @@ def _analysis(session) -> dict[str, float]:
 
 def sweep_rows(session, schemes: list[str], rtts_ms: list[float], *, scenario: str,
                duration_s: float, seed: int = 0, reoptimize: bool = False,
-               passivity: bool | None = None, engine: str = "fast") -> list[dict[str, Any]]:
+               passivity: bool | None = None, engine: str = "fast",
+               force_predictor: str | None = None) -> list[dict[str, Any]]:
     """One row per (scheme, delay): analysis and simulation side by side."""
     import dataclasses
 
@@ -99,6 +102,8 @@ def sweep_rows(session, schemes: list[str], rtts_ms: list[float], *, scenario: s
         base = session.with_scheme(scheme)
         if passivity is not None:
             base = base.replace(passivity=dataclasses.replace(base.passivity, enabled=passivity))
+        if force_predictor is not None:
+            base = base.replace(force_predictor=force_predictor)
         for rtt_ms in rtts_ms:
             s = base.with_rtt(_rounded_rtt_s(base, rtt_ms))
             if reoptimize and s.links[0].forward.one_way_delay_s > 0:
@@ -194,7 +199,8 @@ def run(args: argparse.Namespace) -> int:
         session = load_session(name)
         rows += sweep_rows(session, schemes or [session.scheme], rtts, scenario=args.scenario,
                            duration_s=args.duration_s, seed=args.seed,
-                           reoptimize=args.reoptimize, passivity=passivity, engine=args.engine)
+                           reoptimize=args.reoptimize, passivity=passivity, engine=args.engine,
+                           force_predictor=args.force_predictor)
         for r in rows[-len(rtts) * len(schemes or [session.scheme]):]:
             print(f"{r['session']:>24} {r['scheme']:>14} {r['rtt_ms']:7.0f} ms  "
                   f"rho {r.get('rho_free_forcing', math.nan):.4f}  "
@@ -203,7 +209,8 @@ def run(args: argparse.Namespace) -> int:
     write_csv(out / "sweep.csv", rows)
     title = (f"{args.session}: {args.scenario}, {args.duration_s:g} s"
              + (", gains re-optimised per delay" if args.reoptimize else ", gains fixed")
-             + (f", passivity {args.passivity}" if args.passivity else ""))
+             + (f", passivity {args.passivity}" if args.passivity else "")
+             + (f", {args.force_predictor} force predictor" if args.force_predictor else ""))
     plot(out / "sweep.png", rows, title)
     print(f"wrote {out / 'sweep.csv'} and {out / 'sweep.png'}")
     return 0

@@ -104,30 +104,37 @@ def _expm2(a11: float, a12: float, a21: float, a22: float, tau: float) -> tuple[
 
 def predict_coupled_axis(x: float, v: float, f0: float, *, mass_kg: float, damping_n_s_per_m: float,
                          coupler_stiffness_n_per_m: float, coupler_damping_n_s_per_m: float,
+                         target_drift_n_per_s: float = 0.0,
                          horizon_s: float) -> tuple[float, float]:
-    """Eq 5.5 with the copy couplers' force following the copy over the horizon:
-    f(τ) = f0 − K·(x(τ) − x) − B·(v(τ) − v), the remote copies taken as still. The copy
-    is then a mass-spring-damper about x + (f0 + B·v)/K, solved exactly."""
+    """Eq 5.5 with the couplers' force following the copy over the horizon.
+
+    The couplers (total stiffness K, damping B) pull toward targets that move on at their
+    current velocities u_c: f(τ) = f0 − K·(x(τ) − x) − B·(v(τ) − v) + Q·τ with
+    Q = Σ K_c·u_c (``target_drift_n_per_s``). The copy is then a mass-spring-damper under
+    P + Q·τ (P = f0 + K·x + B·v): the particular solution x_p = α + γτ (γ = Q/K,
+    α = (P − (b + B)·γ)/K) plus the free response of x − x_p, solved exactly."""
     k, bc = coupler_stiffness_n_per_m, coupler_damping_n_s_per_m
     if horizon_s <= 0.0:
         return x, v
-    c = f0 + bc * v
     bt = damping_n_s_per_m + bc
     if k <= 1e-9:
-        from .predictor import predict_axis
-        return predict_axis(x, v, c, mass_kg=mass_kg, damping_n_s_per_m=bt, horizon_s=horizon_s)
-    e0 = -c / k
+        return predict_ramp_axis(x, v, f0 + bc * v, target_drift_n_per_s, mass_kg=mass_kg,
+                                 damping_n_s_per_m=bt, horizon_s=horizon_s)
+    gamma = target_drift_n_per_s / k
+    alpha = (f0 + k * x + bc * v - bt * gamma) / k
+    e0, de0 = x - alpha, v - gamma
     p11, p12, p21, p22 = _expm2(0.0, 1.0, -k / mass_kg, -bt / mass_kg, horizon_s)
-    return x - e0 + p11 * e0 + p12 * v, p21 * e0 + p22 * v
+    return (alpha + gamma * horizon_s + p11 * e0 + p12 * de0, gamma + p21 * e0 + p22 * de0)
 
 
 def predict_coupled(pos: list[float], vel: list[float], force: list[float], *, mass_kg: float,
-                    damping_n_s_per_m: tuple[float, float, float], coupler_stiffness_n_per_m: float,
-                    coupler_damping_n_s_per_m: float, horizon_s: float,
+                    damping_n_s_per_m: tuple[float, float, float],
+                    springs: tuple[list[float], list[float], list[float]], horizon_s: float,
                     out_pos: list[float], out_vel: list[float]) -> None:
-    """Per-axis :func:`predict_coupled_axis` into ``out_pos``/``out_vel``."""
+    """Per-axis :func:`predict_coupled_axis`; ``springs`` = (K, B, Q) per axis."""
+    ks, bs, qs = springs
     for a in range(3):
         out_pos[a], out_vel[a] = predict_coupled_axis(
             pos[a], vel[a], force[a], mass_kg=mass_kg, damping_n_s_per_m=damping_n_s_per_m[a],
-            coupler_stiffness_n_per_m=coupler_stiffness_n_per_m,
-            coupler_damping_n_s_per_m=coupler_damping_n_s_per_m, horizon_s=horizon_s)
+            coupler_stiffness_n_per_m=ks[a], coupler_damping_n_s_per_m=bs[a],
+            target_drift_n_per_s=qs[a], horizon_s=horizon_s)

@@ -537,12 +537,9 @@ class SiteVE:
         predicted = False
         if self.predictive and self.has_box and not self.resync.active:
             if self.session.force_predictor == "coupled":
-                kc = sum(ln.weight * self.gains[j].copy_stiffness_n_per_m for j, ln in self.links.items())
-                bc = sum(ln.weight * self.gains[j].copy_damping_n_s_per_m for j, ln in self.links.items())
                 predict_coupled(pos, vel, self._f_ex, mass_kg=self.mass, damping_n_s_per_m=self._damp,
-                                coupler_stiffness_n_per_m=kc, coupler_damping_n_s_per_m=bc,
-                                horizon_s=self.horizon_s[dest], out_pos=self.sent_pos,
-                                out_vel=self.sent_vel)
+                                springs=self._coupler_springs(), horizon_s=self.horizon_s[dest],
+                                out_pos=self.sent_pos, out_vel=self.sent_vel)
             elif self.force_trend is None:
                 predict(pos, vel, self._f_ex, mass_kg=self.mass, damping_n_s_per_m=self._damp,
                         horizon_s=self.horizon_s[dest], out_pos=self.sent_pos, out_vel=self.sent_vel)
@@ -568,6 +565,33 @@ class SiteVE:
             user_force=user_force, echo_time_s=echo_t, echo_hold_s=hold,
             **({"energy": self.passivity.report(dest)} if self.passivity is not None else {}),
         )
+
+    def _coupler_springs(self) -> tuple[list[float], list[float], list[float]]:
+        """Per axis: the stiffness K and damping B of every coupler on the copy now (local
+        user, remote users, remote copies; a push contact only along its face normal) and
+        Q = Σ K_c·u_c, the pull of their targets moving on at their velocities u_c."""
+        ks, bs, qs = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+
+        def add(k: float, b: float, target_vel: Sequence[float], axis: int | None) -> None:
+            for a in (range(3) if axis is None else (axis,)):
+                ks[a] += k
+                bs[a] += b
+                qs[a] += k * target_vel[a]
+
+        me = self.config
+        if not self.push or self._local_contact.touching:
+            add(me.local_stiffness_n_per_m, me.local_damping_n_s_per_m, self.hip_vel,
+                self._local_contact.axis if self.push else None)
+        for j, ln in self.links.items():
+            w, g = ln.weight, self.gains[j]
+            if w == 0.0:
+                continue
+            add(w * g.copy_stiffness_n_per_m, w * g.copy_damping_n_s_per_m, ln.copy_vel, None)
+            rc = self._remote_contact[j]
+            if not self.push or rc.touching:
+                add(w * self.kfb * g.user_stiffness_n_per_m, w * self.kfb * g.user_damping_n_s_per_m,
+                    ln.hip_vel, rc.axis if self.push else None)
+        return ks, bs, qs
 
     def initial_packet(self) -> PeerPacket:
         """The packet this site would send from its initial state (to seed peers)."""

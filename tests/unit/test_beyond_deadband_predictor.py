@@ -123,3 +123,28 @@ def test_force_trend_recovers_a_linear_slope():
     for k in range(20):
         tr.push([1.0 + 5.0 * k * 1e-3, -2.0 * k * 1e-3, 0.0])
     assert tr.slope() == pytest.approx([5.0, -2.0, 0.0])
+
+
+def test_coupled_predictor_follows_a_moving_target_exactly():
+    """The couplers pull toward a target moving at u (a hand or a remote copy in motion):
+    m x'' = f_ext − b·x' + K·(x_r + u·τ − x) + B·(u − x'); checked by RK4."""
+    m, b, K, B, tau, u = 0.4, 1.0, 2035.0, 25.0, 0.352, 0.08
+    x, v, xr, fext = 0.001, 0.05, 0.0, 0.3
+    f0 = K * (xr - x) + B * (u - v) + fext
+    h = tau / 20_000
+
+    xx, vv, t = x, v, 0.0
+    def acc(t, xx, vv):
+        return (fext - b * vv + K * (xr + u * t - xx) + B * (u - vv)) / m
+    for _ in range(20_000):                     # RK4, ω·h ≈ 1e-3 for the stiff spring
+        k1x, k1v = vv, acc(t, xx, vv)
+        k2x, k2v = vv + 0.5 * h * k1v, acc(t + 0.5 * h, xx + 0.5 * h * k1x, vv + 0.5 * h * k1v)
+        k3x, k3v = vv + 0.5 * h * k2v, acc(t + 0.5 * h, xx + 0.5 * h * k2x, vv + 0.5 * h * k2v)
+        k4x, k4v = vv + h * k3v, acc(t + h, xx + h * k3x, vv + h * k3v)
+        xx += h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
+        vv += h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        t += h
+    got = predict_coupled_axis(x, v, f0, mass_kg=m, damping_n_s_per_m=b,
+                               coupler_stiffness_n_per_m=K, coupler_damping_n_s_per_m=B,
+                               target_drift_n_per_s=K * u, horizon_s=tau)
+    assert got == pytest.approx((xx, vv), rel=1e-6, abs=1e-9)
