@@ -43,12 +43,14 @@ class Band:
     weight: Callable[[np.ndarray], np.ndarray] | None = None
 
     def omegas(self) -> np.ndarray:
+        """The band's sample frequencies (rad/s), evenly spaced in (lo, hi]."""
         if not (self.hi_rad_s > self.lo_rad_s >= 0.0) or self.points < 1:
             raise ValueError(f"bad band ({self.lo_rad_s}, {self.hi_rad_s}] with {self.points} points")
         k = np.arange(1, self.points + 1)
         return self.lo_rad_s + (self.hi_rad_s - self.lo_rad_s) * k / self.points
 
     def mean(self, omegas: np.ndarray, values: np.ndarray) -> float:
+        """The band average of ``values`` at ``omegas``, weighted by l(Ω) if set."""
         w = np.ones_like(omegas) if self.weight is None else np.asarray(self.weight(omegas), float)
         return float(np.sum(w * values) / np.sum(w))
 

@@ -302,9 +302,11 @@ class LinearModel:
     period_s: float
 
     def output_index(self, name: str, site: int) -> int:
+        """Row of output ``name`` of ``site`` in C."""
         return self.outputs.index((name, site))
 
     def input_index(self, name: str, site: int) -> int:
+        """Column of input ``name`` of ``site`` in B."""
         return self.inputs.index((name, site))
 
 

@@ -75,11 +75,13 @@ class LinkImpairment:
 
     @staticmethod
     def from_channel(channel: ChannelConfig) -> "LinkImpairment":
+        """The impairment of a session channel (one direction of a link)."""
         return LinkImpairment(channel.one_way_delay_s, channel.jitter_s, channel.loss,
                               channel.loss_model, channel.mean_burst_packets, channel.duplicate)
 
     @staticmethod
     def from_profile(profile: NetworkProfile) -> "LinkImpairment":
+        """A Table 2.1 profile's impairment: half its RTT, its jitter, no loss."""
         return LinkImpairment(profile.rtt_s / 2.0, profile.jitter_rms_s)
 
 
@@ -164,6 +166,7 @@ class LinkEmulator:
         self._closed = True
 
     def stats(self) -> dict[str, float | int]:
+        """Frames submitted, dropped, duplicated, released; the timer lead."""
         return {
             "submitted": self.submitted, "dropped": self.dropped, "duplicated": self.duplicated,
             "released": self.released,

@@ -58,17 +58,20 @@ def tokens_match(given: str, expected: str) -> bool:
 
 def encode_hello(site_id: int, fingerprint: str, token: str, session_name: str = "",
                  epoch: int = 0) -> str:
+    """The dialer's ``hello`` text frame."""
     return json.dumps({"type": "hello", "protocol": BRIDGE_PROTOCOL_VERSION, "site": site_id,
                        "session": fingerprint, "token": token, "name": session_name,
                        "epoch": epoch})
 
 
 def encode_accept(site_id: int, fingerprint: str, epoch: int = 0) -> str:
+    """The accepting site's ``accept`` text frame."""
     return json.dumps({"type": "accept", "protocol": BRIDGE_PROTOCOL_VERSION, "site": site_id,
                        "session": fingerprint, "epoch": epoch})
 
 
 def encode_refuse(reason: str, detail: str) -> str:
+    """A ``refuse`` text frame naming the reason (sent before the 1008 close)."""
     return json.dumps({"type": "refuse", "reason": reason, "detail": detail})
 
 

@@ -152,12 +152,14 @@ class LinkStats:
 
     @property
     def expected(self) -> int:
+        """Frames expected from the sequence numbers seen (RFC 3550)."""
         if self.first_seq is None or self.highest_seq is None:
             return 0
         return self.highest_seq - self.first_seq + 1
 
     @property
     def lost(self) -> int:
+        """Frames expected but not received (never negative)."""
         return max(0, self.expected - self.received)
 
     @property

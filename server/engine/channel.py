@@ -38,6 +38,7 @@ class LossProcess:
         self.bad = False
 
     def lost(self) -> bool:
+        """Draw one packet's fate: True if it is lost (Bernoulli or Gilbert–Elliott)."""
         if self.loss <= 0.0:
             return False
         if not self.gilbert:

@@ -26,6 +26,7 @@ class FaceContact:
 
     @property
     def touching(self) -> bool:
+        """True while the point is inside the box through a face."""
         return self.axis >= 0
 
     def update(self, rel: list[float], half: tuple[float, float, float]) -> bool:
@@ -106,6 +107,7 @@ class OnsetImpulse:
         self._force = [0.0, 0.0, 0.0]
 
     def trigger(self, direction: list[float] | tuple[float, ...], approach_speed_m_per_s: float) -> None:
+        """Start the onset impulse against ``direction`` for an approach speed (eq 7.1–7.2)."""
         if self.samples <= 0 or approach_speed_m_per_s <= 0.0:
             return
         mag = self.mass_kg * approach_speed_m_per_s / (self.period_s * self.samples)
@@ -113,6 +115,7 @@ class OnsetImpulse:
         self._left = self.samples
 
     def next(self) -> tuple[float, float, float]:
+        """This sample's impulse force (N), zero once it has run its samples."""
         if self._left <= 0:
             return (0.0, 0.0, 0.0)
         self._left -= 1

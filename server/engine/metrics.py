@@ -54,6 +54,7 @@ def relative_kinetic_energy(boxes: Sequence[np.ndarray], mass_kg: float, dt_s: f
 def compute_metrics(boxes: Sequence[np.ndarray], forces: Sequence[np.ndarray], *,
                     mass_kg: float, dt_s: float, aborted: str = "",
                     growth_limit: float = 10.0, guard_trips: int = 0) -> RunMetrics:
+    """The run's figures from every site's box positions and user forces."""
     rows = boxes[0].shape[0]
     finite = all(np.isfinite(b).all() for b in boxes) and all(np.isfinite(f).all() for f in forces)
     if rows < 8 or not finite:

@@ -48,6 +48,7 @@ class PeerPacket:
     energy: Energy4 = _Z4           # sender's port energies for this link (passivity.py), J
 
     def to_bytes(self) -> bytes:
+        """The packet's fixed-size wire form (``docs/engine.md``)."""
         flags = (_F_CONTACT if self.contact else 0) | (_F_PREDICTED if self.predicted else 0)
         return _STRUCT.pack(
             _MAGIC, PROTOCOL_VERSION, flags, self.site_id, self.seq & 0xFFFFFFFF,

@@ -137,6 +137,7 @@ class PeerLink:
             self.user_force[a] = p.user_force[a]
 
     def age_s(self, now_s: float) -> float:
+        """Time since the held packet arrived (s); infinite before the first."""
         return now_s - self.arrival_s if self.packet is not None else float("inf")
 
     def refresh(self, now_s: float, dt_s: float) -> None:
@@ -200,6 +201,7 @@ class PeerLink:
         self._engaged_ref_m = None
 
     def stats(self) -> dict[str, float | int | bool]:
+        """The receiver's counters and state, for the API and the metrics."""
         return {
             "received": self.received, "accepted": self.accepted, "stale": self.stale,
             "duplicates": self.duplicates, "lost": self.lost, "weight": self.weight,

@@ -61,6 +61,7 @@ class Keyframes:
 
     @staticmethod
     def of(*points: tuple[float, float], period_s: float | None = None) -> "Keyframes":
+        """Keyframes from (time, value) points, optionally repeating every ``period_s``."""
         times = tuple(float(t) for t, _ in points)
         if any(b < a for a, b in zip(times, times[1:])):
             raise ValueError("keyframe times must not decrease")
@@ -108,6 +109,7 @@ class ScriptedBehaviour:
     standoff_m: Keyframes         # distance of the hand back from the face
 
     def command(self, t_s: float) -> HandCommand:
+        """The person's command at ``t_s``: the box path, the push and the standoff."""
         d, dd = self.box_path.at(t_s)
         push, _ = self.push_n.at(t_s)
         s, ds = self.standoff_m.at(t_s)

@@ -132,6 +132,7 @@ class SiteConfig:
 
     @property
     def label(self) -> str:
+        """The site's display name (its ``name``, else ``site N``)."""
         return self.name or f"site {self.site_id}"
 
 
@@ -170,13 +171,16 @@ class LinkConfig:
     gains_at_b: PairGains    # used at site b for remote a
 
     def channel_from(self, sender: int) -> ChannelConfig:
+        """The channel of the direction ``sender`` → the other end."""
         return self.forward if sender == self.a else self.reverse
 
     def other(self, site_id: int) -> int:
+        """The site at the other end of this link from ``site_id``."""
         return self.b if site_id == self.a else self.a
 
     @property
     def rtt_s(self) -> float:
+        """Round trip: the two one-way delays added (s)."""
         return self.forward.one_way_delay_s + self.reverse.one_way_delay_s
 
 
@@ -207,21 +211,25 @@ class Session:
     # ---- lookups
     @property
     def site_ids(self) -> tuple[int, ...]:
+        """The sites' ids in session order."""
         return tuple(s.site_id for s in self.sites)
 
     def site(self, site_id: int) -> SiteConfig:
+        """The configuration of site ``site_id`` (``KeyError`` if absent)."""
         for s in self.sites:
             if s.site_id == site_id:
                 return s
         raise KeyError(site_id)
 
     def link(self, i: int, j: int) -> LinkConfig:
+        """The link between sites ``i`` and ``j``, either way round (``KeyError`` if none)."""
         for ln in self.links:
             if {ln.a, ln.b} == {i, j}:
                 return ln
         raise KeyError((i, j))
 
     def has_link(self, i: int, j: int) -> bool:
+        """True if sites ``i`` and ``j`` are joined by a link."""
         return any({ln.a, ln.b} == {i, j} for ln in self.links)
 
     def peers(self, site_id: int) -> tuple[int, ...]:
@@ -237,25 +245,31 @@ class Session:
         return ln.gains_at_a if i == ln.a else ln.gains_at_b
 
     def one_way_delay_s(self, sender: int, receiver: int) -> float:
+        """The configured delay of packets from ``sender`` to ``receiver`` (s)."""
         return self.link(sender, receiver).channel_from(sender).one_way_delay_s
 
     def packet_period_s(self, i: int, j: int) -> float:
+        """Tt of the link between ``i`` and ``j`` (s): N·Tc."""
         return self.link(i, j).packet_period_s
 
     @property
     def hub_id(self) -> int:
+        """The hub of a ``centralized`` session (``hub``, else the lowest id)."""
         return self.hub if self.hub is not None else min(self.site_ids)
 
     @property
     def uses_prediction(self) -> bool:
+        """True under the predictive schemes (eq 5.5 on what is sent)."""
         return self.scheme in ("predictive", "ff-predictive")
 
     @property
     def uses_feedforward(self) -> bool:
+        """True when the local interaction force is sent and fed forward (eq 5.8)."""
         return self.scheme == "ff-predictive"
 
     # ---- derived sessions
     def with_scheme(self, scheme: str) -> "Session":
+        """This session under ``scheme`` (validated), gains unchanged."""
         return _validated(dataclasses.replace(self, scheme=scheme))
 
     def with_rtt(self, rtt_s: float) -> "Session":

@@ -125,6 +125,7 @@ class Simulator:
         ]
 
     def step(self) -> None:
+        """One control period of every site, with the channels' deliveries due now."""
         k = self.tick
         inflight = self._inflight
         sites = self.sites
@@ -162,6 +163,7 @@ class Simulator:
         return ""
 
     def run(self, duration_s: float, *, record: bool = True) -> TraceRecorder:
+        """Step for ``duration_s`` and return the trace (empty with ``record=False``)."""
         n = int(round(duration_s / self.dt))
         rec = TraceRecorder(self.session.site_ids, n if record else 0)
         sites = [self.sites[i] for i in self.session.site_ids]
@@ -177,6 +179,7 @@ class Simulator:
         return rec
 
     def channel_stats(self) -> dict[str, dict[str, int]]:
+        """Per directed channel: packets sent, dropped and duplicated."""
         return {f"{i}->{j}": {"sent": c.sent, "dropped": c.dropped, "duplicated": c.duplicated}
                 for (i, j), c in self.channels.items()}
 

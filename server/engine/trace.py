@@ -62,9 +62,11 @@ class TraceRecorder:
 
     @property
     def table(self) -> np.ndarray:
+        """The rows recorded so far, shape (rows, columns)."""
         return self.data[: self.rows]
 
     def column(self, name: str) -> np.ndarray:
+        """One column of :attr:`table` by name."""
         return self.table[:, self.columns.index(name)]
 
     def positions(self, kind: str, site_id: int) -> np.ndarray:
@@ -74,12 +76,14 @@ class TraceRecorder:
 
 
 def write_csv(path: str | Path, columns: Sequence[str], table: np.ndarray) -> Path:
+    """Write ``table`` under a header of ``columns`` (the trace format); returns the path."""
     path = Path(path)
     np.savetxt(path, table, delimiter=",", header=",".join(columns), comments="", fmt="%.9g")
     return path
 
 
 def read_csv(path: str | Path) -> tuple[list[str], np.ndarray]:
+    """(columns, table) of a trace CSV written by :func:`write_csv`."""
     path = Path(path)
     with path.open() as fh:
         columns = fh.readline().strip().split(",")

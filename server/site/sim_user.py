@@ -53,10 +53,12 @@ class SimUser:
 
     @property
     def scenario(self) -> str:
+        """The scenario being acted out now."""
         return self.scenarios[self.index]
 
     @property
     def moving_between(self) -> bool:
+        """True while the hand travels between two scenarios."""
         return bool(self._path)
 
     def _phase(self) -> tuple[int, float]:
@@ -138,8 +140,10 @@ class SimUser:
 
     @property
     def position(self) -> list[float]:
+        """The hand's position (m), a list mutated in place."""
         return self.hand.position
 
     @property
     def velocity(self) -> list[float]:
+        """The hand's velocity (m/s), a list mutated in place."""
         return self.hand.velocity

@@ -66,6 +66,7 @@ class SnapshotHistory:
         self.count = min(self.count + 1, self.capacity)
 
     def clear(self) -> None:
+        """Forget every sample."""
         self._next = 0
         self.count = 0
 
@@ -75,9 +76,11 @@ class SnapshotHistory:
         return np.roll(a, -self._next, axis=-1)
 
     def times_s(self) -> np.ndarray:
+        """Sample times (s), oldest first."""
         return self._ordered(self._t)
 
     def box_y_m(self) -> np.ndarray:
+        """The box's y (m) at each sample, oldest first."""
         return self._ordered(self._box_y)
 
     def peer_y_m(self) -> np.ndarray:
@@ -89,7 +92,9 @@ class SnapshotHistory:
         return self._ordered(self._gap)
 
     def user_force_y_n(self) -> np.ndarray:
+        """The rendered force's y (N) at each sample, oldest first."""
         return self._ordered(self._force_y)
 
     def user_force_norm_n(self) -> np.ndarray:
+        """The rendered force's norm (N) at each sample, oldest first."""
         return self._ordered(self._force_norm)

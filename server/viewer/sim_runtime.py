@@ -71,9 +71,11 @@ class SimulatedRuntime:
 
     # ------------------------------------------------------------------ facade
     def latest_snapshot(self) -> SiteSnapshot | None:
+        """The snapshot of the shown site after the last batch of ticks."""
         return self._snap
 
     def set_browser_hand(self, position_m: Sequence[float] | None) -> None:
+        """Steer this site's person to ``position_m`` (the gizmo); ``None`` releases."""
         with self._lock:
             self._target = None if position_m is None else tuple(float(c) for c in position_m)
 
@@ -85,10 +87,12 @@ class SimulatedRuntime:
             self._pending_session = new_session
 
     def loop_stats(self) -> dict[str, Any]:
+        """Ticks stepped, ticks skipped after stalls, scenario restarts."""
         return {"ticks": self.ticks, "skipped_ticks": self.skipped_ticks,
                 "restarts": self.restarts}
 
     def recording_start(self, path: str) -> None:
+        """Record every site's trace from now on, to ``path`` at the stop."""
         if not path:
             raise ValueError("recording needs a file path")
         with self._lock:
@@ -96,6 +100,7 @@ class SimulatedRuntime:
             self._record_path = path
 
     def recording_stop(self) -> dict[str, Any]:
+        """Write the recording as CSV; its path and row count (empty if none)."""
         with self._lock:
             rec, path = self._recorder, self._record_path
             self._recorder = None
@@ -106,12 +111,14 @@ class SimulatedRuntime:
 
     # ------------------------------------------------------------------ thread
     def start(self) -> None:
+        """Start the simulation thread (idempotent)."""
         if self._thread is None:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="sim-runtime", daemon=True)
             self._thread.start()
 
     def stop(self) -> None:
+        """Stop the simulation thread and wait for it (at most 2 s)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
