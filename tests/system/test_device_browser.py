@@ -4,7 +4,9 @@
 The pointer on the pad is the hand: the site's HIP must follow it in the VE frame (right
 is +x, up is +y); pushing into the box must bring a force back, drawn as an arrow at the
 hand pointing out of the box; a wrong token is refused with the documented close and not
-retried. (A gamepad's rumble needs a real gamepad: headless Chromium has none.)
+retried. Headless Chromium has no gamepads, so the gamepad test gives the page a scripted
+one (its stick set by the test, its rumble actuator recording what it is asked to play):
+what is tested is the page's mapping and its rumble, not a browser's gamepad driver.
 """
 
 from __future__ import annotations
@@ -102,3 +104,48 @@ def test_browser_device_wrong_token_is_refused_and_not_retried(tmp_path):
         time.sleep(1.0)                               # no reconnect storm
         assert page.evaluate("window.cohapticPage.device.state") == "refused"
         assert site.get("/api/metrics")["rejected"].get("device:token", 0) == 1
+
+
+# A gamepad as the page sees one (headless Chromium has no gamepads): the left stick is
+# set by the test, and the rumble actuator records what it is asked to play.
+FAKE_GAMEPAD = """
+window.__pad = {axes: [0, 0, 0, 0], effects: []};
+const actuator = {type: 'dual-rumble',
+                  playEffect: (kind, p) => { window.__pad.effects.push({kind, ...p}); return Promise.resolve('complete'); }};
+navigator.getGamepads = () => [{id: 'test pad', index: 0, connected: true, mapping: 'standard',
+                                axes: window.__pad.axes, buttons: [], timestamp: performance.now(),
+                                vibrationActuator: actuator}];
+"""
+
+
+def test_gamepad_stick_drives_the_hip_and_rumbles_with_the_force(tmp_path):
+    session = load_session("two-user-prediction")
+    with site_process(tmp_path, session=session.name, site=2, device="ws") as site, \
+            browser_page() as page:
+        page.add_init_script(FAKE_GAMEPAD)
+        page.goto(site.base_url + f"/device.html#token={TOKEN}")
+        page.wait_for_function("() => document.getElementById('status').textContent === 'connected'")
+        centre = page.evaluate("window.cohapticPage.centre")
+        # stick half right: the hand half way to the pad's right edge (8 cm), VE +x
+        page.evaluate("window.__pad.axes[0] = 0.5")
+        want = (centre[0] + 0.04, centre[1])
+        assert poll(lambda: math.dist(site.get("/api/state")["hip_pos"][:2], want) < 2e-3)
+        assert page.locator("#input").inner_text() == "gamepad"
+        assert page.evaluate("window.__pad.effects.length") == 0          # no force, no rumble
+        # stick pushed down slowly to the stop (+1 is down on a gamepad): the hand presses
+        # the box onto the wall, and 1 cm into it
+        page.evaluate("window.__pad.axes[0] = 0")
+        for k in range(1, 41):
+            page.evaluate(f"window.__pad.axes[1] = {k / 40}")
+            time.sleep(0.03)
+        assert poll(lambda: page.evaluate("window.__pad.effects.length") > 3), (
+            page.evaluate("[window.cohapticPage.renderedForce, window.cohapticPage.hand, window.cohapticPage.input]"),
+            site.get("/api/state")["hip_pos"], site.get("/api/state")["box_pos"], site.get("/api/metrics")["rejected"])
+        fx = page.evaluate("window.__pad.effects.at(-1)")
+        f = page.evaluate("window.cohapticPage.renderedForce")
+        limit = page.evaluate("window.cohapticPage.device.welcome.max_force_n")
+        assert fx["kind"] == "dual-rumble" and 0 < fx["strongMagnitude"] <= 1
+        assert abs(fx["strongMagnitude"] - min(1, math.hypot(*f) / limit)) < 0.35
+        # stick released: the pointer drives again
+        page.evaluate("window.__pad.axes[1] = 0")
+        assert poll(lambda: page.locator("#input").inner_text() == "pointer")
