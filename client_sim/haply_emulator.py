@@ -1,19 +1,12 @@
 """A Haply 2DIY board in software, on a real pseudo-terminal, with a hand on its linkage.
 
 It speaks the board protocol exactly as ``HaplyHAPI``'s ``Board.transmit``/``receive``
-write and read it (bytes: type, device id, byte parameters, little-endian float32s):
-
-* type 0 ``[0, 0]``: reset;
-* type 1 ``[1, id, motors, encoders, sensors, pwms, (offset, resolution) f32 per encoder]``:
-  the wiring; a bitmask byte per group gives the ports in use;
-* type 2 ``[2, id, pwm bytes, torque f32 per actuator (port order)]``: torques, and the
-  request for a reading, answered with ``[id, angle f32 per encoder (port order)]``.
-
-A simulated hand (the engine's hand model, driven by a behaviour, in the VE frame) holds
-the handle: its position, through the device file and the pantograph's inverse
-kinematics, gives the encoder angles (quantised to the encoder's counts); the torques the
-host sends act back on it as the end-effector force ``f = (dθ/dp)ᵀ τ``, computed here
-from our own kinematics, not the library's. Watchdog: no torques for 50 ms, zero torque.
+write and read it (type 0 reset, type 1 wiring, type 2 torques answered by the encoder
+angles; little-endian float32s, port order; the byte layout is in ``docs/devices.md``).
+A simulated hand (the engine's hand model, VE frame, mapped by the device file) holds
+the handle: its position gives the encoder angles through the pantograph's inverse
+kinematics, quantised to whole counts; the torques act back on it as the end-effector
+force ``f = (∂θ/∂p)ᵀ τ`` from our own kinematics, not the library's. Watchdog: 50 ms.
 """
 
 from __future__ import annotations

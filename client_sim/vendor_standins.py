@@ -1,15 +1,11 @@
 """Build the stand-in vendor libraries (``standins/*.c``) with ``cc``, for tests and benches.
 
-The stand-ins implement just the calls cohaptic's adapters make, so that the wrappers'
-own ctypes code (pyOpenHaptics, forcedimension-core) runs unchanged against them:
-
-* :func:`build_libhd` -> a folder with ``libHD.so`` (put it on ``LD_LIBRARY_PATH``);
-* :func:`build_libdrd` -> an SDK folder with ``lib/release/lin-<arch>-gcc/libdrd.so.3.17.0``
-  (set ``FDSDK`` to it). forcedimension-core binds ~160 symbols at import; those the
-  adapter does not use are generated as stubs that return -1 (an error) if ever called.
-
-A hand holds each stand-in's handle; steer it with :class:`StandinHand` (the control and
-status files named by ``STANDIN_CONTROL`` and ``STANDIN_STATUS``).
+They implement just the calls cohaptic's adapters make, so the wrappers' own ctypes code
+(pyOpenHaptics, forcedimension-core) runs unchanged against them: :func:`build_libhd`
+makes a folder with ``libHD.so`` (for ``LD_LIBRARY_PATH``); :func:`build_libdrd` an SDK
+tree with ``lib/release/lin-<arch>-gcc/libdrd.so.3.17.0`` (for ``FDSDK``), the ~160
+symbols the bindings bind on import but the adapter never calls generated as stubs that
+return -1. A hand holds each handle; :class:`StandinHand` steers it through files.
 """
 
 from __future__ import annotations

@@ -1,17 +1,11 @@
 """Haply Inverse3 through the Haply Inverse Service's websocket JSON.
 
-The service (Haply's, on the machine the Inverse3 is plugged into) pushes one state
-message per device tick and takes one command message in answer, the exchange the
-IsaacLab Haply integration uses::
-
-    service -> us: {"inverse3": [{"device_id": "...", "state": {
-                        "cursor_position": {"x": m, "y": m, "z": m},
-                        "cursor_velocity": {"x": m/s, "y": m/s, "z": m/s}}}], ...}
-    us -> service: {"inverse3": [{"device_id": "...", "commands": {
-                        "set_cursor_force": {"values": {"x": N, "y": N, "z": N}}}}]}
-
-Positions are metres and forces newtons in the Inverse3's own frame; the device file
-maps them. Other devices in a state message (a VerseGrip) are ignored.
+The service pushes one state message per device tick and takes one command in answer,
+the exchange the IsaacLab Haply integration uses (the messages are in ``docs/devices.md``):
+``{"inverse3": [{"device_id", "state": {"cursor_position", "cursor_velocity"}}]}`` in,
+``{"inverse3": [{"device_id", "commands": {"set_cursor_force": {"values"}}}]}`` out,
+each vector an ``{"x", "y", "z"}`` object. Metres and newtons in the Inverse3's own
+frame; the device file maps them. Other devices in a state message are ignored.
 """
 
 from __future__ import annotations
