@@ -9,10 +9,11 @@ safety rules, so they hold even when this process is slow: the force is clamped 
 limit, and ramps to zero once the newest sample is older than 20 ms
 (:mod:`cohaptic.devices.force_safety`).
 
-Samples are coalesced before the loop (newest wins): a frame is kept raw and parsed only
-when it is posted, at most once per control period, so a client sending 5k samples/s
-costs the loop and this process what a 1 kHz one does, and the forces keep their rate;
-overwritten frames are counted (``device:coalesced``). Bad frames (malformed, oversized,
+Samples are coalesced before the loop (newest wins): at most one per control period is
+checked and posted, the others counted (``device:coalesced``); frames are parsed on arrival
+up to a budget per client (bad ones counted by reason) and beyond it only when posted, so
+a client sending 5k samples/s costs little more than a 1 kHz one and the forces keep their
+rate. Bad frames (malformed, oversized,
 wrongly typed, non-finite, outside the hello's workspace, implausibly fast: ``jump``) are
 dropped and counted by reason in ``/api/metrics`` (``device:<reason>``); a client that
 keeps sending them (:data:`MAX_CONSECUTIVE_BAD` in a row, or :data:`MAX_BAD_FRAMES` in
@@ -53,6 +54,8 @@ MAX_BAD_FRAMES = 200
 CLOSE_TRY_AGAIN = 1013
 CLOSE_MESSAGE_TOO_BIG = 1009
 YIELD_EVERY_FRAMES = 16       # a flooding client gives the event loop back this often
+PARSE_BUDGET_HZ = 2000.0      # frames parsed on arrival per client and second ...
+PARSE_BURST = 200             # ... with this burst; beyond, parsed only when posted
 
 
 class _ForceOut:
@@ -145,23 +148,45 @@ async def device_websocket(websocket: WebSocket) -> None:
 
 
 class _Intake:
-    """Newest frame wins: parsed, checked and posted to the loop at most once per control
-    period; the frames it overwrote are counted, never parsed."""
+    """Newest sample wins: at most one is checked and posted to the loop per control
+    period, the rest counted as coalesced. Frames are parsed on arrival (a bad one is
+    counted by its reason) up to :data:`PARSE_BUDGET_HZ` per client; beyond that budget a
+    frame is kept raw and parsed only if it is the one posted, so a flood costs no more."""
 
     def __init__(self, rt, gate: SampleGate) -> None:
         self.rt, self.gate = rt, gate
         self.period_s = rt.session.control_period_s
-        self.pending: str | bytes | None = None
+        self.pending: Sample | str | bytes | None = None
         self.last_post_s = -math.inf
         self.timer: asyncio.TimerHandle | None = None
         self.bad_in_row = self.bad_total = 0
         self.close_reason: str | None = None
+        self._tokens, self._tokens_s = float(PARSE_BURST), time.monotonic()
+
+    def _parse(self, frame: str | bytes) -> Sample | None:
+        try:
+            msg = parse_device_message(frame)
+            if not isinstance(msg, Sample):
+                raise DeviceMessageError("type", "hello after the handshake")
+        except DeviceMessageError as exc:
+            self.bad(exc.reason)
+            return None
+        return msg
 
     def offer(self, frame: str | bytes) -> None:
+        now = time.monotonic()
+        self._tokens = min(float(PARSE_BURST), self._tokens + (now - self._tokens_s) * PARSE_BUDGET_HZ)
+        self._tokens_s = now
+        item: Sample | str | bytes | None = frame
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            item = self._parse(frame)
+            if item is None:
+                return
         if self.pending is not None:
             self.rt.rejected["device:coalesced"] += 1
-        self.pending = frame
-        wait = self.last_post_s + self.period_s - time.monotonic()
+        self.pending = item
+        wait = self.last_post_s + self.period_s - now
         if wait <= 0.0:
             self.flush()
         elif self.timer is None:
@@ -169,15 +194,15 @@ class _Intake:
 
     def flush(self) -> None:
         self.timer = None
-        frame, self.pending = self.pending, None
-        if frame is None or self.close_reason is not None:
+        item, self.pending = self.pending, None
+        if item is None or self.close_reason is not None:
             return
         now = time.monotonic()
         self.last_post_s = now
+        msg = item if isinstance(item, Sample) else self._parse(item)
+        if msg is None:
+            return
         try:
-            msg = parse_device_message(frame)
-            if not isinstance(msg, Sample):
-                raise DeviceMessageError("type", "hello after the handshake")
             self.gate.check(msg, now)
         except DeviceMessageError as exc:
             self.bad(exc.reason)
