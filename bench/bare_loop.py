@@ -39,15 +39,17 @@ def _bare_main(seconds: float, dt: float, spin_s: float, realtime: bool, out: An
     stats.window_started = deadlines.t0
     windows: list[dict[str, float]] = []
     end = clock() + seconds
-    t0 = time.monotonic()
+    t0, cpu0 = time.monotonic(), time.process_time()
     while clock() < end:
         woke, late = deadlines.wait()
         work = clock() - woke                      # nothing: the tick's place
         if stats.add(late, work):
             windows.append(dict(stats.summarise(clock())))
             gc.collect(0)
+    wall = time.monotonic() - t0
     out.put({"windows": windows, "total": stats.summary, "realtime": granted,
-             "resyncs": deadlines.resyncs, "wall_s": time.monotonic() - t0})
+             "resyncs": deadlines.resyncs, "wall_s": wall,
+             "cpu_percent_of_a_core": 100.0 * (time.process_time() - cpu0) / wall})
 
 
 def bare_summary(raw: dict[str, Any]) -> dict[str, Any]:
@@ -64,6 +66,7 @@ def bare_summary(raw: dict[str, Any]) -> dict[str, Any]:
     return {
         "windows": len(windows), "realtime": raw["realtime"], "wall_s": raw["wall_s"],
         "resyncs": raw.get("resyncs", 0),
+        "cpu_percent_of_a_core": raw.get("cpu_percent_of_a_core"),
         "lateness_window_median_ms": {q: med(f"lateness_{q}_ms") for q in ("p50", "p99", "p999")},
         "lateness_window_worst_ms": {q: max((w[f"lateness_{q}_ms"] for w in windows), default=None)
                                      for q in ("p50", "p99", "p999", "max")},

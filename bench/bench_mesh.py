@@ -331,7 +331,8 @@ def _print(r: dict[str, Any]) -> None:
         med, tot = b["lateness_window_median_ms"], b["lateness_total_ms"]
         print(f"bare loop: lateness (median 1-s window) p50 {med['p50']:.3f} p99 {med['p99']:.3f} "
               f"p99.9 {med['p999']:.3f} ms, whole run p99 {tot['p99']:.2f} max {tot['max']:.2f} ms; "
-              f"> 1 ms late {100 * (b['share_late_over_1ms'] or 0):.2f} % of ticks")
+              f"> 1 ms late {100 * (b['share_late_over_1ms'] or 0):.2f} % of ticks; "
+              f"CPU {b.get('cpu_percent_of_a_core') or float('nan'):.1f} % of a core")
         e = b.get("event_loop_lag_ms") or {}
         if e:
             print(f"bare event loop: lag p99 {e.get('lag_p99_ms') or float('nan'):.1f} ms, max "
