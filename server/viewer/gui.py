@@ -146,6 +146,7 @@ class ControlPanel:
         return controls
 
     def remove_client(self, client_id: int) -> None:
+        """Forget a browser tab that went away."""
         with self._clients_lock:
             self.clients.pop(client_id, None)
         self.access.lock(client_id)
@@ -171,8 +172,17 @@ class ControlPanel:
             self.order_after_session_md = 2.0          # the clients' scheme and gains
             self.show_predicted = g.add_checkbox("Show transmitted copy",
                                                  initial_value=session.uses_prediction, order=4.0)
-            self.show_predicted.on_update(lambda e: on_show_predicted(e.target.value))
+            self.show_predicted.on_update(lambda e: self._on_show_predicted(e, on_show_predicted))
             self.refusal = g.add_markdown("", order=5.0)
+
+    def _on_show_predicted(self, event: viser.GuiEvent, show: Callable[[bool], None]) -> None:
+        """Shared by every tab, so a locked tab may not flip it for the others either."""
+        value = bool(event.target.value)
+        if event.client_id is not None and not self.access.is_unlocked(event.client_id):
+            self.access.refuse("viewer:locked", f"client {event.client_id}: transmitted copy")
+            self.show_predicted.value = not value      # back (calls us with no client)
+            return
+        show(value)
 
     def _session_text(self, s: Session) -> str:
         sites = ", ".join(c.label + (" (here)" if c.site_id == self.site_id else "")
@@ -220,6 +230,7 @@ class ControlPanel:
             self.links_md = self.gui.add_markdown("_waiting for the loop_")
 
     def refresh_links(self) -> None:
+        """Redraw the link table from the status source."""
         try:
             status = self.status()
         except Exception as exc:   # the bridge is another engineer's thread: report, don't die
@@ -259,6 +270,7 @@ class ControlPanel:
         self.history.append(snap)
 
     def refresh_plots(self) -> None:
+        """Push the recent history to the plots."""
         h = self.history
         if h.count < 2:
             return
@@ -276,6 +288,7 @@ class ControlPanel:
             self.rec_md = self.gui.add_markdown("", order=1.0)
 
     def recording_label(self) -> str:
+        """The recording button's label for its state."""
         return "Start recording" if self._recording_path is None else "Stop recording"
 
     def toggle_recording(self, path: str) -> None:

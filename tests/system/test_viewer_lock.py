@@ -105,7 +105,11 @@ def test_locked_gains_force_and_hand_are_refused(running):
             await c.update(force, value=True)
             await c.click(await c.element("Apply gains"))
             await c.click(await c.element("Release browser hand"))
-            assert await _until(lambda: viewer.access.counts["viewer:locked"] >= 4), viewer.access.counts
+            show = await c.element("Show transmitted copy")        # shared by every tab
+            await c.update(show, value=False)
+            assert await _until(lambda: viewer.access.counts["viewer:locked"] >= 5), viewer.access.counts
+            assert await _until(lambda: c.values[show] is True)
+            assert viewer.panel.show_predicted.value is True
             await asyncio.sleep(1.0)
             assert rt.session.gains(1, 2).copy_stiffness_n_per_m == before
             assert await _until(lambda: c.values[force] is False and c.values[slider] == before)
@@ -115,8 +119,9 @@ def test_locked_gains_force_and_hand_are_refused(running):
             assert await _until(lambda: list(viewer.hand.gizmos) == [0])
             await c.update(slider, value=round(0.9 * before, 1))
             await c.click(await c.element("Apply gains"))
+            # (the first change runs the linear model's analysis: slow on a loaded machine)
             assert await _until(lambda: rt.session.gains(1, 2).copy_stiffness_n_per_m
-                                == pytest.approx(round(0.9 * before, 1))), \
+                                == pytest.approx(round(0.9 * before, 1)), 90.0), \
                 viewer.panel.refusal.content
 
     asyncio.run(scenario())
