@@ -400,7 +400,22 @@ def frame_costs_us(n: int = 20000) -> dict[str, float]:
             st.on_rtt(0.1)
         return (time.perf_counter() - t) / n * 1e6
 
-    return {"encode_us": min(tx() for _ in range(3)), "receive_us": min(rx() for _ in range(3))}
+    from cohaptic.site import ipc
+
+    def per_call(f: Any) -> float:          # best of three, microseconds
+        best = float("inf")
+        for _ in range(3):
+            t = time.perf_counter()
+            for _ in range(n):
+                f()
+            best = min(best, (time.perf_counter() - t) / n * 1e6)
+        return best
+
+    out_msg = ipc.encode(ipc.PeerPacketOut(2, pkt))
+    return {"encode_us": min(tx() for _ in range(3)), "receive_us": min(rx() for _ in range(3)),
+            "loop_message_us": per_call(lambda: ipc.decode(out_msg)),
+            "packet_check_us": per_call(lambda: PeerPacket.from_bytes(pkt)),
+            "post_to_loop_us": per_call(lambda: ipc.encode(ipc.PeerPacketIn(pkt)))}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -414,7 +429,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     costs = frame_costs_us()
     print(f"bridge CPU per frame: wrap {costs['encode_us']:.1f} us, check + measure "
-          f"{costs['receive_us']:.1f} us")
+          f"{costs['receive_us']:.1f} us (of it the packet check {costs['packet_check_us']:.1f} "
+          f"us); the loop's message in {costs['loop_message_us']:.1f} us, the post to the loop "
+          f"{costs['post_to_loop_us']:.1f} us")
     results = asyncio.run(_run(args.seconds, args.realtime, args.realtime_bridge))
     results["realtime_requested"] = args.realtime
     results["realtime_bridge_requested"] = args.realtime_bridge
