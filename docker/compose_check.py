@@ -54,18 +54,31 @@ def wait_for(what: str, predicate: Callable[[], bool], timeout_s: float) -> None
         time.sleep(0.5)
 
 
+def retry(check: Callable[[], list[str]], settle_s: float) -> list[str]:
+    """``check()`` again until it finds nothing wrong or ``settle_s`` is over; the last
+    findings."""
+    deadline = time.monotonic() + settle_s
+    while True:
+        errors = check()
+        if not errors or time.monotonic() > deadline:
+            return errors
+        time.sleep(1.0)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--session", default="three-user")
     ap.add_argument("--token-file", required=True)
     ap.add_argument("--api-port-base", type=int, default=8000, help="site n on BASE + n")
     ap.add_argument("--json", default=None, metavar="FILE", help="also write the numbers here")
+    ap.add_argument("--settle-s", type=float, default=60.0,
+                    help="how long round trips and loop rates may take to meet their bounds")
     args = ap.parse_args()
     session = load_session(args.session)
     token = open(args.token_file).readline().strip()
     port = {i: args.api_port_base + i for i in session.site_ids}
     failures: list[str] = []
-    report: dict[str, Any] = {"links": {}, "loops_hz": {}, "emulation": {}}
+    report: dict[str, Any] = {"links": {}, "loops_hz": {}}
 
     for i, p in port.items():
         health = get(p, "/api/health")
@@ -81,34 +94,50 @@ def main() -> int:
                    for i in port for row in peers(i).values())
     wait_for("every link connected and measured", settled, 90.0)
 
-    for i in port:
-        for j, row in sorted(peers(i).items()):
-            want_ms = session.link(i, j).rtt_s * 1e3
-            got_ms = row["rtt_median_ms"]
-            tol_ms = RTT_REL_TOL * want_ms + RTT_ABS_TOL_MS
-            report["links"][f"{i}->{j}"] = {"rtt_median_ms": got_ms, "session_rtt_ms": want_ms,
-                                            "emulation": row["emulation"]}
-            report["emulation"][f"{i}->{j}"] = row["emulation"]
-            if row["emulation"] not in ("netem", "app"):
-                failures.append(f"link {i}->{j}: emulation {row['emulation']!r}, expected netem or app")
-            if abs(got_ms - want_ms) > tol_ms:
-                failures.append(f"link {i}->{j}: RTT {got_ms:.1f} ms, session {want_ms:.0f} ms "
-                                f"± {tol_ms:.1f} ms")
-            print(f"compose-check: link {i}->{j}: RTT {got_ms:6.1f} ms (session {want_ms:.0f} ms "
-                  f"± {tol_ms:.1f}), shaped by {row['emulation']}")
-
-    # Loops: the loop's own rate over its last second, sampled for 5 s; the median.
-    rates: dict[int, list[float]] = {i: [] for i in port}
-    for _ in range(10):
+    # Round trips: the median of each link's last 125 echoes (1 s), until every link is
+    # within tolerance or the settle time is over (a site still warming up, e.g. its
+    # first analysis, stalls its event loop and inflates a median for a second or two).
+    def rtt_errors() -> list[str]:
+        errors = []
         for i in port:
-            rates[i].append(get(port[i], "/api/metrics")["loop"]["rate_hz"])
-        time.sleep(0.5)
-    for i, r in rates.items():
-        hz = statistics.median(r)
-        report["loops_hz"][str(i)] = hz
-        print(f"compose-check: site {i}: loop {hz:.1f} Hz (median of {len(r)} samples, min {min(r):.1f})")
-        if hz < MIN_LOOP_HZ:
-            failures.append(f"site {i}: loop at {hz:.1f} Hz < {MIN_LOOP_HZ:g} Hz ({r})")
+            for j, row in sorted(peers(i).items()):
+                want_ms = session.link(i, j).rtt_s * 1e3
+                got_ms = row["rtt_median_ms"]
+                tol_ms = RTT_REL_TOL * want_ms + RTT_ABS_TOL_MS
+                report["links"][f"{i}->{j}"] = {"rtt_median_ms": got_ms, "rtt_min_ms": row["rtt_min_ms"],
+                                                "session_rtt_ms": want_ms, "tolerance_ms": tol_ms,
+                                                "emulation": row["emulation"]}
+                if row["emulation"] not in ("netem", "app"):
+                    errors.append(f"link {i}->{j}: emulation {row['emulation']!r}, expected netem or app")
+                if got_ms is None or abs(got_ms - want_ms) > tol_ms:
+                    errors.append(f"link {i}->{j}: RTT {got_ms} ms (min {row['rtt_min_ms']}), "
+                                  f"session {want_ms:.0f} ms ± {tol_ms:.1f} ms")
+        return errors
+    errors = retry(rtt_errors, args.settle_s)
+    failures += errors
+    for name, link in report["links"].items():
+        print(f"compose-check: link {name}: RTT {link['rtt_median_ms']:6.1f} ms median, "
+              f"{link['rtt_min_ms']:6.1f} min (session {link['session_rtt_ms']:.0f} ms "
+              f"± {link['tolerance_ms']:.1f}), shaped by {link['emulation']}")
+
+    # Loops: the loop's own rate over its last second, sampled for 5 s; the median; again
+    # until all are fast enough or the settle time is over.
+    def loop_errors() -> list[str]:
+        rates: dict[int, list[float]] = {i: [] for i in port}
+        for _ in range(10):
+            for i in port:
+                rates[i].append(get(port[i], "/api/metrics")["loop"]["rate_hz"])
+            time.sleep(0.5)
+        errors = []
+        for i, r in rates.items():
+            report["loops_hz"][str(i)] = {"median": statistics.median(r), "min": min(r)}
+            if statistics.median(r) < MIN_LOOP_HZ:
+                errors.append(f"site {i}: loop at {statistics.median(r):.1f} Hz < {MIN_LOOP_HZ:g} Hz "
+                              f"(samples {[round(x) for x in r]})")
+        return errors
+    failures += retry(loop_errors, args.settle_s)
+    for i, hz in report["loops_hz"].items():
+        print(f"compose-check: site {i}: loop {hz['median']:.1f} Hz (median over 5 s, min {hz['min']:.1f})")
 
     # A live scheme change at one site reaches every site; then back from another.
     ids = sorted(port)
