@@ -141,12 +141,18 @@ def standins(tmp_path_factory):
     hd = build_libhd(d / "openhaptics")
     sdk = build_libdrd(d / "fdsdk")
     hand = StandinHand.in_folder(d)
-    os.environ.update(hand.env())
-    os.environ["FDSDK"] = str(sdk)
+    env = {**hand.env(), "FDSDK": str(sdk)}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
     # libHD.so is opened by name when pyOpenHaptics is imported; the loader takes an
     # already-loaded library of that soname, so load the stand-in first.
     ctypes.CDLL(str(hd / "libHD.so"), mode=ctypes.RTLD_GLOBAL)
-    return hand
+    yield hand
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
 def _standin_rig(hand: StandinHand, cfg: DeviceConfig, make: Callable[[], DeviceAdapter],
