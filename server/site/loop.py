@@ -247,6 +247,10 @@ class HapticLoop:
         v[i["recording"]] = float(self.recording)
         v[i["browser_hand"]] = float(hip.browser_hand is not None)
         v[i["sim_scenario"]] = hip.sim.index if hip.sim is not None else -1.0
+        site = self.site                       # the engine's safety counters (limits, recovery)
+        v[i["peer_range"]] = site.range_rejections
+        v[i["recoveries"]] = site.recoveries
+        v[i["order_resets"]] = sum(ln.order_resets for ln in site.links.values())
         return v
 
     def send_device_status(self) -> None:

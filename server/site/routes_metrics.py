@@ -24,6 +24,7 @@ router = APIRouter(tags=["metrics"])
 
 
 def copy_discrepancy(snap) -> dict[str, float]:
+    """Distance (m) from this copy to each peer's last-known copy."""
     out = {}
     for p in snap.peers:
         d = math.dist(snap.box_pos, p.copy_pos)
@@ -33,6 +34,7 @@ def copy_discrepancy(snap) -> dict[str, float]:
 
 @router.get("/api/metrics")
 def metrics(request: Request) -> Response:
+    """Counters of the loop, the bridge, the viewer and every rejection by reason."""
     ctx = request.app.state.ctx
     rt = ctx.runtime
     snap = rt.latest_snapshot()
@@ -48,6 +50,11 @@ def metrics(request: Request) -> Response:
             "peer_weight": {str(p.site_id): p.weight for p in snap.peers} if snap else {},
             "peer_packets": counters.get("peer_packets", 0),
             "peer_not_newer": counters.get("peer_not_newer", 0),
+            # safety (docs/reliability.md): packets the engine refused as implausible,
+            # re-synchronisations of this copy, ordering resets (restarted peers)
+            "peer_range": counters.get("peer_range", 0),
+            "recoveries": counters.get("recoveries", 0),
+            "order_resets": counters.get("order_resets", 0),
         },
         "rejected": rejected,
         "rejected_total": sum(rejected.values()),

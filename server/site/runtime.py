@@ -155,6 +155,7 @@ class SiteRuntime:
 
     @property
     def loop_pid(self) -> int | None:
+        """The loop process's pid, or None when it is not running."""
         return self._process.pid if self._process is not None else None
 
     @property
@@ -165,6 +166,7 @@ class SiteRuntime:
 
     @property
     def running(self) -> bool:
+        """True while the loop process is alive."""
         return self._process is not None and self._process.is_alive()
 
     # ------------------------------------------------------------------ reads
@@ -208,6 +210,7 @@ class SiteRuntime:
         }
 
     def device_status(self) -> dict[str, Any]:
+        """The device section of ``GET /api/state`` (attached, data age, force, clamps)."""
         got = self._read()
         if got is None:
             return {"kind": self.device}
@@ -241,11 +244,13 @@ class SiteRuntime:
         return out
 
     def loop_counters(self) -> dict[str, int]:
+        """The loop's input counters: peer packets taken or not newer, bad messages."""
         got = self._read()
         if got is None:
             return {}
         s = got[1]
-        return {k: int(s[k]) for k in ("peer_packets", "peer_not_newer", "ipc_bad", "session_errors")}
+        return {k: int(s[k]) for k in ("peer_packets", "peer_not_newer", "ipc_bad", "session_errors",
+                                       "peer_range", "recoveries", "order_resets")}
 
     # ------------------------------------------------------------------ to the loop
     def _send(self, msg: ipc.Message, what: str) -> bool:
@@ -271,6 +276,7 @@ class SiteRuntime:
         self._send(ipc.PeerRestarted(peer_id), "command")
 
     def set_outgoing_handler(self, handler: Callable[[int, bytes], None]) -> None:
+        """Have ``handler(dest, packet_bytes)`` called for each packet the loop emits."""
         self._outgoing = handler
 
     def set_force_handler(self, handler: Callable[[int, float, tuple[float, float, float]], None] | None) -> None:
@@ -278,12 +284,14 @@ class SiteRuntime:
         self._force_handler = handler
 
     def set_prediction_horizon(self, peer_id: int, horizon_s: float) -> None:
+        """Post the predictor's horizon for ``peer_id`` (eq 5.5); insane values are counted."""
         if not math.isfinite(horizon_s) or horizon_s < 0.0 or horizon_s > 10.0:
             self.rejected["api:horizon"] += 1
             return
         self._send(ipc.SetHorizon(peer_id, horizon_s), "command")
 
     def set_browser_hand(self, position_m: tuple[float, float, float] | None) -> None:
+        """Post the viewer's hand (``None`` releases it); bad positions are counted."""
         if position_m is not None:
             if len(position_m) != 3 or not all(
                     isinstance(c, (int, float)) and math.isfinite(c) and abs(c) <= MAX_HAND_ABS_M
@@ -299,13 +307,16 @@ class SiteRuntime:
 
     # ---- websocket device
     def device_attached(self, max_force_n: float) -> None:
+        """A websocket device attached with its force limit (N)."""
         self._send(ipc.DeviceLink(True, max_force_n), "device")
 
     def device_detached(self) -> None:
+        """The websocket device went away: the loop forgets its samples."""
         self._send(ipc.DeviceLink(False, 0.0), "device")
 
     def deliver_device_sample(self, seq: int, t_s: float, position_m: Any,
                               velocity_m_per_s: Any | None) -> None:
+        """Post one websocket device sample, stamped with its arrival time."""
         self._send(ipc.DeviceSample(seq, t_s, vec3(position_m),
                                      None if velocity_m_per_s is None else vec3(velocity_m_per_s),
                                      time.monotonic()), "device")

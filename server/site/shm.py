@@ -108,6 +108,7 @@ STAT_NAMES = (
     "device_fx_n", "device_fy_n", "device_fz_n", "device_clamped", "device_samples",
     "peer_packets", "peer_not_newer", "ipc_dropped", "ipc_bad", "session_errors",
     "recording", "browser_hand", "sim_scenario",
+    "peer_range", "recoveries", "order_resets",
 )
 
 # Where a snapshot field comes from on a stepped SiteVE when it is not the same-named
