@@ -82,6 +82,7 @@ class SerialDevice:
         self._connects = 0
         self._rx_hz = 0.0
         self._stale_logged = False
+        self._raw: tuple[float, float, float] | None = None   # newest reading, device units
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "SerialDevice":
@@ -161,6 +162,8 @@ class SerialDevice:
             "force_n": list(self._written),
             "max_force_n": self.config.max_force_n,
             "last_error": self._last_error,
+            "name": self.config.name,
+            "device_position": list(self._raw) if self._raw is not None else None,
         }
 
     # ------------------------------------------------------------------ port handling
@@ -258,6 +261,7 @@ class SerialDevice:
     def _accept(self, frame: Frame, now: float) -> int:
         """Map, range-check and publish one position frame; 1 if accepted."""
         c = self.config
+        self._raw = frame.values
         pos = c.to_ve(frame.values)
         if not c.in_range(pos):
             self._range_rejects += 1
