@@ -6,9 +6,11 @@ One site (``SiteRuntime``, its loop in its own process, a simulated user) and it
 them as viewers, and receive every update without rendering: the server side of a
 viewer, as when the browsers run on the users' own machines); and 1 headless Chromium
 page (Debian's chromium, SwiftShader WebGL) rendering the scene on this machine's CPU
-(five software-rendering browsers do not fit on a 2-core machine). In each, the loop's
-lateness p99 over its last 1000 ticks is sampled once a second, and the viewer's
-achieved scene update rate is read from :meth:`SiteViewer.stats`. The thesis ran graphics at 32 frames/s (Ch 7.1.4); the viewer
+(five software-rendering browsers do not fit on a 2-core machine); then the viewer as
+``cohaptic site`` runs it, in a process of its own (``ViewerProcess``), with 1 and 5 raw
+clients. In each, the loop's lateness p99 over its last 1000 ticks is sampled once a
+second, this process's event-loop lag is probed (the site's main process: what the peer
+bridge waits for), and the viewer's achieved scene update rate is read from its stats. The thesis ran graphics at 32 frames/s (Ch 7.1.4); the viewer
 aims at 50 updates/s and must reach at least 30 with clients connected.
 
     .venv/bin/python -m bench.bench_viewer [--seconds 8] [--realtime]
@@ -35,10 +37,16 @@ def _free_port() -> int:
 
 
 async def _sample(runtime: Any, viewer: Any, seconds: float) -> dict[str, Any]:
-    """Once a second: the loop's lateness p99 (last 1000 ticks) and the viewer's rate."""
+    """Once a second: the loop's lateness p99 (last 1000 ticks) and the viewer's rate; and
+    this process's event-loop lag over the condition (the site's main process: the
+    bridge's loop, which an in-process viewer shares the GIL with)."""
+    from cohaptic.site.lag_probe import LagProbe
+
     p99, p50, rates, clients = [], [], [], []
     end = time.monotonic() + seconds
     await asyncio.sleep(1.0)                       # let the previous condition's window pass
+    probe = LagProbe()
+    probe.start()
     while time.monotonic() < end:
         await asyncio.sleep(1.0)
         st = runtime.loop_stats()
@@ -48,7 +56,10 @@ async def _sample(runtime: Any, viewer: Any, seconds: float) -> dict[str, Any]:
             vs = viewer.stats()
             rates.append(vs["update_hz"])
             clients.append(vs["clients"])
+    probe.stop()
+    lag = probe.summary()
     out: dict[str, Any] = {
+        "event_loop_lag_p99_ms": lag["lag_p99_ms"], "event_loop_lag_max_ms": lag["lag_max_ms"],
         "lateness_p99_ms_median": statistics.median(p99),
         "lateness_p99_ms_worst": max(p99),
         "lateness_p50_ms_median": statistics.median(p50),
@@ -67,7 +78,9 @@ async def _run(seconds: float, realtime: bool) -> dict[str, Any]:
     from cohaptic.engine import load_session
     from cohaptic.site.runtime import SiteRuntime
     from cohaptic.viewer import SiteViewer
+    from cohaptic.site.session_control import SessionControl
     from cohaptic.viewer.headless import launch_options, raw_viewer_client
+    from cohaptic.viewer.process import ViewerProcess
 
     session = load_session("two-user-prediction")
     runtime = SiteRuntime(session, 1, device="sim", realtime=realtime)
@@ -99,6 +112,23 @@ async def _run(seconds: float, realtime: bool) -> dict[str, Any]:
             results["viewer_1_chromium"] = await _sample(runtime, viewer, seconds)
             print("viewer, 1 chromium page:", results["viewer_1_chromium"], flush=True)
             await browser.close()
+        viewer.stop()
+        viewer = None
+        # as cohaptic site runs it: the viewer in a process of its own
+        proc = ViewerProcess(runtime, port=_free_port(), token="bench-viewer-token-0123",
+                             session_control=SessionControl(runtime, lambda: None))
+        await proc.start()
+        try:
+            for n in (1, 5):
+                stop = asyncio.Event()
+                raw = [asyncio.create_task(raw_viewer_client(proc.port, stop)) for _ in range(n)]
+                key = f"viewer_process_{n}_raw_client" + ("s" if n > 1 else "")
+                results[key] = await _sample(runtime, proc, seconds)
+                stop.set()
+                results[key]["raw_messages_received"] = await asyncio.gather(*raw)
+                print(f"viewer process, {n} raw websocket client(s):", results[key], flush=True)
+        finally:
+            await proc.stop()
     finally:
         if viewer is not None:
             viewer.stop()
@@ -114,11 +144,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     results = asyncio.run(_run(args.seconds, args.realtime))
     for key in ("no_viewer", "viewer_0_clients", "viewer_1_raw_client", "viewer_5_raw_clients",
-                "viewer_1_chromium"):
+                "viewer_1_chromium", "viewer_process_1_raw_client",
+                "viewer_process_5_raw_clients"):
         r = results.get(key, {})
         rate = r.get("viewer_update_hz_median")
-        print(f"{key:>20}: loop lateness p99 {r.get('lateness_p99_ms_median', float('nan')):7.3f} ms "
-              f"(worst {r.get('lateness_p99_ms_worst', float('nan')):7.3f})"
+        print(f"{key:>28}: loop lateness p99 {r.get('lateness_p99_ms_median', float('nan')):7.3f} ms "
+              f"(worst {r.get('lateness_p99_ms_worst', float('nan')):7.3f}); this event loop's "
+              f"lag p99 {r.get('event_loop_lag_p99_ms') or float('nan'):6.1f} max "
+              f"{r.get('event_loop_lag_max_ms') or float('nan'):6.1f} ms"
               + (f", viewer {rate:5.1f} updates/s" if rate is not None else ""))
     write_report("viewer-realtime" if args.realtime else "viewer", results)
     return 0
