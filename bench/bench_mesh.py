@@ -264,6 +264,9 @@ def _add_bare_and_lag(out: dict[str, Any], bare: dict[str, Any], lags: dict[int,
             "p99_window_median": statistics.median(
                 [x["lag_p99_ms"] for x in lags[i] if x.get("lag_p99_ms") is not None] or [0.0]),
             "stalls_over_20ms": end.get("stalls_over_20ms"),
+            "busy_max_since_start": end.get("busy_max_ms"),        # of it, the process's own work
+            "busy_max_at_s": end.get("busy_max_at_s"),
+            "sched_fifo": end.get("sched_fifo"),
         }
     out["live_change"] = change
 
@@ -353,7 +356,9 @@ def _print(r: dict[str, Any]) -> None:
             print(f"        p99 / bare loop p99 = {ratio:.2f} (target 1.5); event-loop lag max "
                   f"{lag.get('max_during_run') or float('nan'):.1f} ms during the run, "
                   f"{lag.get('max_since_start') or float('nan'):.1f} ms since start "
-                  f"(at {lag.get('max_since_start_at_s') or float('nan'):.1f} s); target 20 ms")
+                  f"(at {lag.get('max_since_start_at_s') or float('nan'):.1f} s; of it the process's "
+                  f"own work at most {lag.get('busy_max_since_start') or float('nan'):.1f} ms); "
+                  "target 20 ms")
     for name, l in r["links"].items():
         a = l["added_rtt_ms"]
         print(f"link {name}: RTT over the emulated {l['emulated_rtt_ms']:.0f} ms: p50 "
