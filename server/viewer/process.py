@@ -209,7 +209,12 @@ class ViewerProcess:
         op = msg.get("op")
         if op == "hand":
             self.hand_posts += 1
-            self.runtime.set_browser_hand(_hand_position(msg.get("position_m")))
+            pos = msg.get("position_m")
+            if pos is not None and not (isinstance(pos, list) and len(pos) == 3):
+                self.runtime.rejected["viewer:browser_hand"] += 1
+                return
+            # None releases; the runtime checks the numbers (finite, within 1 m)
+            self.runtime.set_browser_hand(None if pos is None else tuple(pos))
         elif op == "ready":
             self.port = int(msg.get("port", self.port))
             if self._ready is not None and not self._ready.done():
@@ -272,15 +277,6 @@ class ViewerProcess:
         if op in ("scheme", "gains"):
             answer["session"] = self.runtime.session.to_dict()
         return answer
-
-
-def _hand_position(value: Any) -> tuple[float, float, float] | None:
-    """None (release) or three numbers; anything else is refused by the runtime's check."""
-    if value is None:
-        return None
-    if not isinstance(value, list) or len(value) != 3:
-        return (float("nan"),) * 3            # refused and counted as api:browser_hand
-    return tuple(value)                         # type: ignore[return-value]
 
 
 def _jsonable(value: Any) -> Any:

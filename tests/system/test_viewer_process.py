@@ -188,3 +188,44 @@ def test_realtime_bridge_raises_the_main_process_only(tmp_path):
         assert worker, "no analysis worker"
         for pid in (m["viewer"]["pid"], *worker):
             assert os.sched_getscheduler(pid) == os.SCHED_OTHER, pid
+
+
+def test_malformed_viewer_messages_are_counted_and_lose_nothing():
+    """The main process's end of the viewer socket: garbage and malformed requests are
+    counted (``viewer:bad_message``, ``viewer:browser_hand``, the runtime's own
+    ``api:browser_hand`` for non-finite or far positions), never raised; a good request
+    after them is still answered."""
+    import socket as socket_
+
+    from cohaptic.engine import load_session
+    from cohaptic.site.runtime import SiteRuntime
+    from cohaptic.viewer.process import ViewerProcess
+    from cohaptic.viewer.remote import decode, encode
+
+    runtime = SiteRuntime(load_session("two-user-prediction"), 1, device="sim")   # not started
+    vp = ViewerProcess(runtime, port=0, session_control=None, token=TOKEN)
+    mine, theirs = socket_.socketpair(socket_.AF_UNIX, socket_.SOCK_SEQPACKET)
+    mine.setblocking(False)
+    vp._sock = mine
+
+    async def scenario() -> dict:
+        vp._loop = asyncio.get_running_loop()
+        vp._loop.add_reader(mine.fileno(), vp._on_readable)
+        for raw in (b"\xff not json", b"[1, 2]", b'{"op": 5}', b'{"op": "format_disk"}'):
+            theirs.send(raw)
+        for pos in ("x", [1, 2], [float("nan"), 0.0, 0.0], [5.0, 0.0, 0.0]):
+            theirs.send(encode({"op": "hand", "position_m": pos}))
+        theirs.send(encode({"op": "session", "id": 7, "fingerprint": "stale"}))
+        reply = await asyncio.wait_for(vp._loop.sock_recv(theirs, 1 << 20), 10.0)
+        vp._loop.remove_reader(mine.fileno())
+        return decode(reply)
+
+    theirs.setblocking(False)
+    reply = asyncio.run(scenario())
+    assert reply["id"] == 7 and reply["session"]["name"] == "two-user-prediction"
+    assert reply["fingerprint"] == runtime.session.fingerprint()
+    assert runtime.rejected["viewer:bad_message"] == 4          # not JSON, a list, 5, unknown
+    assert runtime.rejected["viewer:browser_hand"] == 2         # "x", two numbers
+    assert runtime.rejected["api:browser_hand"] == 2            # NaN, 5 m away
+    mine.close()
+    theirs.close()
