@@ -12,8 +12,8 @@ workspace.
    2 and 3: refused (``peer:range``), every box stays in the workspace, the mesh
    re-engages within 5 s of the attack.
 
-The viewer's lock (a session change from the viewer without unlocking is refused) is
-tested with the viewer itself (``tests/system/test_viewer_*``), not here.
+4. a websocket to site 1's viewer sends the Scheme dropdown's update without unlocking:
+   refused, no site's scheme changes (the viewer's own tests: ``test_viewer_lock.py``).
 """
 
 from __future__ import annotations
@@ -64,12 +64,14 @@ class Mesh:
     def __init__(self, tmp_path) -> None:
         self.tmp_path = tmp_path
         self.ports = {i: free_port() for i in IDS}
+        self.viewer_port = free_port()            # site 1 runs its viewer
         self.sites: dict[int, SiteProcess] = {}
 
     def start(self, i: int, wait: bool = True) -> SiteProcess:
         peers = {j: f"ws://127.0.0.1:{self.ports[j]}" for j in IDS if j != i}
+        extra = ["--emulate-links"] + (["--viewer-port", str(self.viewer_port)] if i == 1 else [])
         sp = start_site(self.tmp_path, session=SESSION.name, site=i, device="sim",
-                        api_port=self.ports[i], peers=peers, extra_args=["--emulate-links"],
+                        api_port=self.ports[i], peers=peers, extra_args=extra, viewer=i == 1,
                         wait=wait)
         self.sites[i] = sp
         return sp
@@ -205,4 +207,23 @@ def test_a_hostile_peer_sending_1e9_m_moves_no_box_and_the_mesh_re_engages(mesh)
     poll(lambda: all(mesh.view(i)[j]["weight"] > 0.0 for i in IDS for j in IDS if j != i),
          BACK_S, "every coupler engaging again")
     print(f"after the attack ({sent} frames), the mesh was heard again in {back:.2f} s")
+    assert mesh.boxes_inside()
+
+
+def test_a_viewer_session_change_without_unlocking_is_refused(mesh):
+    from cohaptic.viewer.headless import RawGuiClient
+
+    def schemes() -> set[str]:
+        return {mesh.sites[i].get("/api/state")["scheme"] for i in IDS}
+
+    assert schemes() == {SESSION.scheme}
+
+    async def attack() -> None:
+        async with RawGuiClient(mesh.viewer_port) as c:
+            dropdown = await c.element("Scheme", timeout_s=60.0)
+            await c.update(dropdown, value="distributed")     # what the dropdown sends
+            await asyncio.sleep(2.0)                           # long enough to have landed
+
+    asyncio.run(attack())
+    assert schemes() == {SESSION.scheme}                       # no site changed
     assert mesh.boxes_inside()
