@@ -37,6 +37,18 @@ for tool in dockerd docker docker-compose; do
 done
 [[ -x $PY ]] || { say "error: $PY not found (make venv, or set PY)"; exit 1; }
 
+# The compose file publishes these on 127.0.0.1; something else holding one would make
+# `up` fail half-way (or the checks talk to the wrong server).
+busy=$("$PY" - <<'PORTS'
+import socket
+for port in (8001, 8002, 8003, 8081, 8082, 8083):
+    with socket.socket() as s:
+        if s.connect_ex(("127.0.0.1", port)) == 0:
+            print(port, end=" ")
+PORTS
+)
+[[ -z $busy ]] || { say "error: host ports $busy are in use; the compose file publishes 8001-8003 and 8081-8083 (cohaptic demo uses them too)"; exit 1; }
+
 work=$(mktemp -d /tmp/cohaptic-compose.XXXXXX)
 export DOCKER_HOST=unix://$work/docker.sock
 # docker-compose v1 builds through the daemon's API (the classic builder), which honours
