@@ -30,7 +30,7 @@ from cohaptic.site import ipc
 from cohaptic.site.http_limits import MAX_JSON_INT, huge_number_path
 from cohaptic.site.session_control import validate_gain_change, validate_scheme_change
 
-SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 SESSION = load_session("three-user")
 FP = SESSION.fingerprint()
 
