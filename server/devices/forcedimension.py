@@ -27,8 +27,11 @@ def import_dhd() -> Any:
     if importlib.util.find_spec("forcedimension_core") is None:
         raise MissingDeviceSupport("forcedimension needs the forcedimension-core package: "
                                    "pip install 'cohaptic[forcedimension]'") from None
+    import contextlib
+    import io
     try:
-        from forcedimension_core import dhd    # loads libdrd on import
+        with contextlib.redirect_stderr(io.StringIO()):   # its own search notes: ours is the line
+            from forcedimension_core import dhd           # loads libdrd on import
     except (ImportError, OSError, AttributeError) as exc:
         raise MissingDeviceSupport(
             "forcedimension needs the Force Dimension SDK's libdrd (>= 3.16): install the SDK "

@@ -135,5 +135,5 @@ def test_missing_library_is_one_line_at_start(tmp_path):
                          text=True, timeout=60,
                          env={"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "FDSDK": str(tmp_path)})
     assert out.returncode == 2
-    errors = [ln for ln in out.stderr.splitlines() if "error" in ln]
-    assert len(errors) == 1 and "Force Dimension SDK" in errors[0] and "FDSDK" in errors[0], out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Force Dimension SDK" in lines[0] and "FDSDK" in lines[0], out.stderr
