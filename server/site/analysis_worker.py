@@ -15,6 +15,7 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import multiprocessing
+import os
 import threading
 import time
 from concurrent.futures.process import BrokenProcessPool
@@ -37,6 +38,24 @@ class AnalysisUnavailable(CohapticError):
 
 
 # ---------------------------------------------------------------- in the worker process
+PARENT_CHECK_S = 1.0
+
+
+def _init_worker() -> None:
+    """Normal scheduling (the site's main process may run under SCHED_FIFO), and leave
+    with the site: a pool worker blocked on its task queue never sees the parent die
+    (measured: orphaned after a ``kill -9`` of the site), so a thread watches the parent."""
+    normal_scheduling()
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_CHECK_S)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _warm_up() -> tuple[bool, float, float, str]:
     """(available, DEFAULT_DELTA, import seconds, why not): import the analysis once."""
     t0 = time.monotonic()
@@ -80,7 +99,7 @@ class AnalysisWorker:
         self._ready.clear()
         self._pool = pool = concurrent.futures.ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-            initializer=normal_scheduling)
+            initializer=_init_worker)
         pool.submit(_warm_up).add_done_callback(self._on_warm)
 
     def _on_warm(self, fut: concurrent.futures.Future) -> None:
@@ -99,6 +118,7 @@ class AnalysisWorker:
         self._ready.set()
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> bool:
+        """Start the worker if needed; True once it has imported the analysis."""
         self.start()
         return self._ready.wait(timeout_s)
 
@@ -126,12 +146,14 @@ class AnalysisWorker:
         raise AnalysisUnavailable("the analysis worker failed twice; the change was not applied")
 
     def stop(self) -> None:
+        """Stop the worker process."""
         with self._lock:
             pool, self._pool = self._pool, None
         if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
 
     def status(self) -> dict[str, Any]:
+        """Ready, available, import time, restarts (for ``/api/metrics``)."""
         return {"ready": self._ready.is_set(), "available": self.available,
                 "import_s": self.import_s, "restarts": self.restarts,
                 "pid": next(iter(getattr(self._pool, "_processes", None) or {}), None)}

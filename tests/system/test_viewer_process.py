@@ -22,7 +22,7 @@ import psutil
 import pytest
 
 from cohaptic.site.lag_probe import LagProbe
-from site_helpers import TOKEN, free_port, site_process, wait_until
+from site_helpers import TOKEN, free_port, pid_alive, site_process, start_site, wait_until
 from viewer_wire import WireViewerClient
 
 pytestmark = pytest.mark.timeout(240)
@@ -229,3 +229,22 @@ def test_malformed_viewer_messages_are_counted_and_lose_nothing():
     assert runtime.rejected["api:browser_hand"] == 2            # NaN, 5 m away
     mine.close()
     theirs.close()
+
+
+def test_every_child_follows_a_killed_site(tmp_path):
+    """``kill -9`` of the site's main process: the loop, the viewer process and the
+    analysis worker all leave with it (none is orphaned holding a port or scipy)."""
+    import signal
+
+    site = start_site(tmp_path, session="two-user-prediction", site=1, device="sim",
+                      viewer=True)
+    try:
+        wait_until(lambda: "analysis ready" in site.log(), 120, f"no analysis:\n{site.log()}")
+        kids = [p.pid for p in psutil.Process(site.proc.pid).children()]
+        m = site.get("/api/metrics")
+        assert {m["loop"]["loop_pid"], m["viewer"]["pid"]} <= set(kids)
+        assert any(_maps(k, "/site-packages/scipy/") for k in kids)
+    finally:
+        site.stop(sig=signal.SIGKILL)
+    wait_until(lambda: not any(pid_alive(k) for k in kids), 20,
+               f"orphans left: {[k for k in kids if pid_alive(k)]}")
