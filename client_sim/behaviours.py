@@ -67,6 +67,7 @@ class Sine:
     frequency_hz: float = 0.5
 
     def command(self, t_s: float) -> HandCommand:
+        """The hand's intent at ``t_s``: a sine about the start."""
         w = 2.0 * math.pi * self.frequency_hz
         s, c = math.sin(w * t_s), math.cos(w * t_s)
         return HandCommand(_add(self.centre_m, self.amplitude_m, s), _add(ZERO3, self.amplitude_m, w * c))
@@ -94,6 +95,7 @@ class Reach:
         return (self.start_m,) + self.targets_m + ((self.start_m,) if self.repeat else ())
 
     def command(self, t_s: float) -> HandCommand:
+        """The hand's intent at ``t_s``: minimum-jerk reaches with dwells."""
         pts = self._points()
         leg_s = self.move_s + self.dwell_s
         n_legs = len(pts) - 1
@@ -125,6 +127,7 @@ class Replay:
             raise BehaviourError("replay trace times must increase strictly")
 
     def command(self, t_s: float) -> HandCommand:
+        """The recorded trajectory at ``t_s`` (interpolated; looped if asked)."""
         ts = self.times_s
         t = ts[0] + math.fmod(t_s, ts[-1] - ts[0]) if self.loop else ts[0] + t_s
         if t >= ts[-1]:
@@ -197,6 +200,7 @@ class Step:
     ramp_s: float
 
     def command(self, t_s: float) -> HandCommand:
+        """A minimum-jerk ramp to the step, then held (or the sine on it)."""
         tau = t_s - self.start_s
         s, ds = min_jerk(tau / self.ramp_s) if self.ramp_s > 0 else (1.0, 0.0)
         df = (self.force_to_n[0] - self.force_from_n[0], self.force_to_n[1] - self.force_from_n[1],
@@ -223,10 +227,12 @@ class Script:
 
     @property
     def duration_s(self) -> float:
+        """The script's length: the end of its last step (s)."""
         last = self.steps[-1]
         return last.start_s + last.duration_s
 
     def command(self, t_s: float) -> HandCommand:
+        """The command of the step active at ``t_s`` (repeating if asked)."""
         if self.repeat:
             t_s = math.fmod(max(t_s, 0.0), self.duration_s)
         starts = [s.start_s for s in self.steps]
@@ -289,6 +295,7 @@ def parse_script(doc: dict[str, Any], start_m: Sequence[float]) -> Script:
 
 
 def load_script(path: str | Path, start_m: Sequence[float]) -> Script:
+    """Load a behaviour script (TOML) starting at ``start_m``; BehaviourError names the field."""
     p = Path(path)
     try:
         doc = tomllib.loads(p.read_text())

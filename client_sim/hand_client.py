@@ -121,13 +121,16 @@ class HandClient:
 
     @property
     def hand(self) -> SimulatedHand | None:
+        """The simulated hand, once connected."""
         return self._hand
 
     def stop(self) -> None:
+        """Ask :meth:`run` to finish."""
         self._stop.set()
 
     # ------------------------------------------------------------------ connection loop
     async def run(self) -> ClientStats:
+        """Connect, stream and reconnect with backoff until stopped or done."""
         o = self.options
         rng = random.Random()
         attempt = 0

@@ -117,6 +117,7 @@ class AdapterCore:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "AdapterCore":
+        """Start the I/O thread (idempotent); returns self."""
         if self._thread is None:
             self._stop.clear()
             self._state = "connecting"

@@ -86,6 +86,7 @@ def _kind_byte(kind: str) -> bytes:
 
 
 def encode_binary(kind: str, seq: int, values: Iterable[float]) -> bytes:
+    """One binary frame of ``kind`` with ``seq`` and three values (finite only)."""
     x, y, z = (float(v) for v in values)
     for v in (x, y, z):
         if not math.isfinite(v) or abs(v) > _FLOAT32_MAX:
@@ -95,6 +96,7 @@ def encode_binary(kind: str, seq: int, values: Iterable[float]) -> bytes:
 
 
 def encode_text(kind: str, seq: int, values: Iterable[float]) -> bytes:
+    """One text line of ``kind`` with ``seq`` and three values (finite only)."""
     x, y, z = (float(v) for v in values)
     for v in (x, y, z):
         if not math.isfinite(v):
@@ -149,6 +151,7 @@ class BinaryDecoder(_Counts):
         self._resyncing = False   # bytes skipped right after a rejected frame are its rest
 
     def feed(self, data: bytes) -> list[Frame]:
+        """The complete frames in ``data`` plus what was buffered; bad ones counted."""
         buf = self._buf
         buf += data
         out: list[Frame] = []
@@ -212,6 +215,7 @@ class TextDecoder(_Counts):
         self._buf = bytearray()
 
     def feed(self, data: bytes) -> list[Frame]:
+        """The complete lines in ``data`` plus what was buffered; bad ones counted."""
         buf = self._buf
         buf += data
         out: list[Frame] = []
@@ -264,6 +268,7 @@ class TextDecoder(_Counts):
         return _checked(self, self._expect, seq, (nums[0], nums[1], nums[2]))
 
     def drop_partial(self) -> bool:
+        """Drop a half-received line (after a gap); True if there was one."""
         had = bool(self._buf.strip())
         self._buf.clear()
         if had:

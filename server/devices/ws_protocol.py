@@ -341,17 +341,20 @@ def _list3(v: Any) -> list[float]:
 
 def encode_hello(*, token: str, name: str, dof: int, workspace_m: Any,
                  max_force_n: float, rate_hz: float) -> str:
+    """The device's ``hello`` (token, name, DOF, workspace, force limit, rate)."""
     return _dumps({"type": "hello", "token": token, "name": name, "dof": int(dof),
                    "workspace_m": [_list3(workspace_m[0]), _list3(workspace_m[1])],
                    "max_force_n": float(max_force_n), "rate_hz": float(rate_hz)})
 
 
 def encode_welcome(*, site: int, control_period_s: float, max_force_n: float) -> str:
+    """The site's ``welcome`` (site id, control period, force limit)."""
     return _dumps({"type": "welcome", "site": int(site),
                    "control_period_s": float(control_period_s), "max_force_n": float(max_force_n)})
 
 
 def encode_sample(*, seq: int, t_s: float, position_m: Any, velocity_m_per_s: Any = None) -> str:
+    """One position sample (velocity optional)."""
     obj: dict[str, Any] = {"type": "sample", "seq": int(seq), "t_s": float(t_s),
                            "position_m": _list3(position_m)}
     if velocity_m_per_s is not None:
@@ -360,4 +363,5 @@ def encode_sample(*, seq: int, t_s: float, position_m: Any, velocity_m_per_s: An
 
 
 def encode_force(*, seq: int, t_s: float, force_n: Any) -> str:
+    """The force to render, echoing the newest sample's seq and time."""
     return _dumps({"type": "force", "seq": int(seq), "t_s": float(t_s), "force_n": _list3(force_n)})

@@ -311,6 +311,7 @@ class Session:
         return _validated(dataclasses.replace(self, links=links))
 
     def replace(self, **changes: Any) -> "Session":
+        """This session with ``changes`` applied, validated."""
         return _validated(dataclasses.replace(self, **changes))
 
     # ---- agreement between sites
@@ -346,6 +347,7 @@ class Session:
         return hashlib.sha256(blob).hexdigest()[:16]
 
     def to_dict(self) -> dict[str, Any]:
+        """The session as a document (the TOML file's structure)."""
         return _session_to_doc(self)
 
 

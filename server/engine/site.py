@@ -86,6 +86,7 @@ class SiteSnapshot:
     peers: tuple[PeerSnapshot, ...] = field(default_factory=tuple)
 
     def to_dict(self) -> dict[str, Any]:
+        """The snapshot as nested plain dicts and tuples."""
         from dataclasses import asdict
 
         return asdict(self)
@@ -205,6 +206,7 @@ class SiteVE:
     # ------------------------------------------------------------------ inputs
     @property
     def time_s(self) -> float:
+        """This site's time: ``tick × Tc`` (s)."""
         return self.tick * self.dt
 
     def set_hip(self, pos: Sequence[float], vel: Sequence[float]) -> None:
@@ -601,6 +603,7 @@ class SiteVE:
 
     # ------------------------------------------------------------------ reads
     def snapshot(self) -> SiteSnapshot:
+        """A consistent read of this site's VE after the last tick."""
         now = self.time_s
         peers = tuple(
             PeerSnapshot(

@@ -25,6 +25,7 @@ _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,100}\.csv$")
 
 @router.post("/api/recording/start", dependencies=[Depends(require_token)])
 def start(request: Request, body: dict | None = Body(default=None)) -> dict:
+    """Start recording this site's trace to a file."""
     ctx = request.app.state.ctx
     rt = ctx.runtime
     body = body or {}
@@ -43,6 +44,7 @@ def start(request: Request, body: dict | None = Body(default=None)) -> dict:
 
 @router.post("/api/recording/stop", dependencies=[Depends(require_token)])
 def stop(request: Request) -> dict:
+    """Stop recording; the file and its row count."""
     try:
         return request.app.state.ctx.runtime.recording_stop()
     except SiteRuntimeError as exc:

@@ -22,6 +22,7 @@ router = APIRouter(tags=["session"])
 
 @router.get("/api/session")
 def get_session(request: Request) -> dict:
+    """The session in force (with its fingerprint)."""
     rt = request.app.state.ctx.runtime
     doc = rt.session.to_dict()
     return {"site": rt.site_id, "fingerprint": rt.session.fingerprint(), "session": doc}
@@ -39,6 +40,7 @@ def _run(fn: Any, *args: Any) -> dict:
 
 @router.put("/api/session/scheme", dependencies=[Depends(require_token)])
 def put_scheme(request: Request, body: dict = Body(..., examples=[{"scheme": "predictive"}])) -> dict:
+    """Change the scheme live on every site (validated, then flooded to peers)."""
     extra = sorted(set(body) - {"scheme"})
     if extra:
         raise HTTPException(422, {"field": extra[0], "problem": "unknown field"})
@@ -50,6 +52,7 @@ def put_scheme(request: Request, body: dict = Body(..., examples=[{"scheme": "pr
 @router.put("/api/session/gains", dependencies=[Depends(require_token)])
 def put_gains(request: Request, body: dict = Body(..., examples=[
         {"site": 1, "peer": 2, "copy_stiffness_n_per_m": 40.0, "force": False}])) -> dict:
+    """Change gains live (refused if unstable unless ``force``)."""
     force = body.get("force", False)
     if not isinstance(force, bool):
         raise HTTPException(422, {"field": "force", "problem": "must be true or false"})

@@ -17,6 +17,7 @@ router = APIRouter(tags=["state"])
 
 
 def state_document(ctx) -> dict:
+    """The ``GET /api/state`` document: snapshot, loop, device and peers."""
     rt = ctx.runtime
     snap = rt.latest_snapshot()
     if snap is None:
@@ -33,11 +34,13 @@ def state_document(ctx) -> dict:
 
 @router.get("/api/state")
 def state(request: Request) -> Response:
+    """This site's state now (one snapshot of the loop)."""
     return json_response(state_document(request.app.state.ctx))
 
 
 @router.get("/api/peers")
 def peers(request: Request) -> list[dict]:
+    """The peer links: connection, delay, jitter, loss, horizon."""
     bridge = request.app.state.ctx.bridge
     if bridge is None:
         return []

@@ -232,14 +232,17 @@ class SessionControl:
         preload_analysis()            # before the first change, in its own process
 
     def bind_loop(self, loop: asyncio.AbstractEventLoop) -> None:
+        """The event loop that broadcasts changes (set at start-up)."""
         self._loop = loop
 
     def change_scheme(self, scheme: Any) -> dict[str, Any]:
+        """Validate, apply here and broadcast a scheme change."""
         with self._lock:
             new = validate_scheme_change(self.runtime.session, scheme)
             return self._apply(new)
 
     def change_gains(self, changes: Mapping[str, Any], force: bool = False) -> dict[str, Any]:
+        """Validate, apply here and broadcast gain changes."""
         with self._lock:
             new = validate_gain_change(self.runtime.session, changes, bool(force))
             return self._apply(new)

@@ -108,6 +108,7 @@ class ViewerAccess:
             return int(client_id) in self._blocked
 
     def is_unlocked(self, client_id: int | None) -> bool:
+        """True if browser tab ``client_id`` may change the session."""
         if client_id is None:
             return False
         with self._lock:
@@ -151,6 +152,7 @@ class ViewerAccess:
         return True
 
     def stats(self) -> dict[str, int]:
+        """Unlocked tabs and refusals by reason."""
         with self._lock:
             unlocked = len(self._unlocked)
         return {"unlocked_clients": unlocked, **dict(self.counts)}

@@ -36,6 +36,7 @@ class LinkError(CohapticError):
 
 
 def encode(msg: dict[str, Any]) -> bytes:
+    """One message of the viewer's socket: compact JSON, UTF-8."""
     return json.dumps(msg, separators=(",", ":")).encode("utf-8")
 
 
@@ -120,6 +121,7 @@ class MainLink:
                 raise LinkError(f"the site's main process has gone ({exc})") from None
 
     def close(self) -> None:
+        """Shut the socket down (the site's side sees EOF)."""
         try:
             self.sock.shutdown(socket.SHUT_RDWR)
         except OSError:
@@ -171,6 +173,7 @@ class RemoteRuntime:
 
     @property
     def session(self) -> Session:
+        """The site's session as last adopted."""
         with self._lock:
             return self._session
 
@@ -200,10 +203,12 @@ class RemoteRuntime:
         return self._last
 
     def latest_snapshot(self) -> SiteSnapshot | None:
+        """The newest snapshot, read from the loop's shared memory."""
         got = self._read()
         return got[0] if got is not None else None
 
     def loop_stats(self) -> dict[str, Any]:
+        """The loop's statistics from the same shared-memory read."""
         got = self._read()
         if got is None:
             return {"running": False}
@@ -213,6 +218,7 @@ class RemoteRuntime:
 
     # ---- writes (requests to the main process)
     def set_browser_hand(self, position_m: Sequence[float] | None) -> None:
+        """Post the gizmo's position (or ``None``) to the site's main process."""
         pos = None if position_m is None else [float(c) for c in position_m]
         try:
             self.link.post("hand", position_m=pos)
@@ -220,18 +226,22 @@ class RemoteRuntime:
             pass                     # the site is stopping; the hand goes with it
 
     def apply_session_change(self, new_session: Session) -> None:
+        """Refused: changes go through the site's SessionControl (RemoteControl)."""
         raise CohapticError("the viewer process changes the session through the site's "
                             "SessionControl (RemoteControl), never directly")
 
     def recording_start(self, path: str) -> None:
+        """Ask the site to start recording to ``path``; raises its refusal."""
         _raise_refusal(self.link.call("rec_start", path=str(path)))
 
     def recording_stop(self) -> dict[str, Any]:
+        """Ask the site to stop recording; where the file went and how many rows."""
         reply = self.link.call("rec_stop", timeout_s=30.0)
         _raise_refusal(reply)
         return dict(reply.get("result") or {})
 
     def close(self) -> None:
+        """Detach from the snapshot block."""
         reader, self._reader = self._reader, None
         if reader is not None:
             reader.close()
@@ -252,7 +262,9 @@ class RemoteControl:
         return dict(reply.get("result") or {})
 
     def change_scheme(self, scheme: Any) -> dict[str, Any]:
+        """Ask the site to validate and apply a scheme change."""
         return self._change("scheme", scheme=scheme)
 
     def change_gains(self, changes: Any, force: bool = False) -> dict[str, Any]:
+        """Ask the site to validate and apply gain changes (``force``: past the radius)."""
         return self._change("gains", changes=changes, force=bool(force))
