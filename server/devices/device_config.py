@@ -149,11 +149,20 @@ _KEYS = {"dof", "protocol", "axes", "scale", "offset_m", "force_units_per_n", "m
          "velocity_cutoff_hz", "name"}
 
 
+def _float(name: str, value: int | float) -> float:
+    """``float(value)``; an integer too large for a float is a :class:`DeviceConfigError`."""
+    try:
+        return float(value)
+    except OverflowError:
+        raise DeviceConfigError(name, f"must be a finite number, got an integer of "
+                                      f"{len(str(value))} digits") from None
+
+
 def _vec(name: str, value: Any) -> Vec3:
     if not isinstance(value, (list, tuple)) or len(value) != 3 or any(
             isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
-        raise DeviceConfigError(name, f"must be a list of 3 numbers, got {value!r}")
-    return (float(value[0]), float(value[1]), float(value[2]))
+        raise DeviceConfigError(name, f"must be a list of 3 numbers, got {str(value)[:80]!r}")
+    return (_float(name, value[0]), _float(name, value[1]), _float(name, value[2]))
 
 
 def parse_device_config(table: Mapping[str, Any]) -> DeviceConfig:
@@ -184,7 +193,7 @@ def parse_device_config(table: Mapping[str, Any]) -> DeviceConfig:
         else:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise DeviceConfigError(key, f"must be a number, got {value!r}")
-            kw[key] = float(value)
+            kw[key] = _float(key, value)
     return DeviceConfig(**kw)
 
 

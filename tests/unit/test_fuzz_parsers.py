@@ -330,3 +330,11 @@ def test_ipc_messages_of_any_bytes_raise_only_ipc_errors(tag, payload):
         ipc.decode(bytes((tag,)) + payload)
     except ipc.IpcError:
         pass
+
+
+@pytest.mark.parametrize("table", [{"max_force_n": 10**400}, {"scale": [1, 10**400, 1]},
+                                   {"workspace_m": [[0, 0, 0], [10**400, 1, 1]]}])
+def test_device_files_with_integers_of_hundreds_of_digits_name_the_field(table):
+    """Found by the fuzzing above: an OverflowError escaped the device-file parser."""
+    with pytest.raises(DeviceConfigError):
+        parse_device_config(table)
