@@ -2,9 +2,9 @@
 
 Every scheme, scenario and interaction mode, both user models, impaired channels (jitter,
 bursty loss, duplicates), the sync guard tripping, implausible packets refused,
-re-synchronisation, eight sites; and what the fast kernel does not model (beyond-thesis
-options, new reference state) must come back from the reference engine, equal, with a
-note. Runs are short (mostly 1.5-3 s simulated) so the reference side stays in seconds.
+re-synchronisation, the passivity backstop, eight sites; and what the fast kernel does
+not model (the deadband, other force predictors, new reference state) must come back from
+the reference engine, equal, with a note. Runs are short (mostly 1.5-3 s simulated) so the reference side stays in seconds.
 """
 
 from __future__ import annotations
@@ -169,17 +169,41 @@ def test_re_synchronisation_agrees(case):
     assert_same(session, scenario, duration, seed=seed, users=users)
 
 
-def test_an_option_the_kernel_lacks_falls_back_with_a_note():
+@pytest.mark.parametrize("case", ["design delays, wall", "delays tripled, E0 = 10 mJ",
+                                  "grasp, lossy channel"])
+def test_passivity_backstop_agrees(case):
+    # The TDPA observers and variable dampers (passivity.py), their energies in the
+    # packets, the dampers in eq 5.5's model: tick by tick, and the energy they took out.
+    if case.startswith("design"):
+        session, scenario, duration = load_session("two-user-ff-prediction"), "push-to-wall", 4.0
+        extra = {}
+    elif case.startswith("delays"):
+        session = load_session("three-user").with_rtt(0.528)
+        scenario, duration, extra = "push-together", 4.0, {"initial_energy_j": 0.01}
+    else:
+        session = load_session("three-user").replace(interaction="grasp").with_channel(
+            jitter_s=0.01, loss=0.1)
+        scenario, duration, extra = "push-together", 3.0, {}
+    on = session.replace(passivity=dataclasses.replace(session.passivity, enabled=True, **extra))
+    fast, _ = assert_same(on, scenario, duration)
+    ref = reference_run(on, scenario, duration_s=duration)
+    assert ref.passivity_dissipated_j > 0.0
+    assert fast.passivity_dissipated_j == pytest.approx(ref.passivity_dissipated_j, rel=1e-9)
+
+
+@pytest.mark.parametrize("option", ["deadband", "force_predictor"])
+def test_an_option_the_kernel_lacks_falls_back_with_a_note(option):
     session = load_session("two-user-ff-prediction")
-    if not hasattr(session, "passivity"):
-        pytest.skip("this tree has no passivity option")
-    on = session.replace(passivity=dataclasses.replace(session.passivity, enabled=True))
-    fast, note = run_scenario(on, "push-together", duration_s=1.0)
-    assert "passivity" in note
-    ref = reference_run(on, "push-together", duration_s=1.0)
+    if option == "deadband":
+        changed = session.replace(deadband=dataclasses.replace(session.deadband, fraction=0.1))
+    else:
+        changed = session.replace(force_predictor="linear")
+    fast, note = run_scenario(changed, "push-together", duration_s=1.0)
+    assert option in note
+    ref = reference_run(changed, "push-together", duration_s=1.0)
     np.testing.assert_array_equal(fast.trace.table, ref.trace.table)
-    # switched off, it is the thesis's scheme and the kernel runs it
-    _, note = run_scenario(session.replace(passivity=dataclasses.replace(session.passivity)),
+    # at its default, it is the thesis's scheme and the kernel runs it
+    _, note = run_scenario(session.replace(**{option: getattr(session, option)}),
                            "push-together", duration_s=0.2)
     assert note == ""
 
@@ -261,12 +285,9 @@ def test_cli_repeat_reports_mean_and_p95_of_the_seeded_runs(capsys):
 
 
 def test_cli_notes_a_fallback_on_stderr(capsys):
-    session = load_session("two-user-ff-prediction")
-    if not hasattr(session, "passivity"):
-        pytest.skip("this tree has no passivity option")
     out = _cli_json(capsys, "--session", "two-user-ff-prediction", "--scenario", "single-push",
-                    "--duration-s", "0.3", "--passivity", "on")
-    assert out["engine"] == "reference" and "passivity" in out["engine_note"]
+                    "--duration-s", "0.3", "--deadband", "0.1")
+    assert out["engine"] == "reference" and "deadband" in out["engine_note"]
     assert out["_stderr"].count("\n") == 1 and "reference engine" in out["_stderr"]
 
 

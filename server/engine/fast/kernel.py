@@ -31,12 +31,13 @@ N_LI = 4
 G_DT, G_MASS, G_HX, G_HY, G_HZ, G_BOX_B, G_WALL_Y, G_WALL_K, G_WALL_B, G_KFB, G_KFF, \
     G_PUSH, G_PREDICTIVE, G_PLANAR, G_NC, G_RUN_SPEED, G_RUN_RADIUS, G_X0, G_Y0, G_Z0, \
     G_WORKSPACE, G_VMAX, G_FMAX, G_STALE_RESET, G_SPLIT_AFTER, G_REC_SPEED, G_REC_MIN, \
-    G_REC_FACTOR = range(28)
-G_LO, G_HI = 28, 31           # 3 each: the plausible workspace (limits.py)
-N_G = 34
+    G_REC_FACTOR, G_PASSIVE, G_PAS_CAP, G_PAS_E0 = range(31)
+G_LO, G_HI = 31, 34           # 3 each: the plausible workspace (limits.py)
+N_G = 37
 # A packet as stored in flight and as held by a receiver.
 P_HIP, P_HIPV, P_COPY, P_COPYV, P_IF, P_UF, P_CONTACT = 0, 3, 6, 9, 12, 15, 18
-N_P = 19
+P_EN = 19                     # 4: the sender's port energies (passivity.py), J
+N_P = 23
 # Trace columns per site (trace.py's order).
 T_PER_SITE = 11
 
@@ -169,6 +170,36 @@ def _implausible(pk, glob):
         if n > limit:
             return True
     return False
+
+
+@njit(cache=True, error_model="numpy")
+def _port_add(e, i, power_out, dt):
+    """PortEnergy.add on e[i] = (e_in, e_out): power the network delivers at the port."""
+    if power_out > 0.0:
+        e[i, 1] += power_out * dt
+    else:
+        e[i, 0] -= power_out * dt
+
+
+@njit(cache=True, error_model="numpy")
+def _passivity_correct(e, i, f0, f1, f2, v0, v1, v2, remote_net, dt, cap, e0, state, k):
+    """CouplerPassivity.correct: the coupler's force on the copy, damped if the two-port
+    has generated energy; state[k] = (beta, dissipated). Returns the corrected force."""
+    p = f0 * v0 + f1 * v1 + f2 * v2
+    w = e0 + (e[i, 0] - e[i, 1]) + remote_net - p * dt
+    beta = 0.0
+    if w < 0.0:
+        v2s = v0 * v0 + v1 * v1 + v2 * v2
+        if v2s > 0.0:
+            beta = min(cap, -w / (dt * v2s))
+            f0 -= beta * v0
+            f1 -= beta * v1
+            f2 -= beta * v2
+            p -= beta * v2s
+            state[k, 1] += beta * v2s * dt
+    state[k, 0] = beta
+    _port_add(e, i, p, dt)
+    return f0, f1, f2
 
 
 @njit(cache=True, error_model="numpy")
@@ -330,6 +361,15 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
     rs_count = np.zeros(S, dtype=np.int64)
     target = np.zeros(3)
     tvel = np.zeros(3)
+    # ---- passivity backstop (passivity.py): port energies (in, out) of each site's hand,
+    # of each link's copy and user coupler; (beta, dissipated) of each coupler
+    passive = glob[G_PASSIVE] != 0.0
+    pas_cap, pas_e0 = glob[G_PAS_CAP], glob[G_PAS_E0]
+    hand_e = np.zeros((S, 2))
+    copy_e = np.zeros((S * P, 2))
+    user_e = np.zeros((S * P, 2))
+    pas_c = np.zeros((S * P, 2))
+    pas_u = np.zeros((S * P, 2))
     for s in range(S):
         ct_i[s, P, 0] = -1
         for p in range(npeer[s]):
@@ -486,6 +526,8 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
                     lf2 = kii * (hp2 - bp2 - site_f[s, SF_OFF + 2]) + bii * (hv2 - bv2)
                     contact[s] = True
                 sf0 = sf1 = sf2 = 0.0
+                if passive:                             # SitePassivity.observe_hand
+                    _port_add(hand_e, s, -(lf0 * hv0 + lf1 * hv1 + lf2 * hv2), dt)
                 # runaway guard
                 dx, dy, dz = bp0 - x00, bp1 - x01, bp2 - x02
                 speed2 = bv0 * bv0 + bv1 * bv1 + bv2 * bv2
@@ -532,12 +574,31 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
                         hub_uf[s, p, 1] = -t1
                         hub_uf[s, p, 2] = -t2
                     ko, bo = link_f[s, p, LF_KO], link_f[s, p, LF_BO]
-                    sf0 += w * (kfb * t0 + kff * lk_val[s, p, P_IF] + ko * (cp0 - bp0)
-                                + bo * (lk_val[s, p, P_COPYV] - bv0))
-                    sf1 += w * (kfb * t1 + kff * lk_val[s, p, P_IF + 1] + ko * (cp1 - bp1)
-                                + bo * (lk_val[s, p, P_COPYV + 1] - bv1))
-                    sf2 += w * (kfb * t2 + kff * lk_val[s, p, P_IF + 2] + ko * (cp2 - bp2)
-                                + bo * (lk_val[s, p, P_COPYV + 2] - bv2))
+                    if not passive:
+                        sf0 += w * (kfb * t0 + kff * lk_val[s, p, P_IF] + ko * (cp0 - bp0)
+                                    + bo * (lk_val[s, p, P_COPYV] - bv0))
+                        sf1 += w * (kfb * t1 + kff * lk_val[s, p, P_IF + 1] + ko * (cp1 - bp1)
+                                    + bo * (lk_val[s, p, P_COPYV + 1] - bv1))
+                        sf2 += w * (kfb * t2 + kff * lk_val[s, p, P_IF + 2] + ko * (cp2 - bp2)
+                                    + bo * (lk_val[s, p, P_COPYV + 2] - bv2))
+                    else:                               # SitePassivity.couple
+                        sp = s * P + p
+                        u0 = w * (kfb * t0 + kff * lk_val[s, p, P_IF])
+                        u1 = w * (kfb * t1 + kff * lk_val[s, p, P_IF + 1])
+                        u2 = w * (kfb * t2 + kff * lk_val[s, p, P_IF + 2])
+                        c0 = w * (ko * (cp0 - bp0) + bo * (lk_val[s, p, P_COPYV] - bv0))
+                        c1 = w * (ko * (cp1 - bp1) + bo * (lk_val[s, p, P_COPYV + 1] - bv1))
+                        c2 = w * (ko * (cp2 - bp2) + bo * (lk_val[s, p, P_COPYV + 2] - bv2))
+                        en = P_EN
+                        c0, c1, c2 = _passivity_correct(
+                            copy_e, sp, c0, c1, c2, bv0, bv1, bv2,
+                            lk_pkt[s, p, en] - lk_pkt[s, p, en + 1], dt, pas_cap, pas_e0, pas_c, sp)
+                        u0, u1, u2 = _passivity_correct(
+                            user_e, sp, u0, u1, u2, bv0, bv1, bv2,
+                            lk_pkt[s, p, en + 2] - lk_pkt[s, p, en + 3], dt, pas_cap, pas_e0, pas_u, sp)
+                        sf0 += u0 + c0
+                        sf1 += u1 + c1
+                        sf2 += u2 + c2
                 # wall
                 depth = wall_y - (bp1 - hy)
                 fw = _wall_force(depth, bv1, kw, bw)
@@ -549,10 +610,23 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
                 if wall_contact[s]:
                     fex[1] += kw * depth
                     by = b0 + bw
-                damp[0], damp[1], damp[2] = b0, by, b0
-                nf0 = fex[0] - b0 * bv0
+                bx = bz = b0
+                if passive:            # the variable dampers are damping in eq 5.5's model
+                    beta = 0.0
+                    for p in range(npeer[s]):
+                        beta += pas_c[s * P + p, 0]
+                    beta_u = 0.0
+                    for p in range(npeer[s]):
+                        beta_u += pas_u[s * P + p, 0]
+                    beta = beta + beta_u
+                    bx, by, bz = bx + beta, by + beta, bz + beta
+                    fex[0] += beta * bv0
+                    fex[1] += beta * bv1
+                    fex[2] += beta * bv2
+                damp[0], damp[1], damp[2] = bx, by, bz
+                nf0 = fex[0] - bx * bv0
                 nf1 = fex[1] - by * bv1
-                nf2 = fex[2] - b0 * bv2
+                nf2 = fex[2] - bz * bv2
                 if planar:
                     nf2 = 0.0
                     fex[2] = 0.0
@@ -583,6 +657,12 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
                         pk[P_COPY + a] = box_p[s, a]
                         pk[P_COPYV + a] = box_v[s, a]
                 pk[P_CONTACT] = 1.0 if contact[s] else 0.0
+                if passive:                             # SitePassivity.report(dest)
+                    sp = s * P + p
+                    pk[P_EN], pk[P_EN + 1] = copy_e[sp, 0], copy_e[sp, 1]
+                    pk[P_EN + 2], pk[P_EN + 3] = hand_e[s, 0], hand_e[s, 1]
+                else:
+                    pk[P_EN] = pk[P_EN + 1] = pk[P_EN + 2] = pk[P_EN + 3] = 0.0
                 seq_out[s, p] += 1
                 st = link_i[s, p, LI_OUT_STREAM]
                 slot = seq_out[s, p] % W
@@ -718,4 +798,4 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
     for s in range(S):
         for p in range(npeer[s]):
             trips[s] += lk_i[s, p, 3]
-    return rows, abort, abort_site, trips, rs_count, sent, dropped, duplicated
+    return rows, abort, abort_site, trips, rs_count, sent, dropped, duplicated, pas_c, pas_u

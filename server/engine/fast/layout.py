@@ -93,6 +93,13 @@ def params_of(sim: Simulator) -> Params:
     g[K.G_REC_MIN] = D.RECOVERY_MIN_S
     # blend_duration_s(d) = max(min_s, factor * d / speed): its factor, read off it
     g[K.G_REC_FACTOR] = blend_duration_s(1.0, max_speed_m_per_s=1.0, min_s=0.0)
+    tdpa = [getattr(sim.sites[i], "passivity", None) for i in ids]   # passivity.py
+    if any(t is not None for t in tdpa):
+        if any(t is None or t.config != tdpa[0].config or t.dt != sim.dt for t in tdpa):
+            raise ValueError("the fast engine needs one passivity setting for all sites")
+        g[K.G_PASSIVE] = 1.0
+        g[K.G_PAS_CAP] = tdpa[0].config.max_damping_n_s_per_m
+        g[K.G_PAS_E0] = tdpa[0].config.initial_energy_j
     site_f = np.zeros((S, K.N_SF))
     npeer = np.zeros(S, dtype=np.int64)
     link_f = np.zeros((S, P, K.N_LF))

@@ -80,7 +80,7 @@ def _run_prepared(prep: _Prepared, sim: Simulator, scenario: str, seed: int) -> 
     sched = schedule_of(sim, p, n)
     S = p.site_f.shape[0]
     trace = np.zeros((n, 1 + K.T_PER_SITE * S))
-    rows, abort, abort_site, trips, _, sent, dropped, duplicated = K.run_kernel(
+    rows, abort, abort_site, trips, _, sent, dropped, duplicated, pas_c, pas_u = K.run_kernel(
         n, p.glob, p.site_f, p.npeer, p.link_f, p.link_i, sched.offsets, sched.dropped,
         sched.delay_ticks, sched.duplicated, sched.in_flight, p.seeds, prep.cmd, trace)
     ids = list(session.site_ids)
@@ -100,8 +100,14 @@ def _run_prepared(prep: _Prepared, sim: Simulator, scenario: str, seed: int) -> 
                            "duplicated": int(duplicated[st])}
              for st, (i, j) in enumerate(p.streams) if i >= 0}
     ordered = {f"{i}->{j}": stats[f"{i}->{j}"] for (i, j) in sim.channels}
+    dissipated = None
+    if session.passivity.enabled:            # as simulator.run_scenario sums it
+        P = p.link_f.shape[1]
+        dissipated = sum(sum(float(pas_c[s * P + q, 1]) for q in range(p.npeer[s]))
+                         + sum(float(pas_u[s * P + q, 1]) for q in range(p.npeer[s]))
+                         for s in range(S) if p.glob[K.G_PASSIVE])
     return SimulationResult(session, scenario, seed, rec, metrics, rows * sim.dt, 0.0,
-                            ordered, trips_by_site)
+                            ordered, trips_by_site, passivity_dissipated_j=dissipated)
 
 
 def _check(session: Session, scenario: str, user_model: str) -> None:

@@ -20,7 +20,8 @@ __all__ = ["session_reason", "objects_reason"]
 _KNOWN_FIELDS = {
     "Session": {"name", "scheme", "sites", "links", "topology", "hub", "control_period_s",
                 "interaction", "feedback_gain", "feedforward_gain", "contact_impulse_samples",
-                "planar", "box", "wall", "description"},
+                "planar", "box", "wall", "description", "passivity"},
+    "PassivityConfig": {"enabled", "max_damping_n_s_per_m", "initial_energy_j"},
     "SiteConfig": {"site_id", "local_stiffness_n_per_m", "local_damping_n_s_per_m",
                    "hand_mass_kg", "max_force_n", "name"},
     "LinkConfig": {"a", "b", "packet_period_s", "forward", "reverse", "gains_at_a", "gains_at_b"},
@@ -42,7 +43,7 @@ _KNOWN_STATE = {
                "peer_force", "peer_ids", "period_ticks", "planar", "predictive", "push",
                "sent_pos", "sent_vel", "session", "site_id", "sync_force", "tick", "use_fb",
                "user_force", "wall", "wall_contact", "wall_force",
-               "_pf", "_cf",                   # the passivity backstop's scratch vectors
+               "passivity", "_pf", "_cf",      # the passivity backstop (in the kernel)
                "limits", "range_rejections",   # packet range checks: in the kernel
                "resync", "_away_since_s"},     # re-synchronisation: in the kernel
     "PeerLink": {"remote_id", "packet_period_s", "max_extrapolation_s", "silent_after_s",
