@@ -27,6 +27,7 @@ COMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``cohaptic`` argument parser with every subcommand registered."""
     parser = argparse.ArgumentParser(
         prog="cohaptic", description="Collaborative haptics over real networks."
     )
@@ -43,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``cohaptic`` entry point: run the subcommand; a CohapticError is one line and status 2."""
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -191,6 +191,7 @@ class OptimizationResult:
     history: list[float] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
+        """The result as plain JSON-able values (``cohaptic optimize --json``)."""
         return {
             "method": self.method,
             "gains": dict(zip(self.names, map(float, self.gains))),

@@ -27,6 +27,7 @@ GAIN_NAMES = ("k11", "b11", "ko", "bo", "k12", "b12")
 
 
 def register(subparsers: Any) -> None:
+    """Add the ``analyze`` subcommand and its options to the CLI."""
     p = subparsers.add_parser(
         "analyze", help="f1-f3 and spectral radii of a session's linear model (thesis Ch 4-6)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -108,6 +109,7 @@ def build_session(args: argparse.Namespace, *, scheme_alone: bool = False):
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``cohaptic analyze`` with the parsed ``args``; the exit status."""
     from ..analysis.evaluate import evaluate
     from ..analysis.measures import Band
 

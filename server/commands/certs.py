@@ -18,6 +18,7 @@ __all__ = ["register"]
 
 
 def register(subparsers: Any) -> None:
+    """Add the ``certs`` subcommand and its options to the CLI."""
     p = subparsers.add_parser(
         "certs", help="make a session CA and one TLS certificate per site",
         description="Write DIR/ca.pem and DIR/siteI.pem + DIR/siteI.key for sites 1..N, "
@@ -31,6 +32,7 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``cohaptic certs`` with the parsed ``args``; the exit status."""
     from ..site.certificates import make_session_certificates
 
     if not 1 <= args.sites <= 64:

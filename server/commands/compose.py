@@ -26,6 +26,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def register(subparsers: Any) -> None:
+    """Add the ``compose`` subcommand and its options to the CLI."""
     p = subparsers.add_parser(
         "compose", help="write the docker compose file of a session's sites and links",
         description="Write a docker compose file running every site of SESSION in its own "
@@ -177,6 +178,7 @@ def compose_text(session: Any, session_ref: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``cohaptic compose`` with the parsed ``args``; the exit status."""
     from ..engine import load_session
 
     session = load_session(args.session)

@@ -50,6 +50,7 @@ _PR_SET_PDEATHSIG = 1
 
 
 def register(subparsers: Any) -> None:
+    """Add the ``demo`` subcommand and its options to the CLI."""
     p = subparsers.add_parser(
         "demo", help="run the three-user session as three local sites with emulated links",
         description="Start three `cohaptic site` processes for the three-user session "
@@ -78,6 +79,7 @@ class SiteCommand:
 
     @property
     def api_url(self) -> str:
+        """The site's REST API base URL."""
         return f"{'https' if self.tls else 'http'}://127.0.0.1:{self.api_port}"
 
 
@@ -121,6 +123,7 @@ class ProcessGroupSupervisor:
         self.children: list[tuple[str, subprocess.Popen[bytes]]] = []
 
     def spawn(self, name: str, argv: Sequence[str], log_path: Path) -> subprocess.Popen[bytes]:
+        """Start ``argv`` in its own process group, output to ``log_path``; kept for stopping."""
         with open(log_path, "wb") as log:
             proc = subprocess.Popen(list(argv), stdout=log, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, start_new_session=True,
@@ -208,6 +211,7 @@ def _tail(path: Path, lines: int = 15) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``cohaptic demo`` with the parsed ``args``; the exit status."""
     if args.duration_s is not None and not args.duration_s > 0:
         raise CohapticError(f"--duration-s must be > 0, got {args.duration_s:g}")
     headless = args.headless or importlib.util.find_spec("cohaptic.viewer") is None

@@ -25,6 +25,7 @@ __all__ = ["register", "parse_bound"]
 
 
 def register(subparsers: Any) -> None:
+    """Add the ``optimize`` subcommand and its options to the CLI."""
     p = subparsers.add_parser(
         "optimize", help="choose coupling gains by goal programming (thesis Ch 6)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -70,6 +71,7 @@ def parse_bound(text: str) -> tuple[str, tuple[float, float]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``cohaptic optimize`` with the parsed ``args``; the exit status."""
     from ..analysis.optimize import Goals, default_design, new_site_design, optimize_gains
     from ..engine.session import session_to_toml
 

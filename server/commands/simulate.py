@@ -16,6 +16,7 @@ __all__ = ["register", "simulate"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``simulate`` subcommand and its options to the CLI."""
     from ..engine.scenarios import SCENARIOS
     from ..engine.session import SCHEMES
 
@@ -139,6 +140,7 @@ def _simulate(session, scenario: str, *, engine: str, duration_s: float | None, 
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``cohaptic simulate`` with the parsed ``args``; the exit status."""
     import sys
 
     from ..engine.session import load_session

@@ -33,6 +33,7 @@ LINK_PROFILES = ("bristol", "amsterdam", "north-carolina", "lan")
 
 
 def register(subparsers: Any) -> None:
+    """Add the ``site`` subcommand and its options to the CLI."""
     p = subparsers.add_parser(
         "site", help="run one site server (haptic loop, REST API, peers, device, viewer)",
         description="Run one site of a shared haptic VE. Everything binds to 127.0.0.1 "
@@ -102,6 +103,7 @@ def _device_config(path: str | None, device: str) -> Any:
 
 
 def parse_peers(items: list[str], session: Any, site_id: int) -> dict[int, str]:
+    """``--peer ID=URL`` items as {site: URL}, each a peer of ``site_id`` (else a one-line error)."""
     peers: dict[int, str] = {}
     allowed = set(session.peers(site_id))
     for item in items:
@@ -186,6 +188,7 @@ def _make_viewer(runtime: Any, host: str, port: int, control: Any, token: str,
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``cohaptic site`` with the parsed ``args``; the exit status."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # kill -USR1 <pid>: dump stacks
     if args.realtime_bridge:         # first, so every thread of this process inherits it

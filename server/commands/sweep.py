@@ -31,6 +31,7 @@ COLUMNS = ("session", "scheme", "rtt_ms", "rho_free_all", "rho_free_forcing", "r
 
 
 def register(sub: Any) -> None:
+    """Add the ``sweep`` subcommand and its options to the CLI."""
     p = sub.add_parser("sweep", help="transparency and stability against delay (CSV + PNG)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--session", required=True,
@@ -125,6 +126,7 @@ def sweep_rows(session, schemes: list[str], rtts_ms: list[float], *, scenario: s
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Write the sweep's rows as CSV (one row per run, the fixed columns)."""
     with path.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=COLUMNS, restval="")
         w.writeheader()
@@ -179,6 +181,7 @@ def plot(path: Path, rows: list[dict[str, Any]], title: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``cohaptic sweep`` with the parsed ``args``; the exit status."""
     from ..engine.scenarios import SCENARIOS
     from ..engine.session import SCHEMES, load_session
 

@@ -67,6 +67,7 @@ def _warm_endpoints(app: FastAPI) -> None:
 
 
 def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> FastAPI:
+    """The site's FastAPI app for ``ctx``: routes, websockets, dashboard, lifecycle."""
     _preload_request_modules()
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

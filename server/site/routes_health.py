@@ -11,5 +11,6 @@ router = APIRouter(tags=["health"])
 
 @router.get("/api/health")
 def health(request: Request) -> dict:
+    """Liveness: ``ok`` while the loop runs, else ``degraded``, and the site id."""
     rt = request.app.state.ctx.runtime
     return {"status": "ok" if rt.running else "degraded", "site": rt.site_id}

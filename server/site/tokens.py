@@ -24,6 +24,7 @@ class TokenError(CohapticError):
 
 
 def generate_token() -> str:
+    """A new random session token (URL-safe)."""
     return secrets.token_urlsafe(24)
 
 

@@ -87,10 +87,12 @@ class ViewerProcess:
 
     @property
     def url(self) -> str:
+        """The viewer's page."""
         return f"http://{self.host}:{self.port}/"
 
     @property
     def pid(self) -> int | None:
+        """The viewer process's pid, or None when it is not running."""
         return self._process.pid if self._process is not None else None
 
 

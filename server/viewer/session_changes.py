@@ -89,6 +89,7 @@ class SessionChanges:
 
     # ------------------------------------------------------------------ writes
     def set_scheme(self, scheme: str) -> tuple[bool, str]:
+        """Change the scheme; ``(ok, message)`` for the panel."""
         old = self.runtime.session.scheme
         if scheme == old:
             return True, f"scheme is already {scheme}"
@@ -103,6 +104,7 @@ class SessionChanges:
 
     def set_gains(self, values: Mapping[tuple[int, str], float], *,
                   force: bool = False) -> tuple[bool, str]:
+        """Change gains by (peer, field); unstable ones refused unless ``force``; ``(ok, message)``."""
         requests = self.gain_changes(self.runtime.session, values)
         if not requests:
             return True, "no gain changed"

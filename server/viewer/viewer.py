@@ -131,6 +131,7 @@ class SiteViewer:
 
     @property
     def url(self) -> str:
+        """The viewer's page."""
         return f"http://{self.host}:{self.port}/"
 
     @property
