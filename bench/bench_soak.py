@@ -23,6 +23,7 @@ import argparse
 import asyncio
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -238,6 +239,7 @@ async def _run(seconds: float) -> dict[str, Any]:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait(5)
     logs = {i: (tmp / f"site{i}.log").read_text(errors="replace") for i in IDS}
+    shutil.rmtree(tmp, ignore_errors=True)
     return _summarise(seconds, samples, sent, logs)
 
 
