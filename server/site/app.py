@@ -15,11 +15,14 @@ import inspect
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, AsyncIterator
+from typing import TYPE_CHECKING, Any, AsyncIterator
 
 from fastapi import FastAPI, WebSocket
 
 from .runtime import SiteRuntime
+
+if TYPE_CHECKING:
+    from ..bridge.bridge import PeerBridge
 
 __all__ = ["SiteContext", "create_app", "STATIC_DIR"]
 
@@ -34,7 +37,7 @@ class SiteContext:
 
     runtime: SiteRuntime
     token: str
-    bridge: Any = None                       # cohaptic.bridge.PeerBridge, when present
+    bridge: "PeerBridge | None" = None       # when the site has peers
     viewer: Any = None                       # cohaptic.viewer.SiteViewer, when present
     session_control: Any = None              # cohaptic.site.session_control.SessionControl
     lag_probe: Any = None                    # cohaptic.site.lag_probe.LagProbe, while serving

@@ -16,11 +16,21 @@ import dataclasses
 import logging
 import math
 import threading
-from typing import Any, Callable, Mapping
+from typing import TYPE_CHECKING, Any, Awaitable, Callable, Mapping, Protocol
 
 from ..engine.errors import CohapticError, SessionError
 from ..engine.session import SCHEMES, Session
 from .analysis_worker import AnalysisWorker
+
+if TYPE_CHECKING:
+    from .runtime import SiteRuntime
+
+
+class SessionBroadcaster(Protocol):
+    """What a change needs of the peer bridge: announce it to every peer."""
+
+    def broadcast_session(self, session: Session) -> Awaitable[None]:
+        """Flood the (already applied) ``session`` to the peers."""
 
 __all__ = [
     "UnstableChange", "PAIR_KEYS", "LOCAL_KEYS", "validate_scheme_change",
@@ -223,7 +233,8 @@ class SessionControl:
     validate_scheme_change = staticmethod(validate_scheme_change)
     validate_gain_change = staticmethod(validate_gain_change)
 
-    def __init__(self, runtime: Any, bridge_getter: Callable[[], Any]) -> None:
+    def __init__(self, runtime: "SiteRuntime",
+                 bridge_getter: Callable[[], SessionBroadcaster | None]) -> None:
         self.runtime = runtime
         self._bridge = bridge_getter
         self._loop: asyncio.AbstractEventLoop | None = None
