@@ -1,19 +1,11 @@
 """The serial device adapter: a USB-serial haptic device as a source of hand samples.
 
-The haptic loop must never wait on a cable. All serial I/O lives in two background
-threads (pyserial's blocking reads and writes release the GIL while they wait):
-
-* the **reader** opens the port (and reopens it after an unplug), decodes frames,
-  rejects and counts bad ones, maps good ones to VE metres, differentiates velocity and
-  publishes the newest :class:`DeviceSample` by a single reference assignment;
-* the **writer** wakes on every :meth:`SerialDevice.command_force` (and at least at the
-  device rate), and writes the commanded force after the safety rules of
-  :mod:`.force_safety`: clamped to ``max_force_n`` and ramped to zero once positions (or
-  commands) are older than ``stale_after_s``. A device therefore receives zeros, not
-  silence and not the last force, when anything upstream stops.
-
-The loop calls only :meth:`latest`, :meth:`command_force` and :meth:`status`, which
-never block. Unplug and replug are logged once each, loudly, and shown in ``status()``.
+The haptic loop must never wait on a cable, so all serial I/O lives in two background
+threads: a reader (open and reopen the port, decode, reject and count, map to VE metres,
+differentiate velocity, publish the newest :class:`DeviceSample`) and a writer (the
+commanded force after :mod:`.force_safety`'s clamp and stale ramp, so a device receives
+zeros when anything upstream stops). The loop calls only :meth:`latest`,
+:meth:`command_force` and :meth:`status`, which never block. Details: ``docs/devices.md``.
 """
 
 from __future__ import annotations

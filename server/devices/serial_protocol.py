@@ -1,27 +1,12 @@
 """Serial wire formats for USB devices: ``binary`` frames and newline ``text`` lines.
 
-Pure codecs, no I/O. Both protocols carry the same two messages, in the device's own
-units and axes (the adapter maps them to VE metres, :mod:`.device_config`):
-
-* ``P`` position, device -> host: sequence number and 3 coordinates (2-DOF: z = 0);
-* ``F`` force, host -> device: the sequence number of the newest position the force was
-  computed from (its echo gives the device-to-force round trip) and 3 force components.
-
-``binary`` (default) is a fixed 19-byte little-endian frame::
-
-    offset size field
-    0      2    start marker 0xA5 0x5A
-    2      1    kind: 0x50 'P' (position) or 0x46 'F' (force)
-    3      2    seq, uint16 (wraps at 65536)
-    5      12   3 x float32 payload
-    17     2    CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) of bytes 2..16, uint16
-
-``text`` is one ASCII line per message: ``P <seq> <x> <y> [<z>]\\n`` and
-``F <seq> <fx> <fy> <fz>\\n`` (decimal numbers, single spaces or tabs; ``\\r`` ignored).
-
-The incremental decoders take whatever bytes a read returned, keep partial frames, and
-resynchronise after garbage: a rejected frame never costs the good frame behind it. Every
-rejection is counted by reason (:data:`REJECT_REASONS`) and never raises.
+Pure codecs, no I/O. Both protocols carry the same two messages in the device's own units
+and axes (the adapter maps them to VE metres, :mod:`.device_config`): ``P`` position
+(device → host: sequence number, 3 coordinates) and ``F`` force (host → device: the echoed
+sequence number of the position it was computed from, 3 components). ``binary`` (default)
+is a fixed 19-byte frame with a CRC-16; ``text`` one ASCII line per message. The decoders
+keep partial frames and resynchronise after garbage, counting each rejection by reason
+(:data:`REJECT_REASONS`), never raising. Byte layouts: ``docs/serial-protocol.md``.
 """
 
 from __future__ import annotations

@@ -1,23 +1,12 @@
 """``/ws/device``: a haptic device (real or simulated client) streams samples, gets forces.
 
 Protocol: :mod:`cohaptic.devices.ws_protocol`. The device opens with ``hello`` carrying the
-session token; a wrong token or a bad hello closes with 1008. After ``welcome`` (whose
-``max_force_n`` is the smaller of the device's and the session's limit), each ``sample``
-goes to the loop through the runtime, and the loop answers every tick with a ``force``
-echoing the newest sample's ``seq``/``t_s``. The loop, not this endpoint, applies the
-safety rules, so they hold even when this process is slow: the force is clamped to the
-limit, and ramps to zero once the newest sample is older than 20 ms
-(:mod:`cohaptic.devices.force_safety`).
-
-Samples are coalesced before the loop (newest wins): at most one per control period is
-checked and posted, the others counted (``device:coalesced``); frames are parsed on arrival
-up to a budget per client (bad ones counted by reason) and beyond it only when posted, so
-a client sending 5k samples/s costs little more than a 1 kHz one and the forces keep their
-rate. Bad frames (malformed, oversized,
-wrongly typed, non-finite, outside the hello's workspace, implausibly fast: ``jump``) are
-dropped and counted by reason in ``/api/metrics`` (``device:<reason>``); a client that
-keeps sending them (:data:`MAX_CONSECUTIVE_BAD` in a row, or :data:`MAX_BAD_FRAMES` in
-all) is disconnected with the policy close code 1008. One device per site at a time.
+session token (a wrong one closes with 1008); after ``welcome``, samples go to the loop
+through the runtime, coalesced (newest wins, at most one per control period), and the loop
+answers each tick with a ``force``. The loop, not this endpoint, applies the safety rules
+(clamp, stale ramp), so they hold even when this process is slow. Bad frames are dropped
+and counted by reason (``device:<reason>``); a client that keeps sending them is closed
+with 1008. One device per site at a time. Limits and reasons: ``docs/site.md``.
 """
 
 from __future__ import annotations

@@ -1,18 +1,12 @@
 """Live scheme and gain changes from the viewer, through the site's one validated path.
 
-The REST API (``PUT /api/session/…``) and the viewer must refuse the same things, so
-the viewer calls the site's :class:`cohaptic.site.session_control.SessionControl`
-(``change_scheme``, ``change_gains``): a bad value is refused naming its field, gains
-the linear model finds unstable (spectral radius ≥ δ of the slow-rate closed loop,
-Ch 6 B) are refused with that radius unless forced, and an accepted session is
-applied to this site's loop and broadcast to every peer. Without a ``SessionControl``
-(the offline :class:`~cohaptic.viewer.sim_runtime.SimulatedRuntime`) the same module
-functions ``validate_scheme_change``/``validate_gain_change`` check the change and it is
-applied with ``runtime.apply_session_change``.
-
-The viewer only translates slider values into change requests (the ``PUT
-/api/session/gains`` body: ``{"site": i, "peer": j, <gain>: value}``) and the outcome
-into a one-line message; it never builds or checks a session itself.
+The REST API and the viewer must refuse the same things, so the viewer calls the site's
+:class:`~cohaptic.site.session_control.SessionControl` (a bad value is refused naming its
+field, unstable gains with their spectral radius unless forced, Ch 6 B; an accepted
+session is applied here and broadcast to every peer). Without one (the offline
+:class:`~cohaptic.viewer.sim_runtime.SimulatedRuntime`) the same validators check the
+change and ``runtime.apply_session_change`` applies it. The viewer only translates slider
+values into change requests and the outcome into a one-line message.
 """
 
 from __future__ import annotations
