@@ -1,17 +1,13 @@
 """Integration of point masses by the zero-order hold of the force (eq A.5).
 
 With the force held constant over the control period T (which is exactly what a sampled
-controller applies), the mass's motion over the period is solved exactly:
+controller applies), the motion over the period is solved exactly:
 
     x ← x + T·v + T²/(2m)·f,    v ← v + (T/m)·f.
 
 This is the discretisation of the thesis's model (Appendix A.1.2), so the engine and the
-linear analysis share one discrete-time system. Energy: for a free mass under a constant
-force the update is exact (work = change of kinetic energy). For a spring rendered from
-the sampled position (f = −k·x), one step multiplies det(A) = 1 + k·T²/(2m) into the
-phase-space area, i.e. a sampled spring gains energy at that rate unless damped; the
-penalty contacts here all carry damping well above the T·k/2 needed to cancel it (the
-tests check both facts against these closed forms).
+linear analysis share one discrete-time system. Its energy behaviour (exact under a
+constant force; a sampled spring gains energy unless damped): ``docs/engine.md``.
 """
 
 from __future__ import annotations

@@ -1,18 +1,10 @@
 """Scenarios: what the simulated people do (the experiments of Ch 7.2 and 8.4).
 
-Each user touches the box at a contact point on one face and pushes along that face's
-inward normal n. A behaviour is three smooth paths (minimum-jerk between keyframes, the
-standard model of point-to-point human arm movement, Flash & Hogan 1985):
-
-* the planned box position (the person's arm impedance pulls the hand along it),
-* the push force along n (the exogenous force f_h of the thesis's model),
-* a stand-off distance (hands leave the box by moving back along −n).
-
-So intent = planned box position + contact offset − n·standoff, and f_exo = n·push.
-
-Faces are assigned in site order: −y, +y, −x, +x, then again with offsets along x/z. A
-push needs a partner on the opposite face to push against; users whose opposite face is
-empty only keep a light touch.
+Each user touches the box on one face and pushes along its inward normal. A behaviour is
+three smooth paths, minimum-jerk between keyframes (the standard model of point-to-point
+arm movement, Flash & Hogan 1985): the planned box position (the arm impedance pulls the
+hand along it), the push force along the normal (the thesis's exogenous force f_h), and a
+stand-off distance (hands leave the box backwards). Faces and partners: ``docs/engine.md``.
 """
 
 from __future__ import annotations

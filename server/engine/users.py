@@ -1,16 +1,12 @@
 """Simulated users: a hand + device of mass mh with arm impedance toward an intent.
 
 The thesis models each user and device as a point mass mh driven by the exogenous force
-f_h (Ch 3.3, Appendix A.1–A.2). A real hand also has impedance: it is pulled toward where
-the person wants it and damps its own motion. With a pure mass, the no-prediction design
-of Table 6.2 is marginally unstable when both users hold the box (the linear model finds ρ ≈ 1.002, docs/analysis.md), while real
-hands are not; so the default simulated user has arm stiffness and damping toward an
-intended trajectory (defaults in :mod:`cohaptic.engine.defaults`), and the ``linear`` user
-(``stiffness = damping = 0``) is exactly the thesis's model, for cross-checks.
-
-Force on the hand:  f = k_arm (x_intent − x) + b_arm (v_intent − v) + f_exo + f_device,
-integrated by the ZOH of a mass (eq A.5). The device force is whatever the site rendered
-in the previous control period (the one-sample computation delay, eq A.6–A.7).
+f_h (Ch 3.3, Appendix A.1–A.2). A real hand is also pulled toward where the person wants
+it and damps its own motion, so the default user has arm stiffness and damping toward an
+intended trajectory; the ``linear`` user (no arm) is exactly the thesis's model. Force on
+the hand: f = k_arm (x_intent − x) + b_arm (v_intent − v) + f_exo + f_device, integrated by
+the ZOH of a mass (eq A.5); f_device is what the site rendered one period earlier (eq
+A.6–A.7). Why the impedance: ``docs/engine.md`` (simulated users).
 """
 
 from __future__ import annotations

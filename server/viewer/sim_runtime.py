@@ -1,16 +1,11 @@
 """A whole simulated session in one thread, shown as one site: the viewer without a network.
 
 ``SimulatedRuntime`` steps the engine's :class:`~cohaptic.engine.simulator.Simulator`
-(every site, simulated hands, channels with the session's delays) at real time and
-offers the part of the ``SiteRuntime`` facade the viewer reads: ``session``,
-``site_id``, ``latest_snapshot()``, ``loop_stats()``, ``set_browser_hand()``,
-``apply_session_change()`` and recording. It lets a researcher watch what a delay does
-to a scenario (``python -m cohaptic.viewer``), and it is what the viewer's own tests and
-screenshots run against; a real site uses :class:`cohaptic.site.runtime.SiteRuntime`.
-
-The browser hand replaces the intent of this site's simulated person with the gizmo's
-position: the arm impedance pulls the hand there and the hand still feels the rendered
-force, as the site loop does it.
+(every site, simulated hands, channels with the session's delays) in real time and
+satisfies the viewer's :class:`~cohaptic.viewer.seams.ViewerRuntime`. It lets a researcher
+watch what a delay does to a scenario (``python -m cohaptic.viewer``), and the viewer's own
+tests and screenshots run against it. The browser hand steers this site's person
+(:class:`~cohaptic.engine.users.Steerable`), as the site loop does.
 """
 
 from __future__ import annotations
