@@ -2,16 +2,12 @@
 
 Each site sends, instead of its copy's actual state, the state predicted one link delay
 ahead, so that the remote coupler ko_ij pulls toward where the copy *will* be when the
-packet arrives (Ch 5.1). The model is the copy's own mass-damper (eq 5.2: mass mo,
-damping b) with the net force held constant over the horizon (eq 5.5; the thesis's
-stated limitation). For a force held constant, the ZOH discretisation is exact, so
-n steps of eq 5.5 at Tt equal the continuous solution at τ = n·Tt; we evaluate that
-closed form directly, which also serves horizons that are not whole packet periods
-(the site server's measured, time-varying delays; thesis 9.2).
-
-With a = b/m:  v(τ) = v·e^{−aτ} + (f/b)(1 − e^{−aτ})
-               x(τ) = x + v·(1 − e^{−aτ})/a + (f/b)·(τ − (1 − e^{−aτ})/a)
-and for b = 0 the limits  x + vτ + fτ²/(2m),  v + fτ/m.
+packet arrives (Ch 5.1). The model is the copy's own mass-damper (eq 5.2) with the net
+force held constant over the horizon (eq 5.5, the thesis's stated limitation). For a
+force held constant the ZOH discretisation is exact, so n steps at Tt equal the
+continuous solution at τ = n·Tt; that closed form is evaluated directly, which also serves
+horizons that are not whole packet periods (measured delays, thesis 9.2; formulas in
+``docs/engine.md``).
 """
 
 from __future__ import annotations
