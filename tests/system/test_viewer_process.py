@@ -88,9 +88,11 @@ def test_the_viewer_is_a_process_of_its_own_that_draws_the_loops_snapshot(tmp_pa
 
             wait_until(drawn_at_hip, 20, f"the avatar drawn is not at the HIP {hip}")
             track = client.track("/avatars/site1")
-            assert len(track) > 10                   # a stream of frames, not one message
             start = np.asarray(track[0][1])
-            assert np.linalg.norm(start - hip) > 5e-3  # it was drawn moving there
+            assert np.linalg.norm(start - hip) > 5e-3  # it was drawn moving there ...
+            between = [p for _, p in track[1:-1]
+                       if 1e-4 < np.linalg.norm(np.subtract(p, hip)) < np.linalg.norm(start - hip)]
+            assert len(between) >= 2                 # ... frame by frame, not in one jump
         v = _viewer(site)
         loop_ticks = site.get("/api/metrics")["loop"]["ticks"]
         assert v["errors"] == 0 and v["snapshot_reads"] > 50
