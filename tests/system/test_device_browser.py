@@ -71,7 +71,10 @@ def test_browser_device_moves_the_hip_and_shows_the_force(tmp_path):
         hip = site.get("/api/state")["hip_pos"]
         top_on_wall = session.wall.surface_y_m + 2 * session.box.half_extents_m[1]
         into = (box[0], top_on_wall - 0.005, 0.0)
-        _move(page, into, steps=60)
+        start = (centre[0], centre[1], 0.0)
+        for k in range(1, 41):           # slowly (about 4 cm/s): the hand pushes the box ahead
+            _move(page, tuple(a + (b - a) * k / 40 for a, b in zip(start, into)), steps=2)
+            time.sleep(0.04)
         forces: list = []
 
         def pushed() -> bool:

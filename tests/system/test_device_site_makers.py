@@ -79,7 +79,10 @@ def test_haply_2diy_on_a_site(tmp_path):
             assert poll(lambda: math.dist(_hip(sp), rest) < 1e-3)
             top_on_wall = session.wall.surface_y_m + 2 * session.box.half_extents_m[1]
             into = (rest[0], top_on_wall - 0.005, rest[2])
-            emu.behaviour = hold(into)
+            steps = 40                  # slowly (4 cm/s): the hand pushes the box ahead of it
+            for k in range(1, steps + 1):
+                emu.behaviour = hold(tuple(r + (i - r) * k / steps for r, i in zip(rest, into)))
+                time.sleep(0.05)
             seen: list = []
             assert poll(lambda: seen.append(emu.force_n) or
                         sum(f * n for f, n in zip(emu.force_n, normal)) < -0.3), seen[-3:]
