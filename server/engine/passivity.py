@@ -1,15 +1,16 @@
 """Time-domain passivity backstop of the couplers (TDPA: Hannaford & Ryu 2002; Ryu,
 Artigas & Preusche 2010), beyond the thesis's gain design (Ch 9.2: larger, varying delays).
 
-Each coupler of a link is a two-port network: the copy coupler joins copy i and copy j
-(the couplers at both sites and the channel between them); the user coupler joins remote
-hand j and copy i. Each site integrates the power at its own ports (split into energy in
-and energy out) and reports it to the other in its packets. The observer at site i sums
-both sides' energies, the remote's as last received: W = E_in,i − E_out,i + E_in,j −
-E_out,j. W < 0 means the network has generated energy (delay, loss, over-prediction); a
-variable damper on copy i's velocity then dissipates exactly the deficit (capped), so the
-network as observed stays passive and cannot drive the copies apart. Why and how it was
-measured: ``docs/beyond.md``.
+Each coupler of a link is a two-port network. The copy coupler joins copy i and copy j
+(the couplers at both sites and the channel between them): each site integrates the
+power at its own port (split into energy in and energy out) and reports it in its
+packets. The user coupler joins remote hand j, as received, and copy i: both its ports
+are at site i (flows v_hj and v_oi, force ±f). The observer sums both ports' energies,
+a remote one as last received: W = E_in,1 − E_out,1 + E_in,2 − E_out,2. W < 0 means the
+network has generated energy (delay, loss, over-prediction); a variable damper on copy
+i's velocity then dissipates exactly the deficit (capped), so the network as observed
+stays passive and cannot drive the copies apart. Reasoning and measurements:
+``docs/beyond.md``.
 """
 
 from __future__ import annotations
@@ -95,26 +96,31 @@ class SitePassivity:
         self.dt = dt_s
         self.copy = {j: CouplerPassivity() for j in peer_ids}
         self.user = {j: CouplerPassivity() for j in peer_ids}
-        self.hand = PortEnergy()     # this site's hand: the remote port of the peers' user couplers
-        self._f = [0.0, 0.0, 0.0]
-        self._g = [0.0, 0.0, 0.0]
+        # the user coupler's other port: remote hand j as received (force −f, flow v_hj)
+        self.hand_port = {j: PortEnergy() for j in peer_ids}
+        self.hand = PortEnergy()     # this site's hand's work on the VE: reported, for monitoring
 
     def observe_hand(self, local_force: list[float], hip_vel: list[float]) -> None:
-        """The hand's port: it feeds ``local_force · v_hip`` into the VE (reaction −f on the
-        hand), so power *out of* the VE into the hand is −f·v."""
+        """This hand's port: it feeds ``local_force · v_hip`` into the VE (reaction −f on
+        the hand). Reported to the peers (a user's work; no observer needs it)."""
         p = local_force[0] * hip_vel[0] + local_force[1] * hip_vel[1] + local_force[2] * hip_vel[2]
         self.hand.add(-p, self.dt)
 
     def couple(self, j: int, user_force: list[float], copy_force: list[float],
-               box_vel: list[float], remote: tuple[float, float, float, float],
-               out: list[float]) -> None:
+               box_vel: list[float], hand_vel: list[float],
+               remote: tuple[float, float, float, float], out: list[float]) -> None:
         """Both couplers of link ``j`` observed and corrected; their sum into ``out``.
 
-        ``remote`` is j's report (copy in, copy out, hand in, hand out), zero before any.
+        ``hand_vel`` is remote hand j's velocity as received, ``remote`` j's report (its
+        copy coupler's port energy in, out, then its hand's), zero before any.
         """
         cap, dt, e0 = self.config.max_damping_n_s_per_m, self.dt, self.config.initial_energy_j
         self.copy[j].correct(copy_force, box_vel, remote[0] - remote[1], dt, cap, e0)
-        self.user[j].correct(user_force, box_vel, remote[2] - remote[3], dt, cap, e0)
+        # the hand port's power is the coupler's own (the damper acts at the copy's port)
+        p_hand = user_force[0] * hand_vel[0] + user_force[1] * hand_vel[1] + user_force[2] * hand_vel[2]
+        hand = self.hand_port[j]
+        self.user[j].correct(user_force, box_vel, hand.net_j, dt, cap, e0)
+        hand.add(-p_hand, dt)
         for a in range(3):
             out[a] = user_force[a] + copy_force[a]
 

@@ -338,7 +338,7 @@ class SiteVE:
                 for a in range(3):
                     uf[a] = w * (kfb * tmp[a] + kff * ff[a])
                     cf[a] = w * (ko * (cp[a] - bp[a]) + bo * (cv[a] - bv[a]))
-                tdpa.couple(j, uf, cf, bv, link.packet.energy, pf)
+                tdpa.couple(j, uf, cf, bv, link.hip_vel, link.packet.energy, pf)
                 f0, f1, f2 = pf[0], pf[1], pf[2]
             pf[0], pf[1], pf[2] = f0, f1, f2
             sf[0] += f0

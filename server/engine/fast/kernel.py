@@ -368,6 +368,7 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
     hand_e = np.zeros((S, 2))
     copy_e = np.zeros((S * P, 2))
     user_e = np.zeros((S * P, 2))
+    hand_pe = np.zeros((S * P, 2))     # the user coupler's other port: the received hand
     pas_c = np.zeros((S * P, 2))
     pas_u = np.zeros((S * P, 2))
     for s in range(S):
@@ -593,9 +594,12 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
                         c0, c1, c2 = _passivity_correct(
                             copy_e, sp, c0, c1, c2, bv0, bv1, bv2,
                             lk_pkt[s, p, en] - lk_pkt[s, p, en + 1], dt, pas_cap, pas_e0, pas_c, sp)
+                        ph = (u0 * lk_val[s, p, P_HIPV] + u1 * lk_val[s, p, P_HIPV + 1]
+                              + u2 * lk_val[s, p, P_HIPV + 2])
                         u0, u1, u2 = _passivity_correct(
                             user_e, sp, u0, u1, u2, bv0, bv1, bv2,
-                            lk_pkt[s, p, en + 2] - lk_pkt[s, p, en + 3], dt, pas_cap, pas_e0, pas_u, sp)
+                            hand_pe[sp, 0] - hand_pe[sp, 1], dt, pas_cap, pas_e0, pas_u, sp)
+                        _port_add(hand_pe, sp, -ph, dt)
                         sf0 += u0 + c0
                         sf1 += u1 + c1
                         sf2 += u2 + c2
