@@ -55,3 +55,24 @@ def test_garbage_is_an_ipc_error(raw):
 def test_long_log_lines_are_cut():
     got = ipc.decode(ipc.encode(ipc.LogLine("x" * 10_000)))
     assert got.text == "x" * ipc.MAX_TEXT_BYTES
+
+
+def test_snapshot_reader_sees_what_the_loop_published():
+    from cohaptic.engine.site import SiteVE
+    from cohaptic.site.shm import STAT_NAMES, SeqlockBlock, SnapshotLayout, SnapshotReader
+
+    layout = SnapshotLayout(1, SESSION.peers(1))
+    block = SeqlockBlock(layout.size)                      # the loop's side
+    reader = SnapshotReader(block.name, 1, SESSION.peers(1))
+    try:
+        assert reader.read() is None                       # nothing published yet
+        site = SiteVE(SESSION, 1, hip_pos=(0.0, -0.03, 0.0))
+        for _ in range(25):
+            site.step()
+        stats = [float(k) for k in range(len(STAT_NAMES))]
+        block.write(layout.struct.pack_into, *layout.values(site, stats))
+        snap, got = reader.read()
+        assert snap == site.snapshot() and got["rate_hz"] == 1.0
+    finally:
+        reader.close()
+        block.close()
