@@ -6,8 +6,8 @@ ports it. So before a run the session's configuration tree and the reference obj
 state are compared with what the kernel knows: a session field it does not know must
 hold its default (or be a table whose ``enabled`` is false), and a site, link, hand or
 channel attribute it does not know must be None, False, 0 or empty (an extension switched
-off, a counter that has not counted). Anything
-else is named in a one-line reason and the run goes to the reference engine instead.
+off, a counter that has not counted). Anything else is named in a one-line reason and the
+run goes to the reference engine instead.
 """
 
 from __future__ import annotations
