@@ -191,8 +191,6 @@ def run(args: argparse.Namespace) -> int:
     """Run ``cohaptic site`` with the parsed ``args``; the exit status."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # kill -USR1 <pid>: dump stacks
-    if args.realtime_bridge:         # first, so every thread of this process inherits it
-        _request_main_fifo()
     import uvicorn
 
     from ..engine import load_session
@@ -257,6 +255,8 @@ def run(args: argparse.Namespace) -> int:
                             ws_max_size=64 * 1024, lifespan="on", **uvicorn_tls_options(tls),
                             **uvicorn_limits(runtime.rejected))
     server = _server_class()(config)
+    if args.realtime_bridge:         # after the imports (a FIFO import holds a core from the
+        _request_main_fifo()         # other sites' mains); the serving threads inherit it
     server.run()
     return 0
 
@@ -265,7 +265,8 @@ MAIN_FIFO_PRIORITY = 10      # under the haptic loop's 50: the loop always wins 
 
 
 def _request_main_fifo() -> bool:
-    """``--realtime-bridge``: SCHED_FIFO for this process and its threads. On a loaded
+    """``--realtime-bridge``: SCHED_FIFO for the serving thread (the event loop: bridge,
+    device websocket, API) and every thread it starts (the request pool). On a loaded
     machine the bridge's frames wait for a core as long as any other task's time slice;
     measured in ``bench.bench_mesh``, that, not the bridge's own work, sets its added
     latency. Children reset themselves to the normal policy (the viewer, the analysis
