@@ -1,17 +1,12 @@
 """The ``/ws/device`` websocket protocol: a device (real or simulated) and its site.
 
-JSON text frames, one message each. The device opens with ``hello``; the site answers
-``welcome`` (or closes with code 1008 and a reason); then the device streams ``sample``
-messages at its rate and the site answers each control step with a ``force`` that echoes
-the ``seq``/``t_s`` of the newest sample it was computed from, so the device can measure
-its device-to-force round trip without sharing a clock with the site.
-
-Every parse failure raises :class:`DeviceMessageError` whose ``reason`` is one short tag
-(``json``, ``type``, ``field``, ``non_finite``, ``size``, ``range``, and from
-:class:`SampleGate` ``workspace``, ``jump``) so that a receiver can count rejections by
-reason and keep going: bad input never ends a loop.
-
-All quantities are SI in the VE's world frame; a 2-DOF device sends ``z = 0``.
+JSON text frames: the device opens with ``hello``, the site answers ``welcome`` (or closes
+with 1008); then the device streams ``sample`` messages and the site answers each control
+step with a ``force`` echoing the newest sample's ``seq``/``t_s``, so the device measures
+its device-to-force round trip without a shared clock. Every parse failure raises
+:class:`DeviceMessageError` with a short ``reason`` tag, so a receiver counts rejections
+and keeps going. SI units in the VE's world frame; a 2-DOF device sends ``z = 0``.
+Messages, fields and ranges: ``docs/device-protocol.md``.
 """
 
 from __future__ import annotations

@@ -1,17 +1,11 @@
 """The viewer's control panel: scheme and gains, links, live plots, recording, cameras.
 
-* **Session**: the scheme selector and this site's gain sliders (k_ii, b_ii, and per peer
-  k_ij, b_ij, ko_ij, bo_ij: Ch 3.3, eq 5.6), one set per browser tab, locked until that
-  tab is unlocked (:mod:`~cohaptic.viewer.client_controls`). A change goes through
-  :class:`~cohaptic.viewer.session_changes.SessionChanges`, the same validated path as
-  ``PUT /api/session/…``: an unstable set of gains is refused with its spectral radius,
-  and the refusal is shown here.
-* **Links**: per peer connected, RTT, jitter, loss, receive rate and the prediction
-  horizon in use (from the peer bridge when the runtime has one, else what the snapshot
-  knows: packet age, fade weight, extrapolation).
-* **Plots**: the live version of Fig 7.4/7.5: copy positions along y for every site as
-  seen here, copy discrepancy, and the force rendered to this user.
-* **Recording** start/stop (the simulator's trace format) and **camera presets**.
+**Session**: the scheme and this site's gain sliders (Ch 3.3, eq 5.6), one set per
+browser tab, locked until that tab is unlocked (:mod:`~cohaptic.viewer.client_controls`);
+a change takes the same validated path as ``PUT /api/session/…`` and a refusal (with its
+spectral radius) is shown here. **Links**: per peer RTT, jitter, loss, rate and the
+horizon in use, from the link status source (the peer bridge) when there is one, else
+what the snapshot knows. **Plots**: the live Fig 7.4/7.5. **Recording** and **cameras**.
 """
 
 from __future__ import annotations

@@ -1,17 +1,11 @@
 """The 3-D scene of one site: its box copy, the peers' copies as received, the avatars.
 
-What a person at site i sees is site i's own VE (Ch 3.3): the local copy of the box,
-solid, and beside it every peer's copy *as site i last received it* (translucent, in
-that peer's colour), so the discrepancy the copy couplers pull to zero (eq 5.6) and
-the delay that causes it are visible at a glance. Under the predictive schemes the
-copy state this site transmits (predicted one link delay ahead, eq 5.5) is drawn as an
-outline. The wall is the half-space y < surface (Fig 7.5), drawn as a slab with its
-stiffness kw in a label; the floor grid is the plane the planar box slides on.
-
-World frame = the engine's frame (metres), viewed with +z up: the box moves in the x–y
-plane, the push axis is y. Force arrows are drawn at :data:`FORCE_SCALE_M_PER_N`.
-
-This module only draws: it reads :class:`SiteSnapshot` values and mutates viser handles.
+What a person at site i sees is site i's own VE (Ch 3.3): the local copy, solid, and every
+peer's copy *as site i last received it* (translucent, in that peer's colour), so the
+discrepancy the couplers pull to zero (eq 5.6) and the delay behind it show at a glance;
+under the predictive schemes the transmitted, predicted state (eq 5.5) is an outline. The
+wall is the half-space of Fig 7.5. World frame = the engine's (metres, +z up; the push
+axis is y). This module only draws: it reads :class:`SiteSnapshot` values.
 """
 
 from __future__ import annotations
