@@ -144,11 +144,17 @@ def test_gamepad_stick_drives_the_hip_and_rumbles_with_the_force(tmp_path):
         assert poll(lambda: page.evaluate("window.__pad.effects.length") > 3), (
             page.evaluate("[window.cohapticPage.renderedForce, window.cohapticPage.hand, window.cohapticPage.input]"),
             site.get("/api/state")["hip_pos"], site.get("/api/state")["box_pos"], site.get("/api/metrics")["rejected"])
-        fx = page.evaluate("window.__pad.effects.at(-1)")
-        f = page.evaluate("window.cohapticPage.renderedForce")
         limit = page.evaluate("window.cohapticPage.device.welcome.max_force_n")
-        assert fx["kind"] == "dual-rumble" and 0 < fx["strongMagnitude"] <= 1
-        assert abs(fx["strongMagnitude"] - min(1, math.hypot(*f) / limit)) < 0.35
+        effects = page.evaluate("window.__pad.effects")
+        assert all(e["kind"] == "dual-rumble" and 0 < e["strongMagnitude"] <= 1 for e in effects)
+
+        def rumble_follows_force() -> bool:
+            # one snapshot of the force rendered and the newest rumble (played < 50 ms ago;
+            # the page's 50 ms watchdog may zero the force on a stalled stream meanwhile)
+            f, e = page.evaluate("[window.cohapticPage.renderedForce, window.__pad.effects.at(-1)]")
+            n = math.hypot(*f)
+            return n > 0.3 and abs(e["strongMagnitude"] - min(1.0, n / limit)) < 0.35
+        assert poll(rumble_follows_force)
         # stick released: the pointer drives again
         page.evaluate("window.__pad.axes[1] = 0")
         assert poll(lambda: page.locator("#input").inner_text() == "pointer")
