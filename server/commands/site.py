@@ -254,9 +254,7 @@ def run(args: argparse.Namespace) -> int:
     config = uvicorn.Config(app, host=args.api_host, port=api_port, log_level="warning",
                             ws_max_size=64 * 1024, lifespan="on", **uvicorn_tls_options(tls),
                             **uvicorn_limits(runtime.rejected))
-    server = _server_class()(config)
-    if args.realtime_bridge:         # after the imports (a FIFO import holds a core from the
-        _request_main_fifo()         # other sites' mains); the serving threads inherit it
+    server = _server_class(realtime_bridge=args.realtime_bridge)(config)
     server.run()
     return 0
 
@@ -266,12 +264,13 @@ MAIN_FIFO_PRIORITY = 10      # under the haptic loop's 50: the loop always wins 
 
 def _request_main_fifo() -> bool:
     """``--realtime-bridge``: SCHED_FIFO for the serving thread (the event loop: bridge,
-    device websocket, API) and every thread it starts (the request pool). On a loaded
+    device websocket, API) and every thread it starts later (the request pool). On a loaded
     machine the bridge's frames wait for a core as long as any other task's time slice;
     measured in ``bench.bench_mesh``, that, not the bridge's own work, sets its added
-    latency. Children reset themselves to the normal policy (the viewer, the analysis
-    worker: :func:`cohaptic.site.timing.normal_scheduling`; the loop asks for its own with
-    ``--realtime``)."""
+    latency. The children are started before it (the loop asks for its own FIFO with
+    ``--realtime``); the viewer and the analysis worker also reset themselves to the
+    normal policy (:func:`cohaptic.site.timing.normal_scheduling`) should one be
+    restarted later."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(MAIN_FIFO_PRIORITY))
     except (PermissionError, OSError, AttributeError) as exc:
@@ -281,12 +280,21 @@ def _request_main_fifo() -> bool:
     return True
 
 
-def _server_class() -> Any:
+def _server_class(realtime_bridge: bool = False) -> Any:
     import uvicorn
 
     class Server(uvicorn.Server):
         """uvicorn, minus re-raising the caught signal after the graceful shutdown: a
-        site stopped by SIGINT/SIGTERM has shut down cleanly and exits with 0."""
+        site stopped by SIGINT/SIGTERM has shut down cleanly and exits with 0. With
+        ``--realtime-bridge`` it takes SCHED_FIFO once started: after the imports and
+        after the loop, viewer and analysis processes were spawned, so none of them
+        imports for seconds at FIFO priority (a FIFO task holds its core from every
+        other one of its priority: the other sites' main processes)."""
+
+        async def startup(self, sockets: Any = None) -> None:
+            await super().startup(sockets=sockets)
+            if realtime_bridge:
+                _request_main_fifo()
 
         def handle_exit(self, sig: int, frame: Any) -> None:
             if self.should_exit and sig == signal.SIGINT:
