@@ -255,6 +255,8 @@ def run(args: argparse.Namespace) -> int:
                             ws_max_size=64 * 1024, lifespan="on", **uvicorn_tls_options(tls),
                             **uvicorn_limits(runtime.rejected))
     server = _server_class(realtime_bridge=args.realtime_bridge)(config)
+    if args.realtime_bridge:         # from the start of serving; the processes spawned while
+        _request_main_fifo(reset_on_fork=True)    # it starts up do not inherit it
     server.run()
     return 0
 
@@ -262,17 +264,20 @@ def run(args: argparse.Namespace) -> int:
 MAIN_FIFO_PRIORITY = 10      # under the haptic loop's 50: the loop always wins a core
 
 
-def _request_main_fifo() -> bool:
+def _request_main_fifo(*, reset_on_fork: bool) -> bool:
     """``--realtime-bridge``: SCHED_FIFO for the serving thread (the event loop: bridge,
-    device websocket, API) and every thread it starts later (the request pool). On a loaded
+    device websocket, API), taken after the imports, first with ``SCHED_RESET_ON_FORK``
+    (the loop, viewer and analysis processes it spawns start normal, so none imports
+    for seconds at FIFO priority, holding a core from the other sites' main processes),
+    then without it, so the request pool's threads inherit it. On a loaded
     machine the bridge's frames wait for a core as long as any other task's time slice;
     measured in ``bench.bench_mesh``, that, not the bridge's own work, sets its added
-    latency. The children are started before it (the loop asks for its own FIFO with
-    ``--realtime``); the viewer and the analysis worker also reset themselves to the
-    normal policy (:func:`cohaptic.site.timing.normal_scheduling`) should one be
-    restarted later."""
+    latency. The loop asks for its own FIFO with ``--realtime``; the viewer and the analysis
+    worker also reset themselves (:func:`cohaptic.site.timing.normal_scheduling`) should
+    one be restarted later."""
+    policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(MAIN_FIFO_PRIORITY))
+        os.sched_setscheduler(0, policy, os.sched_param(MAIN_FIFO_PRIORITY))
     except (PermissionError, OSError, AttributeError) as exc:
         print(f"warning: --realtime-bridge: SCHED_FIFO refused ({exc}); the bridge runs with "
               "the normal scheduler", file=sys.stderr)
@@ -286,15 +291,13 @@ def _server_class(realtime_bridge: bool = False) -> Any:
     class Server(uvicorn.Server):
         """uvicorn, minus re-raising the caught signal after the graceful shutdown: a
         site stopped by SIGINT/SIGTERM has shut down cleanly and exits with 0. With
-        ``--realtime-bridge`` it takes SCHED_FIFO once started: after the imports and
-        after the loop, viewer and analysis processes were spawned, so none of them
-        imports for seconds at FIFO priority (a FIFO task holds its core from every
-        other one of its priority: the other sites' main processes)."""
+        ``--realtime-bridge``: once started (the loop and viewer processes spawned), the
+        threads started from now on (the request pool) inherit SCHED_FIFO too."""
 
         async def startup(self, sockets: Any = None) -> None:
             await super().startup(sockets=sockets)
             if realtime_bridge:
-                _request_main_fifo()
+                _request_main_fifo(reset_on_fork=False)
 
         def handle_exit(self, sig: int, frame: Any) -> None:
             if self.should_exit and sig == signal.SIGINT:

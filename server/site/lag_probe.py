@@ -30,7 +30,8 @@ def _fifo() -> bool:
     """Whether this thread (the event loop's, where the summary is usually asked from a
     request's worker thread: it inherits the policy) runs under SCHED_FIFO."""
     try:
-        return os.sched_getscheduler(0) == os.SCHED_FIFO
+        policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+        return policy == os.SCHED_FIFO
     except (OSError, AttributeError):
         return False
 
