@@ -10,6 +10,7 @@ what the snapshot knows. **Plots**: the live Fig 7.4/7.5. **Recording** and **ca
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from typing import Any, Callable
@@ -29,6 +30,8 @@ from .session_changes import GAIN_FIELDS, LOCAL_FIELDS, SessionChanges
 from ..engine.vec import Vec3
 
 __all__ = ["ControlPanel", "links_markdown", "camera_pose"]
+
+log = logging.getLogger("cohaptic.viewer")
 
 PLOT_HEIGHT_PX = 170
 
@@ -134,7 +137,10 @@ class ControlPanel:
             try:
                 controls = ClientControls(client, self, self.access, on_unlock=self._on_unlock,
                                           on_release_hand=self._on_release_hand)
-            except RuntimeError:          # "... on a removed handle": the client left
+            except RuntimeError as exc:   # "... on a removed handle": the client left
+                level = logging.INFO if "removed" in str(exc) or "closed" in str(exc) \
+                    else logging.WARNING
+                log.log(level, "viewer: no controls for client %d (%s)", client.client_id, exc)
                 return None
             self.clients[client.client_id] = controls
         return controls

@@ -146,6 +146,7 @@ def test_a_foreign_origin_is_closed_before_it_is_served(running):
 
 # --------------------------------------------------------------------------- a real site
 TOKEN_INPUT = "xpath=//*[text()='Token or key']/ancestor::*[.//input][1]//input"
+SCHEME_SELECT = "xpath=//*[text()='Scheme']/ancestor::*[.//input][1]//input[@role='combobox']"
 
 
 def test_a_real_site_refuses_the_measured_attack_and_chromium_shows_how_to_unlock(tmp_path):
@@ -180,16 +181,17 @@ def test_a_real_site_refuses_the_measured_attack_and_chromium_shows_how_to_unloc
             page.get_by_text("Read-only").first.wait_for()
             page.get_by_text("session token").first.wait_for()   # says how to unlock
             assert page.get_by_role("button", name="Unlock").is_visible()
-            scheme_select = page.get_by_role("combobox").last
+            scheme_select = page.locator(SCHEME_SELECT).first
+            scheme_select.wait_for(timeout=90_000)     # this tab's own controls, built on connect
             assert scheme_select.is_disabled()
             page.locator(TOKEN_INPUT).first.fill("not-the-token")
             page.get_by_role("button", name="Unlock").click()
             page.get_by_text("neither the session token").first.wait_for()
-            assert page.get_by_role("combobox").last.is_disabled()
+            assert scheme_select.is_disabled()
             page.locator(TOKEN_INPUT).first.fill(viewer_key(SITE_TOKEN))
             page.get_by_role("button", name="Unlock").click()
             page.get_by_text("Unlocked").first.wait_for()
             deadline = time.monotonic() + 20
-            while page.get_by_role("combobox").last.is_disabled():
+            while scheme_select.is_disabled():
                 assert time.monotonic() < deadline, "the scheme selector stayed locked"
                 time.sleep(0.2)
