@@ -2,9 +2,9 @@
 
 Every scheme, scenario and interaction mode, both user models, impaired channels (jitter,
 bursty loss, duplicates), the sync guard tripping, implausible packets refused,
-re-synchronisation, the passivity backstop, eight sites; and what the fast kernel does
-not model (the deadband, other force predictors, new reference state) must come back from
-the reference engine, equal, with a note. Runs are short (mostly 1.5-3 s simulated) so the reference side stays in seconds.
+re-synchronisation, the passivity backstop, the perceptual deadband, eight sites; and what
+the fast kernel does not model (the other force predictors, new reference state) must come
+back from the reference engine, equal, with a note. Runs are short (mostly 1.5-3 s simulated) so the reference side stays in seconds.
 """
 
 from __future__ import annotations
@@ -191,20 +191,40 @@ def test_passivity_backstop_agrees(case):
     assert fast.passivity_dissipated_j == pytest.approx(ref.passivity_dissipated_j, rel=1e-9)
 
 
-@pytest.mark.parametrize("option", ["deadband", "force_predictor"])
-def test_an_option_the_kernel_lacks_falls_back_with_a_note(option):
-    session = load_session("two-user-ff-prediction")
-    if option == "deadband":
-        changed = session.replace(deadband=dataclasses.replace(session.deadband, fraction=0.1))
+@pytest.mark.parametrize("case", ["extrapolating receiver, wall", "holding receiver",
+                                  "fixed fraction, lossy, with passivity"])
+def test_perceptual_deadband_agrees(case):
+    # The sender suppresses packets whose loss the receiver would not feel (deadband.py):
+    # fewer transmits, so every later channel draw moves; the receiver reconstructs.
+    session = load_session("three-user")
+    scenario, duration = "push-together", 3.0
+    if case.startswith("extrapolating"):
+        session, scenario = load_session("two-user-ff-prediction"), "push-to-wall"
+        changes = {"fraction": 0.1}
+    elif case.startswith("holding"):
+        changes = {"fraction": 0.2, "receiver": "hold"}
     else:
-        changed = session.replace(force_predictor="linear")
+        session = session.with_channel(jitter_s=0.01, loss=0.05).replace(
+            passivity=dataclasses.replace(session.passivity, enabled=True))
+        changes = {"fraction": 0.15, "velocity_adaptive": False}
+    on = session.replace(deadband=dataclasses.replace(session.deadband, **changes))
+    fast, _ = assert_same(on, scenario, duration)
+    due = sum(c["sent"] for c in reference_run(session, scenario, duration_s=duration)
+              .channel_stats.values())
+    assert sum(c["sent"] for c in fast.channel_stats.values()) < 0.8 * due
+
+
+@pytest.mark.parametrize("predictor", ["linear", "coupled"])
+def test_an_option_the_kernel_lacks_falls_back_with_a_note(predictor):
+    session = load_session("two-user-ff-prediction")
+    changed = session.replace(force_predictor=predictor)
     fast, note = run_scenario(changed, "push-together", duration_s=1.0)
-    assert option in note
+    assert "force_predictor" in note
     ref = reference_run(changed, "push-together", duration_s=1.0)
     np.testing.assert_array_equal(fast.trace.table, ref.trace.table)
-    # at its default, it is the thesis's scheme and the kernel runs it
-    _, note = run_scenario(session.replace(**{option: getattr(session, option)}),
-                           "push-together", duration_s=0.2)
+    # at its default (the thesis's eq 5.5) the kernel runs it
+    _, note = run_scenario(session.replace(force_predictor="constant"), "push-together",
+                           duration_s=0.2)
     assert note == ""
 
 
@@ -286,8 +306,8 @@ def test_cli_repeat_reports_mean_and_p95_of_the_seeded_runs(capsys):
 
 def test_cli_notes_a_fallback_on_stderr(capsys):
     out = _cli_json(capsys, "--session", "two-user-ff-prediction", "--scenario", "single-push",
-                    "--duration-s", "0.3", "--deadband", "0.1")
-    assert out["engine"] == "reference" and "deadband" in out["engine_note"]
+                    "--duration-s", "0.3", "--force-predictor", "linear")
+    assert out["engine"] == "reference" and "force_predictor" in out["engine_note"]
     assert out["_stderr"].count("\n") == 1 and "reference engine" in out["_stderr"]
 
 

@@ -24,16 +24,18 @@ N_SF = 12
 # Link parameters, at site s about its p-th peer (``link_f``, ``link_i``).
 LF_PERIOD_S, LF_HORIZON_S, LF_KU, LF_BU, LF_KO, LF_BO, LF_MAX_EXTRAP, LF_SILENT, LF_FADE, \
     LF_GUARD_M, LF_GUARD_HOLD, LF_GUARD_FADE, LF_ENGAGE = range(13)
-N_LF = 13
+LF_DB = 13                    # 5: the deadband's weights of the receiver's errors (ko, bo, ku, bu, kff)
+N_LF = 18
 LI_PEER, LI_PERIOD_TICKS, LI_OUT_STREAM, LI_IN_STREAM = range(4)
 N_LI = 4
 # Global parameters (``glob``).
 G_DT, G_MASS, G_HX, G_HY, G_HZ, G_BOX_B, G_WALL_Y, G_WALL_K, G_WALL_B, G_KFB, G_KFF, \
     G_PUSH, G_PREDICTIVE, G_PLANAR, G_NC, G_RUN_SPEED, G_RUN_RADIUS, G_X0, G_Y0, G_Z0, \
     G_WORKSPACE, G_VMAX, G_FMAX, G_STALE_RESET, G_SPLIT_AFTER, G_REC_SPEED, G_REC_MIN, \
-    G_REC_FACTOR, G_PASSIVE, G_PAS_CAP, G_PAS_E0 = range(31)
-G_LO, G_HI = 31, 34           # 3 each: the plausible workspace (limits.py)
-N_G = 37
+    G_REC_FACTOR, G_PASSIVE, G_PAS_CAP, G_PAS_E0, G_DEADBAND, G_DB_FRACTION, G_DB_ADAPTIVE, \
+    G_DB_VGAIN, G_DB_FLOOR, G_DB_MAXINT, G_DB_HOLD, G_DB_MAXEXTRAP = range(39)
+G_LO, G_HI = 39, 42           # 3 each: the plausible workspace (limits.py)
+N_G = 45
 # A packet as stored in flight and as held by a receiver.
 P_HIP, P_HIPV, P_COPY, P_COPYV, P_IF, P_UF, P_CONTACT = 0, 3, 6, 9, 12, 15, 18
 P_EN = 19                     # 4: the sender's port energies (passivity.py), J
@@ -200,6 +202,24 @@ def _passivity_correct(e, i, f0, f1, f2, v0, v1, v2, remote_net, dt, cap, e0, st
     state[k, 0] = beta
     _port_add(e, i, p, dt)
     return f0, f1, f2
+
+
+@njit(cache=True, error_model="numpy")
+def _db_dist(last, i, age, recon, pk, j, hold, max_extrap):
+    """deadband._dist(reconstruct(last[i:i+3], last[i+3:i+6], age), pk[j:j+3]) when
+    ``recon``, else the plain distance of last[i:i+3] to pk[j:j+3]."""
+    a = 0.0
+    if recon and not hold and age > 0.0:
+        a = min(age, max_extrap)
+    d2 = 0.0
+    for c in range(3):
+        x = last[i + c] + last[i + 3 + c] * a if a > 0.0 else last[i + c]
+        d = x - pk[j + c]
+        if c == 0:
+            d2 = d * d
+        else:
+            d2 = d2 + d * d
+    return math.sqrt(d2)
 
 
 @njit(cache=True, error_model="numpy")
@@ -371,6 +391,13 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
     hand_pe = np.zeros((S * P, 2))     # the user coupler's other port: the received hand
     pas_c = np.zeros((S * P, 2))
     pas_u = np.zeros((S * P, 2))
+    # ---- perceptual deadband (deadband.py): each sender's last sent packet per link
+    deadband = glob[G_DEADBAND] != 0.0
+    db_hold = glob[G_DB_HOLD] != 0.0
+    db_max_extrap = glob[G_DB_MAXEXTRAP]
+    db_has = np.zeros((S, P), dtype=np.bool_)
+    db_t = np.zeros((S, P))
+    db_last = np.zeros((S, P, 15))          # hip, hip vel, copy, copy vel, interaction force
     for s in range(S):
         ct_i[s, P, 0] = -1
         for p in range(npeer[s]):
@@ -425,7 +452,13 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
                 per = link_f[s, p, LF_PERIOD_S]
                 age = now - lk_f[s, p, 0]
                 overdue = age - per
-                if overdue > 0.5 * per:
+                if deadband:                    # the sender's rule: hold, or extrapolate
+                    if not db_hold and age > 0.0:
+                        extra = min(age, db_max_extrap)
+                        for a in range(3):
+                            lk_val[s, p, P_HIP + a] = lk_pkt[s, p, P_HIP + a] + lk_pkt[s, p, P_HIPV + a] * extra
+                            lk_val[s, p, P_COPY + a] = lk_pkt[s, p, P_COPY + a] + lk_pkt[s, p, P_COPYV + a] * extra
+                elif overdue > 0.5 * per:
                     extra = min(overdue, link_f[s, p, LF_MAX_EXTRAP])
                     for a in range(3):
                         lk_val[s, p, P_HIP + a] = lk_pkt[s, p, P_HIP + a] + lk_pkt[s, p, P_HIPV + a] * extra
@@ -667,6 +700,30 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
                     pk[P_EN + 2], pk[P_EN + 3] = hand_e[s, 0], hand_e[s, 1]
                 else:
                     pk[P_EN] = pk[P_EN + 1] = pk[P_EN + 2] = pk[P_EN + 3] = 0.0
+                if deadband:                            # DeadbandSender.should_send
+                    send = (not db_has[s, p]
+                            or now - db_t[s, p] >= glob[G_DB_MAXINT] - 1e-9)
+                    if not send:
+                        age = now - db_t[s, p]
+                        L = db_last[s, p]
+                        wdb = link_f[s, p, LF_DB:LF_DB + 5]
+                        err = (wdb[0] * _db_dist(L, 6, age, True, pk, P_COPY, db_hold, db_max_extrap)
+                               + wdb[1] * _db_dist(L, 9, age, False, pk, P_COPYV, db_hold, db_max_extrap)
+                               + wdb[2] * _db_dist(L, 0, age, True, pk, P_HIP, db_hold, db_max_extrap)
+                               + wdb[3] * _db_dist(L, 3, age, False, pk, P_HIPV, db_hold, db_max_extrap)
+                               + wdb[4] * _db_dist(L, 12, age, False, pk, P_IF, db_hold, db_max_extrap))
+                        felt = math.sqrt(uf[s, 0] * uf[s, 0] + uf[s, 1] * uf[s, 1] + uf[s, 2] * uf[s, 2])
+                        speed = math.sqrt(0.0 + pk[P_COPYV] * pk[P_COPYV] + pk[P_COPYV + 1] * pk[P_COPYV + 1]
+                                          + pk[P_COPYV + 2] * pk[P_COPYV + 2])
+                        kdb = glob[G_DB_FRACTION] * ((1.0 + glob[G_DB_VGAIN] * speed)
+                                                     if glob[G_DB_ADAPTIVE] != 0.0 else 1.0)
+                        send = err > kdb * max(felt, glob[G_DB_FLOOR])
+                    if not send:
+                        continue                        # suppressed: no seq, no transmit
+                    db_has[s, p] = True
+                    db_t[s, p] = now
+                    for c in range(15):
+                        db_last[s, p, c] = pk[c]
                 seq_out[s, p] += 1
                 st = link_i[s, p, LI_OUT_STREAM]
                 slot = seq_out[s, p] % W

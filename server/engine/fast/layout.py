@@ -100,6 +100,19 @@ def params_of(sim: Simulator) -> Params:
         g[K.G_PASSIVE] = 1.0
         g[K.G_PAS_CAP] = tdpa[0].config.max_damping_n_s_per_m
         g[K.G_PAS_E0] = tdpa[0].config.initial_energy_j
+    senders = [getattr(sim.sites[i], "deadband", None) for i in ids]     # deadband.py
+    if any(d is not None for d in senders):
+        if any(d is None for d in senders):
+            raise ValueError("the fast engine needs the deadband at all sites or none")
+        db = next(iter(senders[0].values())).config
+        g[K.G_DEADBAND] = 1.0
+        g[K.G_DB_FRACTION] = db.fraction
+        g[K.G_DB_ADAPTIVE] = 1.0 if db.velocity_adaptive else 0.0
+        g[K.G_DB_VGAIN] = db.velocity_gain_s_per_m
+        g[K.G_DB_FLOOR] = db.floor_n
+        g[K.G_DB_MAXINT] = db.max_interval_s
+        g[K.G_DB_HOLD] = 1.0 if db.receiver == "hold" else 0.0
+        g[K.G_DB_MAXEXTRAP] = db.max_extrapolation_s
     site_f = np.zeros((S, K.N_SF))
     npeer = np.zeros(S, dtype=np.int64)
     link_f = np.zeros((S, P, K.N_LF))
@@ -146,6 +159,13 @@ def params_of(sim: Simulator) -> Params:
             lf[K.LF_GUARD_HOLD] = link.guard_hold_s
             lf[K.LF_GUARD_FADE] = link.guard_fade_s
             lf[K.LF_ENGAGE] = link.engage_limit_m
+            sender = getattr(site, "deadband", None)
+            if sender is not None:
+                if sender[j].config != sender[site.peer_ids[0]].config:
+                    raise ValueError("the fast engine needs one deadband setting")
+                if (link.reconstruction is None) or link.reconstruction != sender[j].config:
+                    raise ValueError("the fast engine needs the deadband's receiver rule on every link")
+                lf[K.LF_DB:K.LF_DB + 5] = sender[j].gains
             li = link_i[s, p]
             li[K.LI_PEER] = index[j]
             li[K.LI_PERIOD_TICKS] = site.period_ticks[j]

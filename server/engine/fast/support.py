@@ -20,8 +20,10 @@ __all__ = ["session_reason", "objects_reason"]
 _KNOWN_FIELDS = {
     "Session": {"name", "scheme", "sites", "links", "topology", "hub", "control_period_s",
                 "interaction", "feedback_gain", "feedforward_gain", "contact_impulse_samples",
-                "planar", "box", "wall", "description", "passivity"},
+                "planar", "box", "wall", "description", "passivity", "deadband"},
     "PassivityConfig": {"enabled", "max_damping_n_s_per_m", "initial_energy_j"},
+    "DeadbandConfig": {"fraction", "velocity_adaptive", "velocity_gain_s_per_m", "floor_n",
+                       "max_interval_s", "receiver", "max_extrapolation_s"},
     "SiteConfig": {"site_id", "local_stiffness_n_per_m", "local_damping_n_s_per_m",
                    "hand_mass_kg", "max_force_n", "name"},
     "LinkConfig": {"a", "b", "packet_period_s", "forward", "reverse", "gains_at_a", "gains_at_b"},
@@ -44,6 +46,7 @@ _KNOWN_STATE = {
                "sent_pos", "sent_vel", "session", "site_id", "sync_force", "tick", "use_fb",
                "user_force", "wall", "wall_contact", "wall_force",
                "passivity", "_pf", "_cf",      # the passivity backstop (in the kernel)
+               "deadband",                     # the perceptual deadband (in the kernel)
                "limits", "range_rejections",   # packet range checks: in the kernel
                "resync", "_away_since_s"},     # re-synchronisation: in the kernel
     "PeerLink": {"remote_id", "packet_period_s", "max_extrapolation_s", "silent_after_s",
@@ -51,7 +54,8 @@ _KNOWN_STATE = {
                  "copy_pos", "copy_vel", "interaction_force", "user_force", "received",
                  "accepted", "stale", "duplicates", "lost", "extrapolating", "guard_m",
                  "guard_hold_s", "guard_fade_s", "engage_limit_m", "guard_trips",
-                 "_hold_until_s", "_engaged_ref_m", "order_resets", "_stale_run"},
+                 "_hold_until_s", "_engaged_ref_m", "order_resets", "_stale_run",
+                 "reconstruction"},
     "SimulatedHand": {"mass_kg", "stiffness_n_per_m", "damping_n_s_per_m", "control_period_s",
                       "position", "velocity", "_force"},
     "Channel": {"config", "dt", "rng", "base_ticks", "_loss", "sent", "dropped", "duplicated"},
