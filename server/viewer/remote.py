@@ -16,6 +16,7 @@ import itertools
 import json
 import socket
 import threading
+import time
 from typing import Any, Sequence
 
 from ..engine.errors import CohapticError, SessionError
@@ -61,6 +62,7 @@ class MainLink:
         self._ids = itertools.count(1)
         self._pending: dict[int, list[Any]] = {}
         self._pending_lock = threading.Lock()
+        self._callbacks: dict[int, Any] = {}
         self.closed = threading.Event()
         self.quit = threading.Event()
         self._reader = threading.Thread(target=self._read, name="viewer-main-link", daemon=True)
@@ -82,9 +84,15 @@ class MainLink:
                 continue
             with self._pending_lock:
                 slot = self._pending.get(msg.get("id"))
+                callback = self._callbacks.pop(msg.get("id"), None)
             if slot is not None:
                 slot[1] = msg
                 slot[0].set()
+            if callback is not None:
+                try:
+                    callback(msg)
+                except Exception:        # a reader that dies would strand every request
+                    pass
         self.closed.set()
         self.quit.set()
         with self._pending_lock:
@@ -94,6 +102,16 @@ class MainLink:
     def post(self, op: str, **args: Any) -> None:
         """Fire and forget (the browser hand, statistics)."""
         self._send({"op": op, **args})
+
+    def request(self, op: str, on_reply: Any, **args: Any) -> None:
+        """Send a request; ``on_reply(answer)`` runs on the reader thread when it comes.
+        For reads the viewer's frames must not wait for (the link table)."""
+        rid = next(self._ids)
+        with self._pending_lock:
+            self._callbacks[rid] = on_reply
+            if len(self._callbacks) > 64:      # answers that never came: forget the oldest
+                self._callbacks.pop(next(iter(self._callbacks)))
+        self._send({"op": op, "id": rid, **args})
 
     def call(self, op: str, timeout_s: float = CALL_TIMEOUT_S, **args: Any) -> dict[str, Any]:
         """Send a request and wait for its answer (raises :class:`LinkError`)."""
@@ -145,15 +163,29 @@ def _raise_refusal(reply: dict[str, Any]) -> None:
 
 
 class _RemoteBridge:
-    """``peers_status()`` of the site's peer bridge, asked for when the panel refreshes."""
+    """``peers_status()`` of the site's peer bridge: the newest rows the main process sent,
+    and a request for fresh ones, so the viewer's update thread never waits for the main
+    process (its frames keep coming while the main process is busy)."""
 
     def __init__(self, link: MainLink) -> None:
         self._link = link
+        self._rows: list[dict[str, Any]] = []
+        self._asked = 0.0
+
+    def _take(self, reply: dict[str, Any]) -> None:
+        if reply.get("ok"):
+            self._rows = list(reply.get("result") or [])
+        self._asked = 0.0
 
     def peers_status(self) -> list[dict[str, Any]]:
-        reply = self._link.call("peers")
-        _raise_refusal(reply)
-        return list(reply.get("result") or [])
+        now = time.monotonic()
+        if now - self._asked > CALL_TIMEOUT_S:       # none outstanding (or it was lost)
+            self._asked = now
+            try:
+                self._link.request("peers", self._take)
+            except LinkError:
+                pass
+        return list(self._rows)
 
 
 class RemoteRuntime:
