@@ -2,9 +2,9 @@
 
 A line-by-line port of one :class:`~cohaptic.engine.simulator.Simulator` tick (site.py's
 steps 1–4, peer.py's receiver and sync guard, contact.py's couplers, predictor.py's
-eq 5.5, limits.py's packet ranges, recovery.py's re-synchronisation, the hands' ZOH of
-eq A.5) on flat float arrays, compiled by numba (no compiler step: numba ships LLVM in
-its wheel). Every floating-point expression keeps the reference's order of operations,
+eq 5.5, limits.py, recovery.py, passivity.py, deadband.py, the hands' ZOH of eq A.5)
+on flat float arrays, compiled by numba (no compiler step: numba ships LLVM in its
+wheel). Every floating-point expression keeps the reference's order of operations,
 so the engines agree to the last bit in practice and to 1e-9 by test. A channel's draws
 do not depend on the state, so :mod:`.layout` draws every transmit's fate beforehand
 with the reference's own channels; the kernel queues the packets in the heap's order.
