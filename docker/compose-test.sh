@@ -161,10 +161,11 @@ apt_mirror() {
   echo "${uri:-http://deb.debian.org/debian}"
 }
 standin_base() {
-  local tag=cohaptic-standin-base:bookworm ca key tarball root
+  local tag=cohaptic-standin-base:bookworm ca index key tarball root
   command -v debootstrap >/dev/null || { say "error: no base image and no debootstrap (apt-get install debootstrap)"; return 1; }
   ca=$(host_ca_bundle)
-  key=$( { declare -f standin_base; cat "${ca:-/dev/null}"; } | sha256sum | cut -c1-12)
+  index=${PIP_INDEX_URL:-$(pip3 config get global.index-url 2>/dev/null || true)}
+  key=$( { declare -f standin_base; echo "$index"; cat "${ca:-/dev/null}"; } | sha256sum | cut -c1-12)
   tarball=$cache_dir/standin-base-bookworm-$key.tar
   if [[ ! -s $tarball ]]; then
     root=$work/rootfs
@@ -173,10 +174,13 @@ standin_base() {
       bookworm "$root" "$(apt_mirror)" >"$work/debootstrap.log" 2>&1 ||
       { say "error: debootstrap failed:"; tail -5 "$work/debootstrap.log"; return 1; }
     chroot "$root" /usr/bin/python3 -m venv /opt/python
-    if [[ -n $ca ]]; then
-      cp "$ca" "$root/etc/ssl/certs/host-ca-bundle.crt"
-      printf '[global]\ncert = /etc/ssl/certs/host-ca-bundle.crt\n' >"$root/etc/pip.conf"
-    fi
+    # pip as the host has it: the CA bundle, and the host's package index if it names
+    # one over the network (its local file:// extras and wheel folders stay behind).
+    {
+      echo "[global]"
+      [[ -z $ca ]] || { cp "$ca" "$root/etc/ssl/certs/host-ca-bundle.crt"; echo "cert = /etc/ssl/certs/host-ca-bundle.crt"; }
+      [[ $index != http* ]] || echo "index-url = $index"
+    } >"$root/etc/pip.conf"
     rm -rf "$root"/var/cache/apt/archives/*.deb "$root"/var/lib/apt/lists/*
     tarball=$work/standin-base.tar
     tar -C "$root" -cf "$tarball" .
