@@ -18,10 +18,14 @@ import os
 import signal
 import socket
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..engine.errors import CohapticError
 from ..site import link_shaping
+
+if TYPE_CHECKING:             # imported lazily at run time: the CLI loads without them
+    from ..bridge.bridge import PeerBridge
+    from ..site.runtime import SiteRuntime
 
 __all__ = ["register", "parse_peers", "parse_device"]
 
@@ -151,7 +155,7 @@ def _spin_s() -> float:
     return us * 1e-6
 
 
-def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
+def _make_bridge(runtime: "SiteRuntime", peers: dict[int, str], token: str, emulate: bool,
                  profile: str | None, on_session_change: Any,
                  shaping: tuple[dict[int, Any], str | None] = ({}, None),
                  ssl_context: Any = None) -> Any:
@@ -171,8 +175,8 @@ def _make_bridge(runtime: Any, peers: dict[int, str], token: str, emulate: bool,
         raise CohapticError(str(exc)) from None
 
 
-def _make_viewer(runtime: Any, host: str, port: int, control: Any, token: str,
-                 bridge: Any = None) -> Any:
+def _make_viewer(runtime: "SiteRuntime", host: str, port: int, control: Any, token: str,
+                 bridge: "PeerBridge | None" = None) -> Any:
     """The viewer in its own process (:class:`cohaptic.viewer.process.ViewerProcess`);
     this process never imports viser, it only checks that the viewer process can."""
     import importlib.util
