@@ -2,7 +2,7 @@
 
     .venv/bin/python -m bench.beyond [passivity] [deadband] [predictor] [--seeds N]
 
-Prints the tables (markdown) and writes ``bench/results/beyond.json``. Every run is the
+Prints the tables (markdown) and writes ``bench/results/beyond-PARTS.json``. Every run is the
 reference simulator (the extensions are not in the fast engine), 12 s per scenario.
 """
 
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         results["deadband"] = deadband()
     if "predictor" in parts:
         results["predictor"] = predictor()
-    write_report("beyond", results)
+    write_report("beyond-" + "-".join(parts), results)
     return 0
 
 

@@ -174,7 +174,7 @@ def plot(path: Path, rows: list[dict[str, Any]], title: str) -> None:
         ax.set_xlabel("round-trip delay (ms)")
     axes[0, 0].legend(fontsize=8)
     axes[0, 1].legend(fontsize=7)
-    fig.suptitle(title)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
