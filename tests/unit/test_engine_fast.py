@@ -2,9 +2,10 @@
 
 Every scheme, scenario and interaction mode, both user models, impaired channels (jitter,
 bursty loss, duplicates), the sync guard tripping, implausible packets refused,
-re-synchronisation, the passivity backstop, the perceptual deadband, eight sites; and what
-the fast kernel does not model (the other force predictors, new reference state) must come
-back from the reference engine, equal, with a note. Runs are short (mostly 1.5-3 s simulated) so the reference side stays in seconds.
+re-synchronisation, the passivity backstop, the perceptual deadband, the linear force
+predictor, eight sites; and what the fast kernel does not model (the coupled force
+predictor, new reference state) must come back from the reference engine, equal, with a
+note. Runs are short (mostly 1.5-3 s simulated) so the reference side stays in seconds.
 """
 
 from __future__ import annotations
@@ -214,10 +215,26 @@ def test_perceptual_deadband_agrees(case):
     assert sum(c["sent"] for c in fast.channel_stats.values()) < 0.8 * due
 
 
-@pytest.mark.parametrize("predictor", ["linear", "coupled"])
-def test_an_option_the_kernel_lacks_falls_back_with_a_note(predictor):
+@pytest.mark.parametrize("case", ["wall", "doubled delays, lossy, deadband and passivity"])
+def test_linear_force_predictor_agrees(case):
+    # eq 5.5 with the net force extrapolated along its least-squares trend (force_predictor.py)
     session = load_session("two-user-ff-prediction")
-    changed = session.replace(force_predictor=predictor)
+    scenario, duration = "push-to-wall", 3.0
+    if case.startswith("doubled"):
+        session = load_session("three-user").with_rtt(0.352).with_channel(jitter_s=0.01, loss=0.05)
+        session = session.replace(
+            deadband=dataclasses.replace(session.deadband, fraction=0.1),
+            passivity=dataclasses.replace(session.passivity, enabled=True))
+        scenario = "push-together"
+    linear = session.replace(force_predictor="linear")
+    fast, _ = assert_same(linear, scenario, duration)
+    held = reference_run(session, scenario, duration_s=duration)
+    assert not np.array_equal(fast.trace.table, held.trace.table)   # the option acts
+
+
+def test_an_option_the_kernel_lacks_falls_back_with_a_note():
+    session = load_session("two-user-ff-prediction")
+    changed = session.replace(force_predictor="coupled")
     fast, note = run_scenario(changed, "push-together", duration_s=1.0)
     assert "force_predictor" in note
     ref = reference_run(changed, "push-together", duration_s=1.0)
@@ -306,7 +323,7 @@ def test_cli_repeat_reports_mean_and_p95_of_the_seeded_runs(capsys):
 
 def test_cli_notes_a_fallback_on_stderr(capsys):
     out = _cli_json(capsys, "--session", "two-user-ff-prediction", "--scenario", "single-push",
-                    "--duration-s", "0.3", "--force-predictor", "linear")
+                    "--duration-s", "0.3", "--force-predictor", "coupled")
     assert out["engine"] == "reference" and "force_predictor" in out["engine_note"]
     assert out["_stderr"].count("\n") == 1 and "reference engine" in out["_stderr"]
 

@@ -20,7 +20,8 @@ from numba import njit
 # Site parameters (rows of ``site_f``).
 SF_HAS_BOX, SF_IS_HUB, SF_KII, SF_BII, SF_HAND_MASS, SF_ARM_K, SF_ARM_B, SF_FMAX, SF_IMP_MASS = range(9)
 SF_OFF = 9                    # 3: grasp offset of this site's user
-N_SF = 12
+SF_TREND_N, SF_TREND_SXX = 12, 13   # force_predictor.ForceTrend: window, Σ(t − t̄)²
+N_SF = 14
 # Link parameters, at site s about its p-th peer (``link_f``, ``link_i``).
 LF_PERIOD_S, LF_HORIZON_S, LF_KU, LF_BU, LF_KO, LF_BO, LF_MAX_EXTRAP, LF_SILENT, LF_FADE, \
     LF_GUARD_M, LF_GUARD_HOLD, LF_GUARD_FADE, LF_ENGAGE = range(13)
@@ -33,9 +34,9 @@ G_DT, G_MASS, G_HX, G_HY, G_HZ, G_BOX_B, G_WALL_Y, G_WALL_K, G_WALL_B, G_KFB, G_
     G_PUSH, G_PREDICTIVE, G_PLANAR, G_NC, G_RUN_SPEED, G_RUN_RADIUS, G_X0, G_Y0, G_Z0, \
     G_WORKSPACE, G_VMAX, G_FMAX, G_STALE_RESET, G_SPLIT_AFTER, G_REC_SPEED, G_REC_MIN, \
     G_REC_FACTOR, G_PASSIVE, G_PAS_CAP, G_PAS_E0, G_DEADBAND, G_DB_FRACTION, G_DB_ADAPTIVE, \
-    G_DB_VGAIN, G_DB_FLOOR, G_DB_MAXINT, G_DB_HOLD, G_DB_MAXEXTRAP = range(39)
-G_LO, G_HI = 39, 42           # 3 each: the plausible workspace (limits.py)
-N_G = 45
+    G_DB_VGAIN, G_DB_FLOOR, G_DB_MAXINT, G_DB_HOLD, G_DB_MAXEXTRAP, G_TREND = range(40)
+G_LO, G_HI = 40, 43           # 3 each: the plausible workspace (limits.py)
+N_G = 46
 # A packet as stored in flight and as held by a receiver.
 P_HIP, P_HIPV, P_COPY, P_COPYV, P_IF, P_UF, P_CONTACT = 0, 3, 6, 9, 12, 15, 18
 P_EN = 19                     # 4: the sender's port energies (passivity.py), J
@@ -143,6 +144,25 @@ def _predict(pos, vel, force, mass, damp, horizon, out):
         e, g, h = _phi(damp[a] / mass, horizon)
         out[P_COPY + a] = x + v * g + f / mass * h
         out[P_COPYV + a] = v * e + f / mass * g
+
+
+@njit(cache=True, error_model="numpy")
+def _predict_ramp(pos, vel, force, fdot, mass, damp, horizon, out):
+    """force_predictor.predict_ramp into out's copy state: f(τ) = f0 + ḟ·τ over eq 5.5."""
+    for a in range(3):
+        x, v, f0, fd = pos[a], vel[a], force[a], fdot[a]
+        if horizon <= 0.0:
+            out[P_COPY + a], out[P_COPYV + a] = x, v
+            continue
+        ad = damp[a] / mass
+        e, g, h = _phi(ad, horizon)
+        at = ad * horizon
+        if at < 1e-4:
+            q = horizon ** 3 / 6.0 * (1.0 - 0.25 * at)
+        else:
+            q = (0.5 * horizon * horizon - h) / ad
+        out[P_COPY + a] = x + v * g + (f0 * h + fd * q) / mass
+        out[P_COPYV + a] = v * e + (f0 * g + fd * h) / mass
 
 
 @njit(cache=True, error_model="numpy")
@@ -398,6 +418,15 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
     db_has = np.zeros((S, P), dtype=np.bool_)
     db_t = np.zeros((S, P))
     db_last = np.zeros((S, P, 15))          # hip, hip vel, copy, copy vel, interaction force
+    # ---- the linear force predictor's trend (force_predictor.ForceTrend) per site
+    trend = glob[G_TREND] != 0.0
+    NW = 2
+    for s in range(S):
+        NW = max(NW, int(site_f[s, SF_TREND_N]))
+    tr_buf = np.zeros((S, NW, 3))           # the last samples of f, oldest at tr_head
+    tr_head = np.zeros(S, dtype=np.int64)
+    tr_len = np.zeros(S, dtype=np.int64)
+    fdot = np.zeros(3)
     for s in range(S):
         ct_i[s, P, 0] = -1
         for p in range(npeer[s]):
@@ -667,6 +696,16 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
                 if planar:
                     nf2 = 0.0
                     fex[2] = 0.0
+                if trend:                               # ForceTrend.push(f)
+                    nw = int(site_f[s, SF_TREND_N])
+                    if tr_len[s] < nw:
+                        slot = (tr_head[s] + tr_len[s]) % nw
+                        tr_len[s] += 1
+                    else:
+                        slot = tr_head[s]
+                        tr_head[s] = (tr_head[s] + 1) % nw
+                    for a in range(3):
+                        tr_buf[s, slot, a] = fex[a]
             else:
                 # ---- _client_view (centralized client): the hub's box and force
                 w = lk_f[s, 0, 2]
@@ -688,7 +727,24 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
                 for a in range(3):
                     pk[P_UF + a] = hub_uf[s, p, a] if is_hub else 0.0
                 if predictive and has_box:
-                    _predict(box_p[s], box_v[s], fex, mass, damp, link_f[s, p, LF_HORIZON_S], pk)
+                    if trend:                           # ForceTrend.slope, then the ramp
+                        nw = int(site_f[s, SF_TREND_N])
+                        fdot[0] = fdot[1] = fdot[2] = 0.0
+                        if tr_len[s] >= nw:
+                            tbar = 0.5 * (nw - 1)
+                            for kk in range(nw):
+                                wt = (kk - tbar) * dt
+                                slot = (tr_head[s] + kk) % nw
+                                for a in range(3):
+                                    fdot[a] += wt * tr_buf[s, slot, a]
+                            sxx = site_f[s, SF_TREND_SXX]
+                            if math.isfinite(sxx) and sxx > 0:
+                                for a in range(3):
+                                    fdot[a] = fdot[a] / sxx
+                        _predict_ramp(box_p[s], box_v[s], fex, fdot, mass, damp,
+                                      link_f[s, p, LF_HORIZON_S], pk)
+                    else:
+                        _predict(box_p[s], box_v[s], fex, mass, damp, link_f[s, p, LF_HORIZON_S], pk)
                 else:
                     for a in range(3):
                         pk[P_COPY + a] = box_p[s, a]

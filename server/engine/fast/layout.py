@@ -100,6 +100,11 @@ def params_of(sim: Simulator) -> Params:
         g[K.G_PASSIVE] = 1.0
         g[K.G_PAS_CAP] = tdpa[0].config.max_damping_n_s_per_m
         g[K.G_PAS_E0] = tdpa[0].config.initial_energy_j
+    trends = [getattr(sim.sites[i], "force_trend", None) for i in ids]   # force_predictor.py
+    if any(t is not None for t in trends):
+        if any(t is None or t.dt != sim.dt for t in trends):
+            raise ValueError("the fast engine needs the linear force predictor at all sites or none")
+        g[K.G_TREND] = 1.0
     senders = [getattr(sim.sites[i], "deadband", None) for i in ids]     # deadband.py
     if any(d is not None for d in senders):
         if any(d is None for d in senders):
@@ -134,6 +139,10 @@ def params_of(sim: Simulator) -> Params:
         row[K.SF_FMAX] = site.config.max_force_n
         row[K.SF_IMP_MASS] = site._impulse.mass_kg
         row[K.SF_OFF:K.SF_OFF + 3] = site._offset[i]
+        trend = getattr(site, "force_trend", None)
+        if trend is not None:
+            row[K.SF_TREND_N] = trend.window
+            row[K.SF_TREND_SXX] = trend._sxx
         init = site.initial_packet()
         seeds[s, K.P_HIP:K.P_HIP + 3] = init.hip_pos
         seeds[s, K.P_HIPV:K.P_HIPV + 3] = init.hip_vel

@@ -20,7 +20,8 @@ __all__ = ["session_reason", "objects_reason"]
 _KNOWN_FIELDS = {
     "Session": {"name", "scheme", "sites", "links", "topology", "hub", "control_period_s",
                 "interaction", "feedback_gain", "feedforward_gain", "contact_impulse_samples",
-                "planar", "box", "wall", "description", "passivity", "deadband"},
+                "planar", "box", "wall", "description", "passivity", "deadband",
+                "force_predictor"},
     "PassivityConfig": {"enabled", "max_damping_n_s_per_m", "initial_energy_j"},
     "DeadbandConfig": {"fraction", "velocity_adaptive", "velocity_gain_s_per_m", "floor_n",
                        "max_interval_s", "receiver", "max_extrapolation_s"},
@@ -47,6 +48,7 @@ _KNOWN_STATE = {
                "user_force", "wall", "wall_contact", "wall_force",
                "passivity", "_pf", "_cf",      # the passivity backstop (in the kernel)
                "deadband",                     # the perceptual deadband (in the kernel)
+               "force_trend",                  # the linear force predictor (in the kernel)
                "limits", "range_rejections",   # packet range checks: in the kernel
                "resync", "_away_since_s"},     # re-synchronisation: in the kernel
     "PeerLink": {"remote_id", "packet_period_s", "max_extrapolation_s", "silent_after_s",
@@ -62,6 +64,10 @@ _KNOWN_STATE = {
     "Simulator": {"session", "dt", "behaviours", "tick", "hands", "sites", "channels",
                   "_inflight", "_order", "_prev_cmd", "_prev_force", "aborted", "_members"},
 }
+
+
+# Known fields of which the kernel models only some values.
+_KNOWN_VALUES = {("Session", "force_predictor"): {"constant", "linear"}}
 
 
 def _is_off(value: Any, default: Any) -> bool:
@@ -89,6 +95,9 @@ def _walk(obj: Any, where: str) -> str:
             if default is dataclasses.MISSING or not _is_off(value, default):
                 return f"session option {where}{f.name} = {value!r} is not in the fast engine"
             continue
+        allowed = _KNOWN_VALUES.get((type(obj).__name__, f.name))
+        if allowed is not None and value not in allowed:
+            return f"session option {where}{f.name} = {value!r} is not in the fast engine"
         items = value if isinstance(value, tuple) else (value,)
         for n, item in enumerate(items):
             if dataclasses.is_dataclass(item):
