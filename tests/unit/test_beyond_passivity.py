@@ -117,3 +117,17 @@ def test_simulate_json_reports_packets_and_dissipation(capsys):
     assert d["packets_sent"] == 2 * 63           # two directions, one packet per 8 ms from t = 0
     assert d["rtt_ms"]["1-2"] == pytest.approx(352.0)
     assert math.isfinite(d["passivity_dissipated_j"]) and d["passivity_dissipated_j"] >= 0.0
+
+
+def test_deadband_and_predictor_options_are_validated():
+    doc = tomllib.loads(session_to_toml(load_session("two-user-prediction")))
+    s = parse_session({**doc, "deadband": {"fraction": 0.1, "receiver": "hold"},
+                       "force_predictor": "coupled"})
+    assert (s.deadband.fraction, s.deadband.receiver, s.force_predictor) == (0.1, "hold", "coupled")
+    assert parse_session(tomllib.loads(session_to_toml(s))) == s
+    for bad, field in (({"deadband": {"fraction": 1.5}}, "deadband.fraction"),
+                       ({"deadband": {"receiver": "guess"}}, "deadband.receiver"),
+                       ({"deadband": {"max_interval_s": 0}}, "deadband.max_interval_s"),
+                       ({"force_predictor": "psychic"}, "force_predictor")):
+        with pytest.raises(SessionError, match=field):
+            parse_session({**doc, **bad})
