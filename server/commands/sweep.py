@@ -18,7 +18,7 @@ import argparse
 import csv
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from ..engine.errors import CohapticError, SessionError
 
@@ -92,8 +92,10 @@ def _analysis(session) -> dict[str, float]:
 def sweep_rows(session, schemes: list[str], rtts_ms: list[float], *, scenario: str,
                duration_s: float, seed: int = 0, reoptimize: bool = False,
                passivity: bool | None = None, engine: str = "fast",
-               force_predictor: str | None = None) -> list[dict[str, Any]]:
-    """One row per (scheme, delay): analysis and simulation side by side."""
+               force_predictor: str | None = None,
+               on_row: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """One row per (scheme, delay): analysis and simulation side by side; ``on_row`` is
+    called with each row as it is done (progress)."""
     import dataclasses
 
     from ..engine.fast import run_batch
@@ -122,6 +124,8 @@ def sweep_rows(session, schemes: list[str], rtts_ms: list[float], *, scenario: s
                        sim_rms_user_force_n=m.rms_user_force_n, sim_stable=m.stable,
                        guard_trips=sum(r.guard_trips.values()))
             rows.append(row)
+            if on_row is not None:
+                on_row(row)
     return rows
 
 
@@ -180,6 +184,13 @@ def plot(path: Path, rows: list[dict[str, Any]], title: str) -> None:
     plt.close(fig)
 
 
+def _print_row(r: dict[str, Any]) -> None:
+    print(f"{r['session']:>24} {r['scheme']:>14} {r['rtt_ms']:7.0f} ms  "
+          f"rho {r.get('rho_free_forcing', math.nan):.4f}  "
+          f"rms {r['sim_rms_discrepancy_m'] * 1e3:8.2f} mm  "
+          f"{'stable' if r['sim_stable'] else 'UNSTABLE'}", flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``cohaptic sweep`` with the parsed ``args``; the exit status."""
     from ..engine.scenarios import SCENARIOS
@@ -203,12 +214,7 @@ def run(args: argparse.Namespace) -> int:
         rows += sweep_rows(session, schemes or [session.scheme], rtts, scenario=args.scenario,
                            duration_s=args.duration_s, seed=args.seed,
                            reoptimize=args.reoptimize, passivity=passivity, engine=args.engine,
-                           force_predictor=args.force_predictor)
-        for r in rows[-len(rtts) * len(schemes or [session.scheme]):]:
-            print(f"{r['session']:>24} {r['scheme']:>14} {r['rtt_ms']:7.0f} ms  "
-                  f"rho {r.get('rho_free_forcing', math.nan):.4f}  "
-                  f"rms {r['sim_rms_discrepancy_m'] * 1e3:8.2f} mm  "
-                  f"{'stable' if r['sim_stable'] else 'UNSTABLE'}", flush=True)
+                           force_predictor=args.force_predictor, on_row=_print_row)
     write_csv(out / "sweep.csv", rows)
     title = (f"{args.session}: {args.scenario}, {args.duration_s:g} s"
              + (", gains re-optimised per delay" if args.reoptimize else ", gains fixed")
