@@ -205,6 +205,10 @@ def _print_human(s: dict) -> None:
           f"peak {1e3 * (s['peak_discrepancy_m'] or 0):.3f} mm, "
           f"final {1e3 * (s['final_discrepancy_m'] or 0):.3f} mm")
     print(f"  user force rms {s['rms_user_force_n'] or 0:.3f} N")
+    if "packets_sent" in s:
+        extra = (f", passivity dissipated {s['passivity_dissipated_j'] or 0:.4f} J"
+                 if "passivity_dissipated_j" in s else "")
+        print(f"  {s['packets_sent']} packets sent{extra}")
     print(f"  {s['sim_seconds']:.2f} s simulated in {s['wall_seconds']:.2f} s "
           f"({s['realtime_factor'] or 0:.1f}x real time)")
     if "out" in s:
