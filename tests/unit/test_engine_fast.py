@@ -2,10 +2,10 @@
 
 Every scheme, scenario and interaction mode, both user models, impaired channels (jitter,
 bursty loss, duplicates), the sync guard tripping, implausible packets refused,
-re-synchronisation, the passivity backstop, the perceptual deadband, the linear force
-predictor, eight sites; and what the fast kernel does not model (the coupled force
-predictor, new reference state) must come back from the reference engine, equal, with a
-note. Runs are short (mostly 1.5-3 s simulated) so the reference side stays in seconds.
+re-synchronisation, the passivity backstop, the perceptual deadband, both force
+predictors, eight sites; and what the fast kernel does not model (an option or a piece
+of reference state it does not know) must come back from the reference engine, equal,
+with a note. Runs are short (mostly 1.5-3 s simulated) so the reference side stays in seconds.
 """
 
 from __future__ import annotations
@@ -232,16 +232,36 @@ def test_linear_force_predictor_agrees(case):
     assert not np.array_equal(fast.trace.table, held.trace.table)   # the option acts
 
 
-def test_an_option_the_kernel_lacks_falls_back_with_a_note():
+@pytest.mark.parametrize("predictor", ["linear", "coupled"])
+def test_force_predictors_agree(predictor):
+    # eq 5.5 with the net force extrapolated along its trend, or with every coupler
+    # following the copy over the horizon (force_predictor.py)
+    session = load_session("three-user").with_rtt(0.352).with_channel(jitter_s=0.01, loss=0.05)
+    changed = session.replace(force_predictor=predictor)
+    fast, _ = assert_same(changed, "push-together", 3.0)
+    held = reference_run(session, "push-together", duration_s=3.0)
+    assert not np.array_equal(fast.trace.table, held.trace.table)   # the option acts
+
+
+def _forget_option(monkeypatch, name: str) -> None:
+    """Make the fast engine's support table forget a session option it models, as it would
+    not know one added tomorrow."""
+    from cohaptic.engine.fast import support
+
+    monkeypatch.setitem(support._KNOWN_FIELDS, "Session", support._KNOWN_FIELDS["Session"] - {name})
+
+
+def test_an_option_the_kernel_lacks_falls_back_with_a_note(monkeypatch):
+    _forget_option(monkeypatch, "passivity")
     session = load_session("two-user-ff-prediction")
-    changed = session.replace(force_predictor="coupled")
+    changed = session.replace(passivity=dataclasses.replace(session.passivity, enabled=True))
     fast, note = run_scenario(changed, "push-together", duration_s=1.0)
-    assert "force_predictor" in note
+    assert "passivity" in note
     ref = reference_run(changed, "push-together", duration_s=1.0)
     np.testing.assert_array_equal(fast.trace.table, ref.trace.table)
-    # at its default (the thesis's eq 5.5) the kernel runs it
-    _, note = run_scenario(session.replace(force_predictor="constant"), "push-together",
-                           duration_s=0.2)
+    assert fast.passivity_dissipated_j == ref.passivity_dissipated_j
+    # at its default the option does nothing, and the kernel runs the session
+    _, note = run_scenario(session, "push-together", duration_s=0.2)
     assert note == ""
 
 
@@ -321,10 +341,11 @@ def test_cli_repeat_reports_mean_and_p95_of_the_seeded_runs(capsys):
     assert batch["stable_fraction"] == np.mean([s["stable"] for s in singles])
 
 
-def test_cli_notes_a_fallback_on_stderr(capsys):
+def test_cli_notes_a_fallback_on_stderr(capsys, monkeypatch):
+    _forget_option(monkeypatch, "passivity")
     out = _cli_json(capsys, "--session", "two-user-ff-prediction", "--scenario", "single-push",
-                    "--duration-s", "0.3", "--force-predictor", "coupled")
-    assert out["engine"] == "reference" and "force_predictor" in out["engine_note"]
+                    "--duration-s", "0.3", "--passivity", "on")
+    assert out["engine"] == "reference" and "passivity" in out["engine_note"]
     assert out["_stderr"].count("\n") == 1 and "reference engine" in out["_stderr"]
 
 

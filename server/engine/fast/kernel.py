@@ -34,9 +34,9 @@ G_DT, G_MASS, G_HX, G_HY, G_HZ, G_BOX_B, G_WALL_Y, G_WALL_K, G_WALL_B, G_KFB, G_
     G_PUSH, G_PREDICTIVE, G_PLANAR, G_NC, G_RUN_SPEED, G_RUN_RADIUS, G_X0, G_Y0, G_Z0, \
     G_WORKSPACE, G_VMAX, G_FMAX, G_STALE_RESET, G_SPLIT_AFTER, G_REC_SPEED, G_REC_MIN, \
     G_REC_FACTOR, G_PASSIVE, G_PAS_CAP, G_PAS_E0, G_DEADBAND, G_DB_FRACTION, G_DB_ADAPTIVE, \
-    G_DB_VGAIN, G_DB_FLOOR, G_DB_MAXINT, G_DB_HOLD, G_DB_MAXEXTRAP, G_TREND = range(40)
-G_LO, G_HI = 40, 43           # 3 each: the plausible workspace (limits.py)
-N_G = 46
+    G_DB_VGAIN, G_DB_FLOOR, G_DB_MAXINT, G_DB_HOLD, G_DB_MAXEXTRAP, G_TREND, G_COUPLED = range(41)
+G_LO, G_HI = 41, 44           # 3 each: the plausible workspace (limits.py)
+N_G = 47
 # A packet as stored in flight and as held by a receiver.
 P_HIP, P_HIPV, P_COPY, P_COPYV, P_IF, P_UF, P_CONTACT = 0, 3, 6, 9, 12, 15, 18
 P_EN = 19                     # 4: the sender's port energies (passivity.py), J
@@ -163,6 +163,54 @@ def _predict_ramp(pos, vel, force, fdot, mass, damp, horizon, out):
             q = (0.5 * horizon * horizon - h) / ad
         out[P_COPY + a] = x + v * g + (f0 * h + fd * q) / mass
         out[P_COPYV + a] = v * e + (f0 * g + fd * h) / mass
+
+
+@njit(cache=True, error_model="numpy")
+def _expm2(a11, a12, a21, a22, tau):
+    """force_predictor._expm2: exp(A·τ) of a real 2×2 matrix (Putzer)."""
+    s = 0.5 * (a11 + a22)
+    disc = s * s - (a11 * a22 - a12 * a21)
+    if disc > 1e-12:
+        q = math.sqrt(disc)
+        c, sh = math.cosh(q * tau), math.sinh(q * tau) / q
+    elif disc < -1e-12:
+        q = math.sqrt(-disc)
+        c, sh = math.cos(q * tau), math.sin(q * tau) / q
+    else:
+        c, sh = 1.0, tau
+    e = math.exp(s * tau)
+    return (e * (c + sh * (a11 - s)), e * sh * a12, e * sh * a21, e * (c + sh * (a22 - s)))
+
+
+@njit(cache=True, error_model="numpy")
+def _predict_coupled(pos, vel, force, ks, bs, qs, mass, damp, horizon, out):
+    """force_predictor.predict_coupled into out's copy state: eq 5.5 with the couplers
+    (K, B per axis, targets drifting by Q) following the copy over the horizon."""
+    for a in range(3):
+        x, v, f0 = pos[a], vel[a], force[a]
+        k, bc = ks[a], bs[a]
+        if horizon <= 0.0:
+            out[P_COPY + a], out[P_COPYV + a] = x, v
+            continue
+        bt = damp[a] + bc
+        if k <= 1e-9:                                   # predict_ramp_axis
+            f0r, fd = f0 + bc * v, qs[a]
+            ad = bt / mass
+            e, g, h = _phi(ad, horizon)
+            at = ad * horizon
+            if at < 1e-4:
+                q = horizon ** 3 / 6.0 * (1.0 - 0.25 * at)
+            else:
+                q = (0.5 * horizon * horizon - h) / ad
+            out[P_COPY + a] = x + v * g + (f0r * h + fd * q) / mass
+            out[P_COPYV + a] = v * e + (f0r * g + fd * h) / mass
+            continue
+        gamma = qs[a] / k
+        alpha = (f0 + k * x + bc * v - bt * gamma) / k
+        e0, de0 = x - alpha, v - gamma
+        p11, p12, p21, p22 = _expm2(0.0, 1.0, -k / mass, -bt / mass, horizon)
+        out[P_COPY + a] = alpha + gamma * horizon + p11 * e0 + p12 * de0
+        out[P_COPYV + a] = gamma + p21 * e0 + p22 * de0
 
 
 @njit(cache=True, error_model="numpy")
@@ -427,6 +475,10 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
     tr_head = np.zeros(S, dtype=np.int64)
     tr_len = np.zeros(S, dtype=np.int64)
     fdot = np.zeros(3)
+    coupled = glob[G_COUPLED] != 0.0
+    ks = np.zeros(3)
+    bs = np.zeros(3)
+    qs = np.zeros(3)
     for s in range(S):
         ct_i[s, P, 0] = -1
         for p in range(npeer[s]):
@@ -727,7 +779,40 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
                 for a in range(3):
                     pk[P_UF + a] = hub_uf[s, p, a] if is_hub else 0.0
                 if predictive and has_box:
-                    if trend:                           # ForceTrend.slope, then the ramp
+                    if coupled:                         # SiteVE._coupler_springs
+                        for a in range(3):
+                            ks[a] = bs[a] = qs[a] = 0.0
+                        lax = ct_i[s, P, 0]
+                        if not push or lax >= 0:
+                            kl, bl = site_f[s, SF_KII], site_f[s, SF_BII]
+                            for a in range(3):
+                                if push and a != lax:
+                                    continue
+                                ks[a] += kl
+                                bs[a] += bl
+                                qs[a] += kl * hip_v[s, a]
+                        for q in range(npeer[s]):
+                            wq = lk_f[s, q, 2]
+                            if wq == 0.0:
+                                continue
+                            kc, bcq = wq * link_f[s, q, LF_KO], wq * link_f[s, q, LF_BO]
+                            for a in range(3):
+                                ks[a] += kc
+                                bs[a] += bcq
+                                qs[a] += kc * lk_val[s, q, P_COPYV + a]
+                            rax = ct_i[s, q, 0]
+                            if not push or rax >= 0:
+                                ku_ = wq * kfb * link_f[s, q, LF_KU]
+                                bu_ = wq * kfb * link_f[s, q, LF_BU]
+                                for a in range(3):
+                                    if push and a != rax:
+                                        continue
+                                    ks[a] += ku_
+                                    bs[a] += bu_
+                                    qs[a] += ku_ * lk_val[s, q, P_HIPV + a]
+                        _predict_coupled(box_p[s], box_v[s], fex, ks, bs, qs, mass, damp,
+                                         link_f[s, p, LF_HORIZON_S], pk)
+                    elif trend:                         # ForceTrend.slope, then the ramp
                         nw = int(site_f[s, SF_TREND_N])
                         fdot[0] = fdot[1] = fdot[2] = 0.0
                         if tr_len[s] >= nw:

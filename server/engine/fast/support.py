@@ -67,7 +67,7 @@ _KNOWN_STATE = {
 
 
 # Known fields of which the kernel models only some values.
-_KNOWN_VALUES = {("Session", "force_predictor"): {"constant", "linear"}}
+_KNOWN_VALUES = {("Session", "force_predictor"): {"constant", "linear", "coupled"}}
 
 
 def _is_off(value: Any, default: Any) -> bool:
