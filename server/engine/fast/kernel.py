@@ -2,7 +2,7 @@
 
 A line-by-line port of one :class:`~cohaptic.engine.simulator.Simulator` tick (site.py's
 steps 1–4, peer.py's receiver and sync guard, contact.py's couplers, predictor.py's
-eq 5.5, limits.py, recovery.py, passivity.py, deadband.py, the hands' ZOH of eq A.5)
+eq 5.5 and force_predictor.py, limits, recovery, passivity, deadband, the hands' ZOH)
 on flat float arrays, compiled by numba (no compiler step: numba ships LLVM in its
 wheel). Every floating-point expression keeps the reference's order of operations,
 so the engines agree to the last bit in practice and to 1e-9 by test. A channel's draws
