@@ -3,7 +3,7 @@
     .venv/bin/python -m bench.beyond [passivity] [deadband] [predictor] [--seeds N]
 
 Prints the tables (markdown) and writes ``bench/results/beyond-PARTS.json``. Every run is the
-reference simulator (the extensions are not in the fast engine), 12 s per scenario.
+reference simulator (the one these numbers are about), 12 s per scenario.
 """
 
 from __future__ import annotations
