@@ -256,9 +256,11 @@ def test_mapping_force_clamp_stale_ramp_unplug_replug(rig: Rig):
         assert abs(f[0] / f[1] - 4.0 / 3.0) < 0.02
         # the loop stops commanding: the force ramps to zero (stale after 20 ms, 20 ms ramp)
         t0 = time.monotonic()
-        assert poll(lambda: math.hypot(*rig.felt()) < 1e-6)
+        # (the device's felt force and the adapter's reported one: under load the device may
+        # drop the force on a lost connection before the adapter's thread has run again)
+        assert poll(lambda: math.hypot(*rig.felt()) < 1e-6
+                    and dev.status()["force_n"] == [0.0, 0.0, 0.0]), (rig.felt(), dev.status())
         assert time.monotonic() - t0 < 5.0
-        assert dev.status()["force_n"] == [0.0, 0.0, 0.0]
         # unplug: reported, and the adapter keeps trying
         rig.unplug()
         assert poll(lambda: dev.status()["state"] == "unplugged"), dev.status()
