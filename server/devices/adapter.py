@@ -24,7 +24,7 @@ from .device_config import DeviceConfig
 from .force_safety import safe_force
 from ..engine.vec import Vec3
 
-__all__ = ["DeviceSample", "DeviceAdapter", "AdapterCore", "MissingDeviceSupport", "DeviceLost"]
+__all__ = ["DeviceSample", "DeviceAdapter", "DeviceRules", "AdapterCore", "MissingDeviceSupport", "DeviceLost"]
 
 log = logging.getLogger("cohaptic.devices")
 
@@ -70,7 +70,103 @@ class DeviceAdapter(Protocol):
     def wait_connected(self, timeout_s: float) -> bool: ...
 
 
-class AdapterCore:
+class DeviceRules:
+    """The loop-facing half that every device shares: the newest sample, the commanded
+    force after the clamp and stale ramp (:func:`.force_safety.safe_force`, on the older
+    of the sample and the command), its log lines, and the common status keys. The I/O
+    side (one exchange thread, or a serial reader and writer) is the subclass's."""
+
+    kind = "device"
+
+    def _init_rules(self, target: str, config: DeviceConfig, clock: Callable[[], float]) -> None:
+        self.target = target
+        self.config = config
+        self._clock = clock
+        self._wake = threading.Event()          # set by each command: the I/O side renders it
+        self._latest: DeviceSample | None = None
+        self._command: tuple[Vec3, float, int | None] = (_ZERO, -math.inf, None)
+        self._written: Vec3 = _ZERO
+        self._state = "stopped"
+        self._last_error: str | None = None
+        self._frames = 0
+        self._unplugs = 0
+        self._connects = 0
+        self._rx_hz = 0.0
+        self._stale_logged = False
+        self._raw: Vec3 | None = None           # the newest reading in device units (calibration)
+
+    def latest(self) -> DeviceSample | None:
+        """The newest good sample (VE frame), or None before the first. Never blocks."""
+        return self._latest
+
+    def command_force(self, force_n: Sequence[float], seq: int | None = None) -> None:
+        """Ask for ``force_n`` (VE newtons), computed from sample ``seq`` (default: the
+        newest); the I/O side renders it after the rules. Never blocks."""
+        if seq is None:
+            s = self._latest
+            seq = s.seq if s is not None else None
+        self._command = ((float(force_n[0]), float(force_n[1]), float(force_n[2])), self._clock(), seq)
+        self._wake.set()
+
+    def wait_connected(self, timeout_s: float) -> bool:
+        """Block until connected (for tools and tests, never for the haptic loop)."""
+        deadline = self._clock() + timeout_s
+        while self._state != "connected":
+            if self._clock() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def _safe_command(self, now: float) -> tuple[Vec3, int | None]:
+        """The commanded force (VE newtons) after the clamp and the stale ramp, and the
+        sample number it was computed from."""
+        force, commanded_s, seq = self._command
+        s = self._latest
+        sample_age = now - s.received_s if s is not None else math.inf
+        age = max(sample_age, now - commanded_s)
+        c = self.config
+        self._log_staleness(age > c.stale_after_s, s is not None and commanded_s > -math.inf,
+                            sample_age >= now - commanded_s, age)
+        return safe_force(force, c.max_force_n, age, stale_after_s=c.stale_after_s, ramp_s=c.ramp_s), seq
+
+    def _log_staleness(self, stale: bool, armed: bool, position_is_older: bool, age_s: float) -> None:
+        """One warning when the data goes stale (once positions and commands have both
+        been seen), one info line when it is fresh again."""
+        if stale and armed and not self._stale_logged:
+            self._stale_logged = True
+            log.warning("%s %s: no %s for %.0f ms; ramping force to zero", self.kind, self.target,
+                        "position" if position_is_older else "force command", age_s * 1e3)
+        elif not stale and self._stale_logged:
+            self._stale_logged = False
+            log.info("%s %s: positions and commands fresh again", self.kind, self.target)
+
+    def _rules_status(self, rejected: dict[str, int], tx_frames: int) -> dict[str, Any]:
+        """The status keys every device shows in ``/api/state``."""
+        s = self._latest
+        age = self._clock() - s.received_s if s is not None else math.inf
+        return {
+            "kind": self.kind,
+            "state": self._state,
+            "connected": self._state == "connected",
+            "port": self.target,
+            "name": self.config.name,
+            "rx_hz": round(self._rx_hz, 1),
+            "frames": self._frames,
+            "tx_frames": tx_frames,
+            "rejected": {k: v for k, v in sorted(rejected.items()) if v},
+            "rejected_total": sum(rejected.values()),
+            "unplugs": self._unplugs,
+            "connects": self._connects,
+            "sample_age_s": None if math.isinf(age) else age,
+            "stale": age > self.config.stale_after_s,
+            "force_n": list(self._written),
+            "max_force_n": self.config.max_force_n,
+            "last_error": self._last_error,
+            "device_position": list(self._raw) if self._raw is not None else None,
+        }
+
+
+class AdapterCore(DeviceRules):
     """The shared rules, and one I/O thread that runs a vendor adapter's exchange.
 
     Subclasses implement ``_open()`` (raise on failure), ``_exchange(force_device)``
@@ -87,33 +183,19 @@ class AdapterCore:
 
     def __init__(self, target: str, config: DeviceConfig, *, reopen_interval_s: float = 0.25,
                  clock: Callable[[], float] = time.monotonic, record_latency: bool = False) -> None:
-        self.target = target
-        self.config = config
+        self._init_rules(target, config, clock)
         self.reopen_interval_s = reopen_interval_s
-        self._clock = clock
         self._stop = threading.Event()
-        self._wake = threading.Event()
         self._thread: threading.Thread | None = None
-        self._latest: DeviceSample | None = None
-        self._command: tuple[Vec3, float, int | None] = (_ZERO, -math.inf, None)
-        self._written: Vec3 = _ZERO
-        self._state = "stopped"
-        self._last_error: str | None = None
         self._rejected: dict[str, int] = {}
         self._seq = 0
-        self._frames = 0
         self._tx = 0
-        self._unplugs = 0
-        self._connects = 0
-        self._rx_hz = 0.0
-        self._stale_logged = False
         self._window = (clock(), 0)
         self._linear = self._linear_map()
         # device-to-force latency (benchmarks): sample received -> force from it written
         self.record_latency = record_latency
         self.force_latencies_s: list[float] = []
         self._received_at: dict[int, float] = {}
-        self._raw: Vec3 | None = None       # the newest reading in device units (for calibration)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "AdapterCore":
@@ -150,53 +232,9 @@ class AdapterCore:
         self.stop()
 
     # ------------------------------------------------------------------ the loop's API
-    def latest(self) -> DeviceSample | None:
-        """The newest good sample (VE frame), or None before the first. Never blocks."""
-        return self._latest
-
-    def command_force(self, force_n: Sequence[float], seq: int | None = None) -> None:
-        """Ask for ``force_n`` (VE newtons), computed from sample ``seq`` (default: the
-        newest); the I/O thread renders it after the rules."""
-        if seq is None:
-            s = self._latest
-            seq = s.seq if s is not None else None
-        self._command = ((float(force_n[0]), float(force_n[1]), float(force_n[2])), self._clock(), seq)
-        self._wake.set()
-
-    def wait_connected(self, timeout_s: float) -> bool:
-        """Block until connected (for tools and tests, never for the haptic loop)."""
-        deadline = self._clock() + timeout_s
-        while self._state != "connected":
-            if self._clock() >= deadline:
-                return False
-            time.sleep(0.005)
-        return True
-
     def status(self) -> dict[str, Any]:
         """A snapshot for ``/api/state``: the same keys for every adapter."""
-        s = self._latest
-        age = self._clock() - s.received_s if s is not None else math.inf
-        rejected = dict(self._rejected)
-        out = {
-            "kind": self.kind,
-            "state": self._state,
-            "connected": self._state == "connected",
-            "port": self.target,
-            "name": self.config.name,
-            "rx_hz": round(self._rx_hz, 1),
-            "frames": self._frames,
-            "tx_frames": self._tx,
-            "rejected": {k: v for k, v in sorted(rejected.items()) if v},
-            "rejected_total": sum(rejected.values()),
-            "unplugs": self._unplugs,
-            "connects": self._connects,
-            "sample_age_s": None if math.isinf(age) else age,
-            "stale": age > self.config.stale_after_s,
-            "force_n": list(self._written),
-            "max_force_n": self.config.max_force_n,
-            "last_error": self._last_error,
-            "device_position": list(self._raw) if self._raw is not None else None,
-        }
+        out = self._rules_status(dict(self._rejected), self._tx)
         out.update(self._extra_status())
         return out
 
@@ -267,29 +305,13 @@ class AdapterCore:
 
     def _safe_force_device(self, now: float) -> Vec3:
         """The commanded force after the clamp and the stale ramp, in device units."""
-        force, commanded_s, seq = self._command
+        out, seq = self._safe_command(now)
         if self.record_latency and seq is not None:
             rx = self._received_at.pop(seq, None)
             if rx is not None:
                 self.force_latencies_s.append(now - rx)
-        s = self._latest
-        sample_age = now - s.received_s if s is not None else math.inf
-        age = max(sample_age, now - commanded_s)
-        c = self.config
-        self._log_staleness(age > c.stale_after_s, s is not None and commanded_s > -math.inf,
-                            sample_age >= now - commanded_s, age)
-        out = safe_force(force, c.max_force_n, age, stale_after_s=c.stale_after_s, ramp_s=c.ramp_s)
         self._written = out
-        return c.force_to_device(out)
-
-    def _log_staleness(self, stale: bool, armed: bool, position_is_older: bool, age_s: float) -> None:
-        if stale and armed and not self._stale_logged:
-            self._stale_logged = True
-            log.warning("%s %s: no %s for %.0f ms; ramping force to zero", self.kind, self.target,
-                        "position" if position_is_older else "force command", age_s * 1e3)
-        elif not stale and self._stale_logged:
-            self._stale_logged = False
-            log.info("%s %s: positions and commands fresh again", self.kind, self.target)
+        return self.config.force_to_device(out)
 
     # ------------------------------------------------------------------ connection
     def _connected(self) -> None:

@@ -14,13 +14,12 @@ import logging
 import math
 import threading
 import time
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import serial
 
-from .adapter import DeviceSample
+from .adapter import DeviceRules, DeviceSample
 from .device_config import DeviceConfig
-from .force_safety import safe_force
 from .serial_protocol import SEQ_MODULUS, Frame, encode_frame, make_decoder
 from ..engine.vec import Vec3
 
@@ -35,7 +34,7 @@ RATE_WINDOW_S = 0.5          # rx_hz is measured over windows of this length
 REJECT_LOG_INTERVAL_S = 2.0  # rejected frames are summarised in the log at most this often
 
 
-class SerialDevice:
+class SerialDevice(DeviceRules):
     """A haptic device on a serial port, speaking ``config.protocol``.
 
     ``path`` is the port (``/dev/ttyACM0``, ``/dev/serial/by-id/...``, or the pty an
@@ -47,34 +46,20 @@ class SerialDevice:
 
     def __init__(self, path: str, config: DeviceConfig, *, reopen_interval_s: float = 0.25,
                  clock: Callable[[], float] = time.monotonic) -> None:
+        self._init_rules(path, config, clock)
         self.path = path
-        self.config = config
         self.reopen_interval_s = reopen_interval_s
-        self._clock = clock
         self._port: serial.Serial | None = None
         self._port_lock = threading.Lock()
         self._count_lock = threading.Lock()
         self._stop = threading.Event()
-        self._wake_writer = threading.Event()
         self._threads: list[threading.Thread] = []
         self._decoder = make_decoder(config.protocol, "position")
-        # Published state (single-reference assignments; readers never lock).
-        self._latest: DeviceSample | None = None
-        self._command: tuple[Vec3, float, int | None] = (_ZERO, -math.inf, None)
-        self._written: Vec3 = _ZERO
-        self._state = "stopped"
-        self._last_error: str | None = None
         # Counters, owned by the reader (rejections) and writer (tx) threads.
         self._rejected_before: dict[str, int] = {}
         self._range_rejects = 0
-        self._frames = 0
         self._tx_frames = 0
         self._write_timeouts = 0
-        self._unplugs = 0
-        self._connects = 0
-        self._rx_hz = 0.0
-        self._stale_logged = False
-        self._raw: tuple[float, float, float] | None = None   # newest reading, device units
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "SerialDevice":
@@ -91,7 +76,7 @@ class SerialDevice:
     def stop(self) -> None:
         """Stop the threads; the last frame written to a connected device is a zero force."""
         self._stop.set()
-        self._wake_writer.set()
+        self._wake.set()
         for t in self._threads:
             t.join(timeout=2.0)
         self._threads.clear()
@@ -106,57 +91,14 @@ class SerialDevice:
         self.stop()
 
     # ------------------------------------------------------------------ the loop's API
-    def latest(self) -> DeviceSample | None:
-        """The newest good sample, or None before the first one. Never blocks."""
-        return self._latest
-
-    def command_force(self, force_n: Sequence[float], seq: int | None = None) -> None:
-        """Ask for ``force_n`` (VE newtons). Never blocks: the writer thread sends it,
-        clamped and faded by data age. ``seq`` defaults to the newest sample's."""
-        if seq is None:
-            s = self._latest
-            seq = s.seq if s is not None else None
-        self._command = ((float(force_n[0]), float(force_n[1]), float(force_n[2])), self._clock(), seq)
-        self._wake_writer.set()
-
-    def wait_connected(self, timeout_s: float) -> bool:
-        """Block until the port is open (for tools and tests, not for the haptic loop)."""
-        deadline = self._clock() + timeout_s
-        while self._state != "connected":
-            if self._clock() >= deadline:
-                return False
-            time.sleep(0.005)
-        return True
-
     def status(self) -> dict[str, Any]:
         """A snapshot for ``/api/state``: connection, rates, and rejections by reason."""
         with self._count_lock:
             rejected = self._merged_rejections()
         rejected["range"] = rejected.get("range", 0) + self._range_rejects
-        s = self._latest
-        age = self._clock() - s.received_s if s is not None else math.inf
-        return {
-            "kind": "serial",
-            "state": self._state,
-            "connected": self._state == "connected",
-            "port": self.path,
-            "protocol": self.config.protocol,
-            "rx_hz": round(self._rx_hz, 1),
-            "frames": self._frames,
-            "tx_frames": self._tx_frames,
-            "rejected": {k: v for k, v in sorted(rejected.items()) if v},
-            "rejected_total": sum(rejected.values()),
-            "write_timeouts": self._write_timeouts,
-            "unplugs": self._unplugs,
-            "connects": self._connects,
-            "sample_age_s": None if math.isinf(age) else age,
-            "stale": age > self.config.stale_after_s,
-            "force_n": list(self._written),
-            "max_force_n": self.config.max_force_n,
-            "last_error": self._last_error,
-            "name": self.config.name,
-            "device_position": list(self._raw) if self._raw is not None else None,
-        }
+        out = self._rules_status(rejected, self._tx_frames)
+        out.update(protocol=self.config.protocol, write_timeouts=self._write_timeouts)
+        return out
 
     # ------------------------------------------------------------------ port handling
     def _open(self) -> bool:
@@ -278,31 +220,12 @@ class SerialDevice:
     def _writer(self) -> None:
         period_s = 1.0 / self.config.rate_hz
         while not self._stop.is_set():
-            self._wake_writer.wait(period_s)
-            self._wake_writer.clear()
+            self._wake.wait(period_s)
+            self._wake.clear()
             if self._stop.is_set() or self._port is None:
                 continue
-            force, commanded_s, seq = self._command
-            now = self._clock()
-            sample = self._latest
-            sample_age = now - sample.received_s if sample is not None else math.inf
-            age = max(sample_age, now - commanded_s)
-            c = self.config
-            self._log_staleness(age > c.stale_after_s, sample is not None and commanded_s > -math.inf,
-                                sample_age >= now - commanded_s, age)
-            out = safe_force(force, c.max_force_n, age, stale_after_s=c.stale_after_s, ramp_s=c.ramp_s)
+            out, seq = self._safe_command(self._clock())
             self._write_force(out, seq)
-
-    def _log_staleness(self, stale: bool, armed: bool, position_is_older: bool, age_s: float) -> None:
-        """One warning when the data goes stale (once positions and commands have both
-        been seen), one info line when it is fresh again."""
-        if stale and armed and not self._stale_logged:
-            self._stale_logged = True
-            log.warning("serial device %s: no %s for %.0f ms; ramping force to zero", self.path,
-                        "position" if position_is_older else "force command", age_s * 1e3)
-        elif not stale and self._stale_logged:
-            self._stale_logged = False
-            log.info("serial device %s: positions and commands fresh again", self.path)
 
     def _write_force(self, force_n: Vec3, seq: int | None) -> None:
         port = self._port
