@@ -15,15 +15,14 @@ import math
 import os
 import select
 import struct
-import threading
 import time
-import tty
 from dataclasses import dataclass, field
-from typing import Sequence
 
 from cohaptic.devices.device_config import DeviceConfig
 from cohaptic.devices.force_safety import clamp_force
 from cohaptic.engine.users import Behaviour, SimulatedHand, hold
+
+from .pty_device import PtyDevice
 
 __all__ = ["HaplyBoardEmulator", "BoardStats", "pantograph_ik", "pantograph_fk", "joint_force",
            "LINK_PROXIMAL_M", "LINK_DISTAL_M"]
@@ -102,8 +101,10 @@ def _ports(mask: int) -> tuple[int, ...]:
     return tuple(p + 1 for p in range(4) if mask & (1 << p))
 
 
-class HaplyBoardEmulator:
+class HaplyBoardEmulator(PtyDevice):
     """A 2DIY board on a pty; ``path`` is what the host opens (``link`` if given)."""
+
+    thread_name = "2diy"
 
     # The 2DIY's wiring: the left arm (θ1, on the origin) is on port 2, the right arm on port 1.
     ARM_OF_PORT = {2: 0, 1: 1}
@@ -129,43 +130,7 @@ class HaplyBoardEmulator:
         self._last_th = pantograph_ik(0.0, 0.1, pantograph_d_m)
         self._last_torque_s = -math.inf
         self._last_reply_s: float | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        os.set_blocking(self._master, False)
-        self.tty_path = os.ttyname(self._slave)
-        self.link = link
-        if link:
-            tmp = f"{link}.tmp{os.getpid()}"
-            os.symlink(self.tty_path, tmp)
-            os.replace(tmp, link)
-        self.path = link or self.tty_path
-
-    # ------------------------------------------------------------------ lifecycle
-    def start(self) -> "HaplyBoardEmulator":
-        self._thread = threading.Thread(target=self._run, name=f"2diy {self.path}", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        """Stop and close the pty: to the host this is an unplug."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        if self.link and os.path.islink(self.link) and os.readlink(self.link) == self.tty_path:
-            os.unlink(self.link)
-
-    def __enter__(self) -> "HaplyBoardEmulator":
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+        self._open_pty(link)
 
     # ------------------------------------------------------------------ kinematics
     def device_xy(self) -> tuple[float, float]:

@@ -22,7 +22,6 @@ import random
 import struct
 import threading
 import time
-import tty
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -31,6 +30,8 @@ from cohaptic.devices.force_safety import clamp_force
 from cohaptic.devices.serial_protocol import (FRAME_BYTES, SEQ_MODULUS, START, crc16, encode_frame,
                                             make_decoder)
 from cohaptic.engine.users import Behaviour, SimulatedHand, hold
+
+from .pty_device import PtyDevice
 
 __all__ = ["FAULTS", "SerialEmulator", "EmulatorStats"]
 
@@ -48,9 +49,11 @@ class EmulatorStats:
     round_trips_s: list[float] = field(default_factory=list)   # position sent -> its force echo
 
 
-class SerialEmulator:
+class SerialEmulator(PtyDevice):
     """A device on a pty. ``path`` is what the host opens (the ``link`` if given: a stable
     name, like ``/dev/serial/by-id/...``, that a replugged emulator can take over)."""
+
+    thread_name = "emulator"
 
     def __init__(self, *, config: DeviceConfig | None = None, protocol: str | None = None,
                  behaviour: Behaviour | None = None, hand: SimulatedHand | None = None,
@@ -73,43 +76,7 @@ class SerialEmulator:
         self._lock = threading.Lock()
         self._paused_until = 0.0
         self._sent_at: dict[int, float] = {}
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)                      # no echo, no line discipline
-        os.set_blocking(self._master, False)
-        self.tty_path = os.ttyname(self._slave)
-        self.link = link
-        if link:
-            tmp = f"{link}.tmp{os.getpid()}"
-            os.symlink(self.tty_path, tmp)
-            os.replace(tmp, link)                    # atomic: a replug re-points the name
-        self.path = link or self.tty_path
-
-    # ------------------------------------------------------------------ lifecycle
-    def start(self) -> "SerialEmulator":
-        self._thread = threading.Thread(target=self._run, name=f"emulator {self.path}", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        """Stop and close the pty: to the host this is an unplug."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        if self.link and os.path.islink(self.link) and os.readlink(self.link) == self.tty_path:
-            os.unlink(self.link)
-
-    def __enter__(self) -> "SerialEmulator":
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+        self._open_pty(link)
 
     # ------------------------------------------------------------------ faults
     def inject(self, fault: str, count: int = 1) -> None:
