@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 from ..engine.errors import CohapticError
 from ..site import link_shaping
+from ..site.peer_args import parse_peer_items
 
 if TYPE_CHECKING:             # imported lazily at run time: the CLI loads without them
     from ..bridge.bridge import PeerBridge
@@ -108,23 +109,13 @@ def _device_config(path: str | None, device: str) -> Any:
 
 def parse_peers(items: list[str], session: Any, site_id: int) -> dict[int, str]:
     """``--peer ID=URL`` items as {site: URL}, each a peer of ``site_id`` (else a one-line error)."""
-    peers: dict[int, str] = {}
-    allowed = set(session.peers(site_id))
-    for item in items:
-        sid, sep, url = item.partition("=")
-        try:
-            j = int(sid)
-        except ValueError:
-            raise CohapticError(f"--peer {item!r}: expected ID=ws://HOST:PORT") from None
-        if not sep or not url.startswith(("ws://", "wss://")):
+    def url(value: str, item: str) -> str:
+        if not value.startswith(("ws://", "wss://")):
             raise CohapticError(f"--peer {item!r}: expected ID=ws://HOST:PORT")
-        if j not in allowed:
-            raise CohapticError(f"--peer {item!r}: site {j} is not a peer of site {site_id} in "
-                                f"session {session.name!r} (peers: {', '.join(map(str, sorted(allowed)))})")
-        if j in peers:
-            raise CohapticError(f"--peer: site {j} given twice")
-        peers[j] = url.rstrip("/")
-    return peers
+        return value.rstrip("/")
+
+    return parse_peer_items(items, session, site_id, flag="--peer", form="ID=ws://HOST:PORT",
+                            convert=url)
 
 
 def _check_port(host: str, port: int, what: str) -> None:

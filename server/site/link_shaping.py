@@ -15,6 +15,7 @@ import math
 from typing import Any
 
 from ..engine.errors import CohapticError
+from .peer_args import parse_peer_items
 
 __all__ = ["add_arguments", "parse_link_rtts", "link_shaping"]
 
@@ -48,23 +49,8 @@ def _seconds(text: str, what: str) -> float:
 def parse_link_rtts(items: list[str], session: Any, site_id: int) -> dict[int, float]:
     """``--link-rtt ID=SECONDS`` items -> {peer id: round trip, s}; each a session peer,
     each once."""
-    allowed = set(session.peers(site_id))
-    out: dict[int, float] = {}
-    for item in items:
-        sid, sep, value = item.partition("=")
-        try:
-            peer = int(sid)
-        except ValueError:
-            raise CohapticError(f"--link-rtt {item!r}: expected ID=SECONDS") from None
-        if not sep:
-            raise CohapticError(f"--link-rtt {item!r}: expected ID=SECONDS")
-        if peer not in allowed:
-            raise CohapticError(f"--link-rtt {item!r}: site {peer} is not a peer of site "
-                                f"{site_id} (peers: {', '.join(map(str, sorted(allowed)))})")
-        if peer in out:
-            raise CohapticError(f"--link-rtt: site {peer} given twice")
-        out[peer] = _seconds(value, f"--link-rtt {item!r}")
-    return out
+    return parse_peer_items(items, session, site_id, flag="--link-rtt", form="ID=SECONDS",
+                            convert=lambda value, item: _seconds(value, f"--link-rtt {item!r}"))
 
 
 def link_shaping(args: argparse.Namespace, session: Any,
