@@ -12,7 +12,7 @@ import asyncio
 import threading
 
 __all__ = ["CHROMIUM", "CHROMIUM_ARGS", "launch_options", "raw_viewer_client", "RawViewerClients",
-           "RawGuiClient", "decode_viser_frame"]
+           "RawGuiClient", "decode_viser_frame", "connect_as_viewer"]
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ("--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -25,22 +25,33 @@ def launch_options() -> dict:
     return {"executable_path": CHROMIUM, "args": list(CHROMIUM_ARGS)}
 
 
-async def raw_viewer_client(port: int, stop: asyncio.Event, *, host: str = "127.0.0.1") -> int:
-    """A viewer client without a browser: it announces a camera (viser counts a client as
-    connected from its first camera message), then reads every message until ``stop``.
-    Returns how many messages it received. For the benchmark and the tests."""
+async def connect_as_viewer(url: str, **connect_kw: object):
+    """A websocket to a viser server that counts as a viewer: viser's subprotocol, then a
+    camera announcement (viser streams the scene to a client from its first camera
+    message). Returns the open connection."""
     import msgspec
     import viser
     import websockets
     from viser import _messages
 
+    ws = await websockets.connect(url, max_size=None, compression=None,
+                                  subprotocols=[f"viser-v{viser.__version__}"], **connect_kw)
     camera = _messages.ViewerCameraMessage(
         wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.2, 0.2, 0.2), fov=0.87, near=0.01, far=100.0,
         image_height=520, image_width=800, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0))
-    received = 0
-    async with websockets.connect(f"ws://{host}:{port}", max_size=None,
-                                  subprotocols=[f"viser-v{viser.__version__}"]) as ws:
+    try:
         await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+    except websockets.ConnectionClosed:
+        pass                        # closed at once (an Origin refusal): the reader says why
+    return ws
+
+
+async def raw_viewer_client(port: int, stop: asyncio.Event, *, host: str = "127.0.0.1") -> int:
+    """A viewer client without a browser that reads every message until ``stop``.
+    Returns how many messages it received. For the benchmark and the tests."""
+    received = 0
+    ws = await connect_as_viewer(f"ws://{host}:{port}")
+    async with ws:
         while not stop.is_set():
             try:
                 await asyncio.wait_for(ws.recv(), timeout=0.2)
@@ -115,22 +126,10 @@ class RawGuiClient:
         self._reader: asyncio.Task | None = None
 
     async def __aenter__(self) -> "RawGuiClient":
-        import msgspec
-        import viser
-        import websockets
-        from viser import _messages
-
         kw = {"origin": self.origin} if self.origin is not None else {}
-        self._ws = await websockets.connect(self.url, max_size=None, compression=None,
-                                            subprotocols=[f"viser-v{viser.__version__}"], **kw)
-        camera = _messages.ViewerCameraMessage(
-            wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.2, 0.2, 0.2), fov=0.87, near=0.01,
-            far=100.0, image_height=520, image_width=800, look_at=(0.0, 0.0, 0.0),
-            up_direction=(0.0, 0.0, 1.0))
+        self._ws = await connect_as_viewer(self.url, **kw)
         self._reader = asyncio.create_task(self._read())
-        try:
-            await self._ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
-        except websockets.ConnectionClosed:
+        if self._ws.close_code is not None:
             await asyncio.wait_for(self._reader, 5.0)    # closed by the server: say why
         return self
 

@@ -14,17 +14,9 @@ import threading
 import time
 from typing import Any
 
+from cohaptic.viewer.headless import connect_as_viewer, decode_viser_frame
+
 __all__ = ["WireViewerClient"]
-
-
-def _decode(frame: bytes) -> list[dict[str, Any]]:
-    import msgspec
-    import zstandard
-
-    size = int.from_bytes(frame[0:8], "little")
-    clen = int.from_bytes(frame[8:16], "little")
-    inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + clen], max_output_size=size)
-    return list(msgspec.msgpack.decode(inner).get("messages", ()))
 
 
 class WireViewerClient:
@@ -60,28 +52,17 @@ class WireViewerClient:
         self._thread.join(timeout=5.0)
 
     async def _run(self) -> None:
-        import msgspec
-        import viser
-        import websockets
-        from viser import _messages
-
         self._stop = asyncio.Event()
-        camera = _messages.ViewerCameraMessage(
-            wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.2, 0.2, 0.2), fov=0.87, near=0.01,
-            far=100.0, image_height=520, image_width=800, look_at=(0.0, 0.0, 0.0),
-            up_direction=(0.0, 0.0, 1.0))
         try:
-            async with websockets.connect(self.url, max_size=None,
-                                          subprotocols=[f"viser-v{viser.__version__}"]) as ws:
+            async with await connect_as_viewer(self.url) as ws:
                 self._ws = ws
-                await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
                 while not self._stop.is_set():
                     try:
                         frame = await asyncio.wait_for(ws.recv(), timeout=0.2)
                     except asyncio.TimeoutError:
                         continue
                     if isinstance(frame, bytes):
-                        self._take(_decode(frame))
+                        self._take(decode_viser_frame(frame))
         except Exception as exc:
             self.error = f"{type(exc).__name__}: {exc}"
 
