@@ -1,4 +1,4 @@
-"""The peer bridge's binary wire frame: a 36-byte link header + the 180-byte peer packet.
+"""The peer bridge's binary wire frame: a 36-byte link header, then the peer packet.
 
 The packet's own stamps are the *loop's* clock (tick × Tc), which the bridge cannot read
 without a round trip through the IPC, so the bridge wraps each packet, unchanged, in a

@@ -172,7 +172,7 @@ def decode(data: bytes) -> Message:
 @_message(b"P")
 @dataclass(frozen=True, slots=True)
 class PeerPacketIn(Message):
-    """A peer packet validated by the main process (the 180 packet bytes)."""
+    """A peer packet validated by the main process (``PACKET_SIZE`` bytes)."""
     data: bytes
 
 

@@ -26,6 +26,7 @@ import websockets
 from cohaptic.engine import load_session
 from cohaptic.engine.scenarios import DEFAULT_DURATION_S, SCENARIOS
 from cohaptic.bridge.frames import encode_packet_frame
+from cohaptic.engine.packet import PACKET_SIZE
 from cohaptic.bridge.handshake import encode_hello
 from site_helpers import TOKEN, SiteProcess, free_port, start_site, wait_healthy
 
@@ -222,7 +223,7 @@ def test_wrong_token_fingerprint_and_garbage_are_refused(mesh):
     reply, code = asyncio.run(_try_peer(port, dict(good, session=other), []))
     assert reply["reason"] == "fingerprint" and other in reply["detail"] and code == 1008
     # an impostor with the right credentials sending garbage: counted, then closed
-    garbage = [b"\x01" * 10] * 6 + [encode_packet_frame(1, 1.0, -1.0, 0.0, b"\x00" * 180)] * 6
+    garbage = [b"\x01" * 10] * 6 + [encode_packet_frame(1, 1.0, -1.0, 0.0, b"\x00" * PACKET_SIZE)] * 6
     reply, code = asyncio.run(_try_peer(port, good, garbage))
     assert reply["type"] == "accept" and code == 1008
     after = mesh.sites[3].get("/api/metrics")["rejected"]
