@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import struct
+import time
 import typing
 from multiprocessing import shared_memory
 from operator import attrgetter
@@ -54,19 +55,31 @@ class SeqlockBlock:
         self._seq += 1
         _SEQ.pack_into(buf, 0, self._seq)
 
-    def read(self, attempts: int = 100) -> bytes | None:
-        """A consistent copy of the payload, or None if never written / kept colliding."""
+    def read(self, attempts: int = 100, patience_s: float = 0.005) -> bytes | None:
+        """A consistent copy of the payload, or None if never written / kept colliding.
+
+        A writer preempted mid-write (seq odd) on a loaded machine can hold the block for
+        milliseconds, far longer than ``attempts`` spins: the reader then yields its core
+        and tries again for up to ``patience_s`` rather than give up and leave its caller
+        with an old snapshot."""
         buf = self.buf
-        for _ in range(attempts):
-            s1 = _SEQ.unpack_from(buf, 0)[0]
-            if s1 == 0:
+        deadline: float | None = None
+        while True:
+            for _ in range(attempts):
+                s1 = _SEQ.unpack_from(buf, 0)[0]
+                if s1 == 0:
+                    return None
+                if s1 & 1:
+                    continue
+                data = bytes(buf[_SEQ.size:_SEQ.size + self.size])
+                if _SEQ.unpack_from(buf, 0)[0] == s1:
+                    return data
+            now = time.monotonic()
+            if deadline is None:
+                deadline = now + patience_s
+            elif now >= deadline:
                 return None
-            if s1 & 1:
-                continue
-            data = bytes(buf[_SEQ.size:_SEQ.size + self.size])
-            if _SEQ.unpack_from(buf, 0)[0] == s1:
-                return data
-        return None
+            time.sleep(0)
 
     def close(self) -> None:
         """Detach; the creator also unlinks the block."""

@@ -76,3 +76,36 @@ def test_snapshot_reader_sees_what_the_loop_published():
     finally:
         reader.close()
         block.close()
+
+
+def test_a_snapshot_read_waits_out_a_writer_preempted_mid_write():
+    """A loop descheduled half-way through a publish leaves the sequence odd for
+    milliseconds on a loaded machine; the reader must wait for the finished snapshot,
+    not give up and leave the API serving an old one."""
+    import struct
+    import threading
+    import time
+
+    block = ipc.SeqlockBlock(8)
+    try:
+        pack = struct.Struct("<d").pack_into
+        block.write(pack, 1.0)
+        started = threading.Event()
+
+        def preempted_writer() -> None:
+            block._seq += 1                              # the first bump of a write ...
+            struct.pack_into("<Q", block.buf, 0, block._seq)
+            started.set()
+            time.sleep(0.002)                            # ... then 2 ms off the core
+            pack(block.buf, 8, 2.0)
+            block._seq += 1
+            struct.pack_into("<Q", block.buf, 0, block._seq)
+
+        t = threading.Thread(target=preempted_writer)
+        t.start()
+        started.wait(1.0)
+        data = block.read()
+        t.join()
+        assert data is not None and struct.unpack("<d", data)[0] == 2.0
+    finally:
+        block.close()
