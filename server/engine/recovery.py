@@ -33,11 +33,15 @@ def consensus(points: Sequence[Sequence[float]]) -> list[float]:
     return [median([p[a] for p in points]) for a in range(3)]
 
 
+_PEAK_SLOPE = min_jerk(0.5)[1]      # 15/8: the blend's steepest point
+
+
 def blend_duration_s(distance_m: float, *, max_speed_m_per_s: float = D.RECOVERY_SPEED_M_PER_S,
                      min_s: float = D.RECOVERY_MIN_S) -> float:
-    """How long to take over ``distance_m``: the smoothstep's peak slope is 1.5, so a
-    path of length d over T peaks at 1.5·d/T; T keeps that at ``max_speed_m_per_s``."""
-    return max(min_s, 1.5 * distance_m / max_speed_m_per_s)
+    """How long to take over ``distance_m``: the minimum-jerk path's peak slope is 15/8
+    (at mid-way), so a path of length d over T peaks at 15·d/(8·T); T keeps that at
+    ``max_speed_m_per_s``."""
+    return max(min_s, _PEAK_SLOPE * distance_m / max_speed_m_per_s)
 
 
 class Resync:
