@@ -20,7 +20,7 @@ from viewer_browser import TOP_CAMERA, browser_page, camera_query, image, projec
 
 pytestmark = pytest.mark.timeout(240)
 
-WIDTH, HEIGHT = 800, 520
+WIDTH, HEIGHT = 1100, 520      # wide: the GUI panel keeps to the right, off the box
 TOKEN_INPUT = "xpath=//*[text()='Token or key']/ancestor::*[.//input][1]//input"
 SCENE_COLS = slice(0, 440)          # left of the GUI panel
 SCENE_CANVAS_JS = """() => {            // the 3-D canvas: the largest (uPlot draws on canvases too)
@@ -138,18 +138,24 @@ def test_viewer_draws_moves_and_takes_the_browser_hand(tmp_path):
 
         # 2. now the gizmo stays where it was dropped and the HIP sits still on it: a drag
         # of the x arrow by 60 px (~40 mm at this camera; along the box's faces, never
-        # into the wall) must move the HIP by about that much along +x
+        # into the wall) must move the HIP by about that much along x. The drag goes
+        # toward the middle of the canvas, away from the GUI panel on its right: a hand
+        # dropped right of the box would otherwise be dragged under the panel.
         px_per_m = HEIGHT / (2 * TOP_CAMERA["position"][2] * math.tan(TOP_CAMERA["fov_rad"] / 2))
         expected_dx = 60.0 / px_per_m
         dx = 0.0
-        for attempt in range(2):
+        for attempt in range(3):
             if attempt:
                 open_viewer()
                 time.sleep(1.0)
             before = settled()
-            drag(0, 60.0)
+            canvas = page.evaluate(SCENE_CANVAS_JS)
+            gx, _ = project(before + np.array([0.025, 0.0, 0.0]), TOP_CAMERA, canvas["width"],
+                            canvas["height"])
+            sign = 1.0 if gx < canvas["width"] / 2 else -1.0
+            drag(0, sign * 60.0)
             after = settled()
-            dx = after[0] - before[0]
+            dx = sign * (after[0] - before[0])
             if 0.5 * expected_dx < dx < 1.5 * expected_dx:
                 break
         mark("HIP dragged")
