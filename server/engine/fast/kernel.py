@@ -147,6 +147,19 @@ def _predict(pos, vel, force, mass, damp, horizon, out):
 
 
 @njit(cache=True, error_model="numpy")
+def _ramp_axis(x, v, f0, fd, ad, mass, horizon):
+    """One axis of eq 5.5 under a ramp force f0 + fd·τ (force_predictor.predict_ramp_axis):
+    the predicted (position, velocity) after ``horizon``."""
+    e, g, h = _phi(ad, horizon)
+    at = ad * horizon
+    if at < 1e-4:
+        q = horizon ** 3 / 6.0 * (1.0 - 0.25 * at)
+    else:
+        q = (0.5 * horizon * horizon - h) / ad
+    return x + v * g + (f0 * h + fd * q) / mass, v * e + (f0 * g + fd * h) / mass
+
+
+@njit(cache=True, error_model="numpy")
 def _predict_ramp(pos, vel, force, fdot, mass, damp, horizon, out):
     """force_predictor.predict_ramp into out's copy state: f(τ) = f0 + ḟ·τ over eq 5.5."""
     for a in range(3):
@@ -154,15 +167,7 @@ def _predict_ramp(pos, vel, force, fdot, mass, damp, horizon, out):
         if horizon <= 0.0:
             out[P_COPY + a], out[P_COPYV + a] = x, v
             continue
-        ad = damp[a] / mass
-        e, g, h = _phi(ad, horizon)
-        at = ad * horizon
-        if at < 1e-4:
-            q = horizon ** 3 / 6.0 * (1.0 - 0.25 * at)
-        else:
-            q = (0.5 * horizon * horizon - h) / ad
-        out[P_COPY + a] = x + v * g + (f0 * h + fd * q) / mass
-        out[P_COPYV + a] = v * e + (f0 * g + fd * h) / mass
+        out[P_COPY + a], out[P_COPYV + a] = _ramp_axis(x, v, f0, fd, damp[a] / mass, mass, horizon)
 
 
 @njit(cache=True, error_model="numpy")
@@ -195,15 +200,7 @@ def _predict_coupled(pos, vel, force, ks, bs, qs, mass, damp, horizon, out):
         bt = damp[a] + bc
         if k <= 1e-9:                                   # predict_ramp_axis
             f0r, fd = f0 + bc * v, qs[a]
-            ad = bt / mass
-            e, g, h = _phi(ad, horizon)
-            at = ad * horizon
-            if at < 1e-4:
-                q = horizon ** 3 / 6.0 * (1.0 - 0.25 * at)
-            else:
-                q = (0.5 * horizon * horizon - h) / ad
-            out[P_COPY + a] = x + v * g + (f0r * h + fd * q) / mass
-            out[P_COPYV + a] = v * e + (f0r * g + fd * h) / mass
+            out[P_COPY + a], out[P_COPYV + a] = _ramp_axis(x, v, f0r, fd, bt / mass, mass, horizon)
             continue
         gamma = qs[a] / k
         alpha = (f0 + k * x + bc * v - bt * gamma) / k
