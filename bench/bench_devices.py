@@ -56,8 +56,9 @@ WARM_UP_S = 1.0
 STIFFNESS_N_PER_M = 300.0    # the "VE": a spring toward the origin
 
 
-def _site_loop(dev: SerialDevice, stop: threading.Event) -> None:
-    """A 1 kHz loop on absolute deadlines, like the site's haptic loop."""
+def _tick_loop(dev, stop: threading.Event, force_of) -> None:
+    """A 1 kHz loop on absolute deadlines, like the site's haptic loop: each tick the
+    force ``force_of(sample)`` from the newest reading, tagged with its number."""
     period = 1.0 / RATE_HZ
     next_s = time.monotonic()
     while not stop.is_set():
@@ -67,8 +68,13 @@ def _site_loop(dev: SerialDevice, stop: threading.Event) -> None:
             time.sleep(delay)
         s = dev.latest()
         if s is not None:
-            x = s.position_m
-            dev.command_force((-STIFFNESS_N_PER_M * x[0], -STIFFNESS_N_PER_M * x[1], 0.0), s.seq)
+            dev.command_force(force_of(s), s.seq)
+
+
+def _site_loop(dev: SerialDevice, stop: threading.Event) -> None:
+    """The loop against a spring toward the origin (the "VE")."""
+    _tick_loop(dev, stop, lambda s: (-STIFFNESS_N_PER_M * s.position_m[0],
+                                     -STIFFNESS_N_PER_M * s.position_m[1], 0.0))
 
 
 def _ms(samples_s: list[float]) -> dict[str, float]:
@@ -230,18 +236,9 @@ PROBE_MOD = 500
 
 
 def _probe_loop(dev, stop: threading.Event) -> None:
-    """The 1 kHz loop, its force encoding which reading it was computed from (the
+    """The loop with its force encoding which reading it was computed from (the
     adapter's seq = the board's reply count): fx = (seq mod 500) mN."""
-    period = 1.0 / RATE_HZ
-    next_s = time.monotonic()
-    while not stop.is_set():
-        next_s += period
-        delay = next_s - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        s = dev.latest()
-        if s is not None:
-            dev.command_force(((s.seq % PROBE_MOD) * 1e-3, 0.0, 0.0), s.seq)
+    _tick_loop(dev, stop, lambda s: ((s.seq % PROBE_MOD) * 1e-3, 0.0, 0.0))
 
 
 def _adapter_run(dev, seconds: float, loop_fn=None, on_start=None, on_end=None) -> dict[str, object]:
