@@ -4,8 +4,10 @@ On a shared machine a loop's lateness is mostly what the other tasks do to it, s
 honest figure for the site loop is its lateness *relative to* a loop that does nothing
 but wait for its deadlines the same way, measured in the same run under the same load.
 This runs the loop's own scheduler (:class:`cohaptic.site.timing.Deadlines`: the same
-deadlines, adaptive spin and resync; the same :class:`~cohaptic.site.timing.LatenessStats`;
-the loop process's set-up: timer slack, gc frozen, SCHED_FIFO when asked) exactly as
+deadlines in a phase slot of its own, adaptive spin and resync; the same
+:class:`~cohaptic.site.timing.LatenessStats`; the loop process's set-up,
+:func:`~cohaptic.site.timing.prioritise_loop`: timer slack, nice and slice, SCHED_FIFO
+when asked, gc frozen) exactly as
 :meth:`cohaptic.site.loop.HapticLoop.run` does, with the drain, the tick and the snapshot
 publish left out. :class:`BareEventLoop` is
 the same for the sites' event loops: the site's lag probe on an asyncio loop with nothing
@@ -20,7 +22,9 @@ import statistics
 import time
 from typing import Any
 
-__all__ = ["BareLoop", "BareEventLoop", "bare_summary"]
+__all__ = ["BareLoop", "BareEventLoop", "bare_summary", "BARE_SLOT"]
+
+BARE_SLOT = 4          # the phase slot after the three sites' (cohaptic.site.timing.loop_phase_s)
 
 
 def _bare_main(seconds: float, dt: float, spin_s: float, realtime: bool, out: Any) -> None:
@@ -28,13 +32,12 @@ def _bare_main(seconds: float, dt: float, spin_s: float, realtime: bool, out: An
     from cohaptic.site import timing
 
     timing.set_parent_death_signal()
-    timing.set_timer_slack_ns(1)
-    granted = timing.request_fifo(lambda text: None) if realtime else False
+    granted = timing.prioritise_loop(realtime, lambda text: None)
     gc.collect()
     gc.freeze()
     gc.disable()
     clock = time.perf_counter
-    deadlines = timing.Deadlines(dt, spin_s, clock)
+    deadlines = timing.Deadlines(dt, spin_s, clock, phase_s=timing.loop_phase_s(BARE_SLOT, dt))
     stats = timing.LatenessStats()
     stats.window_started = deadlines.t0
     windows: list[dict[str, float]] = []

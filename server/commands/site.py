@@ -131,7 +131,7 @@ def _check_port(host: str, port: int, what: str) -> None:
 
 def _spin_s() -> float:
     """The loop's busy-wait before each deadline: ``COHAPTIC_LOOP_SPIN_US`` (a tuning
-    knob for benchmarks; default 200 µs)."""
+    knob for benchmarks; by default none, :data:`cohaptic.site.timing.DEFAULT_SPIN_S`)."""
     from ..site.loop import DEFAULT_SPIN_S
 
     raw = os.environ.get("COHAPTIC_LOOP_SPIN_US")
@@ -186,6 +186,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``cohaptic site`` with the parsed ``args``; the exit status."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # kill -USR1 <pid>: dump stacks
+    _raise_main_priority()
     import uvicorn
 
     from ..engine import load_session
@@ -254,6 +255,19 @@ def run(args: argparse.Namespace) -> int:
         _request_main_fifo(reset_on_fork=True)    # it starts up do not inherit it
     server.run()
     return 0
+
+
+def _raise_main_priority() -> None:
+    """The main process (bridge, API) one rung below the loop on the priority ladder
+    (:data:`cohaptic.site.timing.MAIN_NICE`), before any thread starts: on Linux nice is
+    per thread and inherited by the threads created after. Its children reset
+    themselves (the loop up to nice −10, the viewer and the analysis worker down to 0 and
+    +5). Refused without CAP_SYS_NICE: said once, and the site runs at its nice."""
+    from ..site.timing import MAIN_NICE, set_nice
+
+    if not set_nice(MAIN_NICE):
+        log.info("main process: nice %d refused (needs CAP_SYS_NICE); running at nice %d",
+                 MAIN_NICE, os.getpriority(os.PRIO_PROCESS, 0))
 
 
 MAIN_FIFO_PRIORITY = 10      # under the haptic loop's 50: the loop always wins a core

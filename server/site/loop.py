@@ -27,14 +27,11 @@ from ..engine.site import SiteVE
 from ..engine.trace import trace_row
 from . import ipc
 from .hip_input import HipInput
-from .timing import (DEFAULT_SPIN_S, RESYNC_S, Deadlines, LatenessStats, request_fifo,
-                     set_parent_death_signal, set_timer_slack_ns)
+from .timing import (DEFAULT_SPIN_S, RESYNC_S, Deadlines, LatenessStats, loop_phase_s,
+                     prioritise_loop, set_parent_death_signal)
 
 __all__ = ["LoopConfig", "run_loop", "HapticLoop", "LatenessStats", "STALE_AFTER_S",
            "RAMP_S", "RESYNC_S", "DEFAULT_SPIN_S"]
-
-# the names the bench's bare loop uses (bench/bare_loop.py)
-_set_timer_slack_ns, _request_fifo = set_timer_slack_ns, request_fifo
 
 _MAX_MESSAGES_PER_TICK = 256
 _STAT_INDEX = {name: k for k, name in enumerate(ipc.STAT_NAMES)}
@@ -86,14 +83,15 @@ class HapticLoop:
 
     # ---------------------------------------------------------- setup
     def setup_process(self) -> None:
-        """In the spawned process: signals, timer slack, SCHED_FIFO if asked, the device,
-        then a frozen, disabled garbage collector (no collection pauses in a tick)."""
+        """In the spawned process: signals, the loop's priority (:func:`prioritise_loop`:
+        timer slack, nice, fair slice, SCHED_FIFO if asked) before any thread starts
+        (nice is per thread), the device, then a frozen, disabled garbage collector (no
+        collection pauses in a tick)."""
         signal.signal(signal.SIGINT, signal.SIG_IGN)      # the main process stops us
         signal.signal(signal.SIGTERM, self._on_term)
         set_parent_death_signal()
-        set_timer_slack_ns(1)
-        if self.config.realtime:
-            self.realtime = request_fifo(self.log)
+        self.realtime = prioritise_loop(self.config.realtime, self.log)
+        self.nice = os.getpriority(os.PRIO_PROCESS, 0)
         if self.mode == "hardware":
             self._open_device(self.config.device)
         gc.collect()
@@ -280,12 +278,14 @@ class HapticLoop:
         self.block.write(self.layout.struct.pack_into, *values)
 
     def run(self) -> None:
-        """Absolute deadlines at Tc (:class:`~.timing.Deadlines`): wait, drain, tick,
-        publish; the statistics and the device status in the slack after the tick."""
+        """Absolute deadlines at Tc (:class:`~.timing.Deadlines`) in this site's phase slot
+        (:func:`~.timing.loop_phase_s`): wait, drain, tick, publish; the statistics and
+        the device status in the slack after the tick."""
         clock = time.perf_counter
         self._summary_to_stats()
         self.publish(clock())
-        deadlines = Deadlines(self.dt, self.config.spin_s, clock)
+        deadlines = Deadlines(self.dt, self.config.spin_s, clock,
+                              phase_s=loop_phase_s(self.config.site_id, self.dt))
         parent = os.getppid()
         self.stats.window_started = deadlines.t0
         while self.running:

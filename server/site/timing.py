@@ -1,18 +1,27 @@
 """The haptic loop's clock: absolute deadlines at Tc, the adaptive spin, lateness statistics.
 
-:class:`Deadlines` sleeps until shortly before each deadline ``t0 + k·Tc`` and spins the
-rest; the spin adapts to the p95 of the sleep's recent overshoot (at most ``spin_s``), so
-a quiet machine does not burn a fifth of a core. A loop that was held up steps its missed
+:class:`Deadlines` sleeps until each deadline ``t0 + k·Tc`` (and, when asked, spins the
+last part; the spin adapts to the p95 of the sleep's recent overshoot, at most
+``spin_s``). By default it does not spin at all: measured on a 2-core machine running
+three sites, a 200 µs spin per tick was a fifth of each loop's CPU, and that CPU was
+lateness for the *other* loops (docs/site.md). Deadlines can sit at a phase of the
+period on the machine's monotonic clock (:func:`loop_phase_s`), so that the sites of
+one machine wake in turn, not all at once. A loop that was held up steps its missed
 ticks back to back (each counted late) so ``tick × Tc`` keeps to the wall clock its peers
 measure delays against; only beyond :data:`RESYNC_S` behind does it re-base.
 :class:`LatenessStats` summarises lateness per window and since the start. The OS helpers
-(timer slack, parent-death signal, SCHED_FIFO) are Linux-only and fail soft.
+(timer slack, parent-death signal, SCHED_FIFO, nice and the fair scheduler's slice,
+:func:`prioritise_loop`) are Linux-only and fail soft.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import math
 import os
+import platform
+import struct
 import signal
 import time
 from typing import Any, Callable
@@ -20,10 +29,16 @@ from typing import Any, Callable
 import numpy as np
 
 __all__ = ["Deadlines", "LatenessStats", "RESYNC_S", "DEFAULT_SPIN_S", "WINDOW_TICKS", "LATE_S",
-           "set_parent_death_signal", "set_timer_slack_ns", "request_fifo", "normal_scheduling"]
+           "PHASE_SLOTS", "LOOP_NICE", "MAIN_NICE", "LOOP_SLICE_S", "loop_phase_s",
+           "set_parent_death_signal", "set_timer_slack_ns", "request_fifo", "normal_scheduling",
+           "set_nice", "set_fair_slice", "prioritise_loop"]
 
 RESYNC_S = 1.0              # further behind than this: re-base the deadlines
-DEFAULT_SPIN_S = 0.0002     # busy-wait at most the last 200 µs before a deadline
+DEFAULT_SPIN_S = 0.0         # no busy-wait before a deadline (COHAPTIC_LOOP_SPIN_US sets one)
+PHASE_SLOTS = 4              # a period's phase slots: sites 1, 2, 3 in slots 0, 1, 2
+LOOP_NICE = -10              # the priority ladder under the fair scheduler: loop first, ...
+MAIN_NICE = -5               # ... then the main process (bridge, API), then the viewer (+5)
+LOOP_SLICE_S = 1e-4          # the loop's requested EEVDF slice: a short one is picked sooner
 WINDOW_TICKS = 1000
 LATE_S = 0.001              # a tick this late counts as late
 _HIST_BIN_S = 1e-5          # since-start lateness histogram: 10 µs bins ...
@@ -34,42 +49,72 @@ _SPIN_MARGIN_S = 1e-5       # ... and margin over the p95 sleep overshoot
 
 
 class Deadlines:
-    """Absolute deadlines every ``dt`` s: :meth:`wait` returns at the next one."""
+    """Absolute deadlines every ``dt`` s: :meth:`wait` returns at the next one.
+
+    With ``phase_s`` the deadlines sit at that phase of the period on ``clock``'s own
+    scale (``t ≡ phase_s mod dt``); ``time.perf_counter`` is CLOCK_MONOTONIC on Linux,
+    one clock for every process of the machine, so loops given different phases
+    (:func:`loop_phase_s`) wake in turn instead of competing for a core at one instant.
+    """
 
     def __init__(self, dt: float, spin_max_s: float,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+                 clock: Callable[[], float] = time.perf_counter,
+                 phase_s: float | None = None) -> None:
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"Deadlines: period {dt!r} s must be finite and > 0")
+        if phase_s is not None and not (0.0 <= phase_s < dt):      # NaN fails too
+            raise ValueError(f"Deadlines: phase {phase_s!r} s must be in [0, {dt:g}) s")
         self.dt = dt
+        self.phase_s = phase_s
         self.spin_max_s = spin_max_s
         self.spin_s = self._q95 = spin_max_s
         self.clock = clock
-        self.t0 = clock() + dt
+        self.t0 = self._at_phase(clock() + dt)
         self.k = 0                  # index of the next deadline
         self.resyncs = 0
 
+    def _at_phase(self, t: float) -> float:
+        """The first instant at or after ``t`` on the phase (``t`` itself without one)."""
+        if self.phase_s is None:
+            return t
+        return t + (self.phase_s - t) % self.dt
+
     def wait(self) -> tuple[float, float]:
         """Sleep, then spin, until deadline ``k``; ``(woke, lateness_s)``. A wake-up more
-        than :data:`RESYNC_S` late re-bases the deadlines (counted in ``resyncs``)."""
+        than :data:`RESYNC_S` late re-bases the deadlines on the same phase (counted in
+        ``resyncs``)."""
         clock = self.clock
         deadline = self.t0 + self.k * self.dt
         wait = deadline - clock()
         spin = self.spin_s
         if wait > spin:
             time.sleep(wait - spin)
-            # running p95 of the sleep's overshoot (a stochastic quantile estimate): spin
-            # just that long, so a quiet machine spins little and a busy one up to spin_s
-            over = clock() - (deadline - spin)
-            q95 = self._q95 + _SPIN_STEP_S * (0.95 if over > self._q95 else -0.05)
-            self._q95 = min(self.spin_max_s, max(_SPIN_MIN_S, q95))
-            self.spin_s = min(self.spin_max_s, self._q95 + _SPIN_MARGIN_S)
+            if self.spin_max_s > 0.0:
+                self._adapt_spin(clock() - (deadline - spin))
         while clock() < deadline:
             pass
         woke = clock()
         late = woke - deadline
         if late > RESYNC_S:
             self.resyncs += 1
-            self.t0 = woke - self.k * self.dt
+            self.t0 = self._at_phase(woke) - self.k * self.dt
         self.k += 1
         return woke, late
+
+    def _adapt_spin(self, over: float) -> None:
+        """A running p95 of the sleep's overshoot (a stochastic quantile estimate): spin
+        just that long, so a quiet machine spins little and a busy one up to spin_max_s."""
+        q95 = self._q95 + _SPIN_STEP_S * (0.95 if over > self._q95 else -0.05)
+        self._q95 = min(self.spin_max_s, max(_SPIN_MIN_S, q95))
+        self.spin_s = min(self.spin_max_s, self._q95 + _SPIN_MARGIN_S)
+
+
+def loop_phase_s(slot: int, dt: float) -> float:
+    """The phase of a loop's deadlines in the period ``dt``: slot ``k`` (a site's id; the
+    bench's bare loop takes 4) wakes ``((k - 1) mod 4)/4`` of a period after slot 1, so
+    three sites on one machine never start their ticks together (each tick is a few
+    tens of µs; the cores are shared)."""
+    return ((slot - 1) % PHASE_SLOTS) * dt / PHASE_SLOTS
 
 
 class LatenessStats:
@@ -181,12 +226,71 @@ def request_fifo(log: Callable[[str], None]) -> bool:
     return True
 
 
-def normal_scheduling() -> None:
-    """In a child of a site whose main process runs under SCHED_FIFO (``--realtime-bridge``):
-    back to the normal policy, so the viewer or the analysis worker never outranks other
-    work (a spawned child inherits its parent's policy). A no-op when already normal."""
+def normal_scheduling(nice: int = 0) -> None:
+    """In a child of a site's main process (the viewer, the analysis worker): back to the
+    normal policy at ``nice`` (at least 0), so it never outranks the loop or the bridge.
+    A spawned child inherits its parent's policy (SCHED_FIFO with ``--realtime-bridge``)
+    and nice (:data:`MAIN_NICE`)."""
     try:
         if os.sched_getscheduler(0) != os.SCHED_OTHER:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (PermissionError, OSError, AttributeError):
         pass
+    set_nice(max(0, nice))
+
+
+def set_nice(nice: int) -> bool:
+    """This process's nice value, in every thread it has now (on Linux nice is per
+    thread: numpy's BLAS threads, say, start at import, before a loop process can set
+    its own) and so in those it starts after. False when refused: a negative value needs
+    CAP_SYS_NICE or an RLIMIT_NICE that allows it."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    try:
+        for tid in tids:
+            with contextlib.suppress(ProcessLookupError):      # a thread that just ended
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except OSError:
+        return False
+    return os.getpriority(os.PRIO_PROCESS, 0) == nice
+
+
+_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}
+_SCHED_ATTR = struct.Struct("<IIQiIQQQII")          # struct sched_attr, SCHED_ATTR_SIZE_VER1
+
+
+def set_fair_slice(slice_s: float) -> bool:
+    """Linux 6.12+: ask the EEVDF fair scheduler for a short slice for this thread
+    (``sched_attr.sched_runtime`` under SCHED_OTHER), so a waking loop is picked ahead of
+    the long-running tasks of its nice level (its virtual deadline is near). The nice
+    value is passed through unchanged. False where the kernel or machine does not have
+    it (older kernels refuse or ignore it: read ``se.slice`` in /proc/self/sched)."""
+    nr = _SCHED_SETATTR.get(platform.machine())
+    libc = _libc()
+    if nr is None or libc is None:
+        return False
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            return False
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
+        attr = ctypes.create_string_buffer(_SCHED_ATTR.pack(
+            _SCHED_ATTR.size, os.SCHED_OTHER, 0, nice, 0, int(slice_s * 1e9), 0, 0, 0, 1024))
+        return libc.syscall(nr, 0, attr, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def prioritise_loop(realtime: bool, log: Callable[[str], None]) -> bool:
+    """A loop process's set-up, shared by the site loop and the bench's bare loop: a 1 ns
+    timer slack, nice :data:`LOOP_NICE` with a :data:`LOOP_SLICE_S` fair slice (the top
+    of the site's priority ladder under the normal scheduler: measured, p99 lateness
+    from 4.9-6.3 ms to 0.5-0.9 ms with three sites on two cores, docs/site.md), then
+    SCHED_FIFO when ``realtime`` asks for it. Whether FIFO was granted."""
+    set_timer_slack_ns(1)
+    if not set_nice(LOOP_NICE):
+        log(f"loop: nice {LOOP_NICE} refused (needs CAP_SYS_NICE); running at nice "
+            f"{os.getpriority(os.PRIO_PROCESS, 0)}")
+    set_fair_slice(LOOP_SLICE_S)
+    return request_fifo(log) if realtime else False

@@ -308,11 +308,7 @@ def run_viewer(config: ViewerConfig, sock: socket.socket) -> None:
     _die_with_parent()
     from ..site.timing import normal_scheduling
 
-    normal_scheduling()                                    # never SCHED_FIFO like the bridge
-    try:
-        os.nice(VIEWER_NICE)
-    except OSError:
-        pass
+    normal_scheduling(VIEWER_NICE)           # never SCHED_FIFO like the bridge; below it
     from .remote import LinkError, MainLink, RemoteControl, RemoteRuntime
     from .viewer import UPDATE_HZ, SiteViewer
 

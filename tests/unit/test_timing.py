@@ -1,14 +1,21 @@
 """The loop's deadlines: ticks are due at t0 + k·Tc (a late loop catches up back to back,
-counting lateness, and only re-bases beyond RESYNC_S); the trace row is the engine's."""
+counting lateness, and only re-bases beyond RESYNC_S), at the site's phase of the period
+when given one; the loop's priority set-up; the trace row is the engine's."""
 
 from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
 
 import pytest
 
 from cohaptic.engine import load_session
 from cohaptic.engine.site import SiteVE
 from cohaptic.engine.trace import TraceRecorder, trace_columns, trace_row
-from cohaptic.site.timing import RESYNC_S, Deadlines
+from cohaptic.site.timing import (LOOP_NICE, LOOP_SLICE_S, PHASE_SLOTS, RESYNC_S, Deadlines,
+                                   loop_phase_s)
 
 
 class Clock:
@@ -55,3 +62,76 @@ def test_trace_row_matches_the_columns_and_the_recorder():
     rec = TraceRecorder([1], 1)
     rec.record(site.time_s, [site])
     assert list(rec.table[0]) == pytest.approx(row)
+
+
+def _phase_of(t: float, dt: float) -> float:
+    """``t mod dt`` folded to [-dt/2, dt/2) around 0, for comparing phases."""
+    return (t + dt / 2) % dt - dt / 2
+
+
+@pytest.mark.parametrize("slot", [1, 2, 3, 4])
+def test_deadlines_sit_at_the_slots_phase_and_keep_it_through_a_resync(slot):
+    dt = 0.001
+    phase = loop_phase_s(slot, dt)
+    assert phase == pytest.approx((slot - 1) * dt / PHASE_SLOTS)
+    clock = Clock()
+    clock.t += 0.000_37                                 # anywhere in a period
+    start = clock.t
+    d = Deadlines(dt, 0.0, clock, phase_s=phase)
+    assert dt < d.t0 - start <= 2 * dt + 1e-9          # one period on, then to the phase
+    due = []
+    for k in range(6):
+        if k == 3:
+            clock.t += 2 * RESYNC_S + 0.000_61          # suspended, off the phase
+        woke, late = d.wait()
+        due.append(woke - late)
+    assert d.resyncs == 1
+    for t in due:
+        assert _phase_of(t - phase, dt) == pytest.approx(0.0, abs=1e-9)
+    assert [b - a for a, b in zip(due[:2], due[1:3])] == pytest.approx([dt, dt])
+
+
+def test_the_sites_slots_are_a_quarter_period_apart():
+    dt = 0.001
+    phases = [loop_phase_s(k, dt) for k in (1, 2, 3, 4)]
+    assert phases == pytest.approx([0.0, 0.25e-3, 0.5e-3, 0.75e-3])
+    assert loop_phase_s(5, dt) == loop_phase_s(1, dt)   # more sites than slots: they share
+
+
+@pytest.mark.parametrize("phase", [-1e-9, 0.001, 0.002, math.nan, math.inf, -math.inf])
+def test_a_phase_outside_the_period_is_refused(phase):
+    with pytest.raises(ValueError, match="phase"):
+        Deadlines(0.001, 0.0, Clock(), phase_s=phase)
+
+
+@pytest.mark.parametrize("dt", [0.0, -0.001, math.nan, math.inf])
+def test_a_period_that_is_not_positive_and_finite_is_refused(dt):
+    with pytest.raises(ValueError, match="period"):
+        Deadlines(dt, 0.0, Clock())
+
+
+_PRIORITISE = """
+import os, sys
+from cohaptic.site.timing import prioritise_loop
+lines = []
+prioritise_loop(False, lines.append)
+sched = open("/proc/self/sched").read()
+slice_ns = [l.split(":")[1].strip() for l in sched.splitlines() if l.startswith("se.slice")]
+print(os.getpriority(os.PRIO_PROCESS, 0), slice_ns[0] if slice_ns else "-", repr(lines))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux scheduling")
+def test_a_loop_process_takes_its_rung_of_the_priority_ladder():
+    """In a fresh process (not this one): nice LOOP_NICE where permitted, else a clear
+    log line; and, on a kernel with EEVDF custom slices, the 0.1 ms slice."""
+    out = subprocess.run([sys.executable, "-c", _PRIORITISE], capture_output=True, text=True,
+                         check=True, timeout=60).stdout.split(maxsplit=2)
+    nice, slice_ns, log = int(out[0]), out[1], out[2]
+    if os.geteuid() == 0:
+        assert nice == LOOP_NICE and log.strip() == "[]"
+    else:
+        assert nice >= 0 and f"nice {LOOP_NICE} refused" in log
+    release = tuple(int(x) for x in os.uname().release.split("-")[0].split(".")[:2])
+    if slice_ns != "-" and release >= (6, 12):
+        assert int(slice_ns) == round(LOOP_SLICE_S * 1e9)
