@@ -131,7 +131,7 @@ def real_site(device: str) -> Iterator[int]:
         proc = subprocess.Popen([sys.executable, "-m", "cohaptic.cli", "site", "--session",
                                  "two-user-prediction", "--site", "1", "--api-port", str(port),
                                  "--device", device, "--token-file", str(token), "--no-viewer"],
-                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+                                stdout=log, stderr=subprocess.STDOUT, process_group=0)
         try:
             deadline = time.monotonic() + 60.0
             while True:

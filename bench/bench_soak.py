@@ -62,7 +62,7 @@ def _start(tmp: Path, ports: dict[int, int]) -> dict[int, subprocess.Popen]:
                 args += ["--peer", f"{j}=ws://127.0.0.1:{ports[j]}"]
         log = (tmp / f"site{i}.log").open("wb")
         procs[i] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=tmp,
-                                    start_new_session=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                                    process_group=0, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     return procs
 
 

@@ -8,8 +8,10 @@ random session token kept in a private temporary file. With ``--tls`` the demo m
 session CA and site certificates in that directory (``cohaptic certs``) and the sites
 link over ``wss://`` and serve their APIs over https, as sites across the internet would.
 
-Supervision is what this command is about: every child runs in its own process group, so
-stopping it also stops its loop process; on Ctrl-C, SIGTERM, SIGHUP, a child's death or
+Supervision is what this command is about: every child runs in its own process group
+(but in the demo's session: a new session would be a new scheduler autogroup per site,
+and nice values only order tasks within one autogroup, so the loops' nice −10 would not
+put them ahead of the other sites' viewers), so stopping it also stops its loop process; on Ctrl-C, SIGTERM, SIGHUP, a child's death or
 the end of ``--duration-s``, each group gets SIGTERM, then SIGKILL if it has not exited
 within the grace period, and every child is waited for: no orphans. On Linux each child
 also asks the kernel for SIGTERM should the demo itself be killed (PR_SET_PDEATHSIG).
@@ -116,17 +118,20 @@ def _die_with_parent() -> None:
 
 
 class ProcessGroupSupervisor:
-    """Children in their own process groups, stopped group-wide: TERM, wait, KILL, wait."""
+    """Children in their own process groups (in our session, so in our autogroup), stopped
+    group-wide: TERM, wait, KILL, wait."""
 
     def __init__(self, grace_s: float = STOP_GRACE_S) -> None:
         self.grace_s = grace_s
         self.children: list[tuple[str, subprocess.Popen[bytes]]] = []
 
     def spawn(self, name: str, argv: Sequence[str], log_path: Path) -> subprocess.Popen[bytes]:
-        """Start ``argv`` in its own process group, output to ``log_path``; kept for stopping."""
+        """Start ``argv`` in its own process group, output to ``log_path``; kept for stopping.
+        ``process_group=0``, not a new session: one autogroup for the whole demo, where the
+        sites' priority ladder (loop −10, main −5, viewer +5) holds across sites."""
         with open(log_path, "wb") as log:
             proc = subprocess.Popen(list(argv), stdout=log, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, start_new_session=True,
+                                    stdin=subprocess.DEVNULL, process_group=0,
                                     preexec_fn=_die_with_parent,
                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
         self.children.append((name, proc))
@@ -139,7 +144,7 @@ class ProcessGroupSupervisor:
     @staticmethod
     def _signal_group(proc: subprocess.Popen[bytes], sig: int) -> None:
         try:
-            os.killpg(proc.pid, sig)      # pgid == pid: start_new_session
+            os.killpg(proc.pid, sig)      # pgid == pid: process_group=0
         except (ProcessLookupError, PermissionError):
             pass
 

@@ -134,3 +134,27 @@ def test_supervisor_kills_what_ignores_sigterm_and_its_children(tmp_path):
     while _pid_alive(grandchild) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not _pid_alive(grandchild)
+
+
+def _autogroup(pid: int) -> str:
+    """The scheduler autogroup line of ``pid`` (empty in the root autogroup)."""
+    try:
+        return Path(f"/proc/{pid}/autogroup").read_text().strip()
+    except OSError:
+        return "?"
+
+
+def test_supervised_children_get_their_own_group_but_stay_in_our_session(tmp_path):
+    """A process group of its own (stopped group-wide), but our session: a new session
+    would be a scheduler autogroup of its own, where the site's nice values would not
+    order it against the other sites' processes."""
+    sup = ProcessGroupSupervisor(grace_s=0.5)
+    child = sup.spawn("waits", [sys.executable, "-c", "import time; time.sleep(600)"],
+                      tmp_path / "waits.log")
+    try:
+        assert os.getpgid(child.pid) == child.pid != os.getpgid(0)
+        assert os.getsid(child.pid) == os.getsid(0)
+        if Path("/proc/self/autogroup").exists():
+            assert _autogroup(child.pid) == _autogroup(os.getpid())
+    finally:
+        assert sup.stop() == {"waits": -signal.SIGTERM}
