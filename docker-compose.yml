@@ -23,7 +23,8 @@ x-site: &site
       BASE_IMAGE: ${COHAPTIC_BASE_IMAGE:-python:3.11-slim-bookworm}
   # no fixed image name: `down --rmi local` removes the image too
   init: true                 # a real PID 1 reaps and forwards signals: `down` is quick
-  cap_add: [NET_ADMIN]       # tc needs it; the entrypoint then drops to an unprivileged user
+  cap_add: [NET_ADMIN, SYS_NICE]  # tc needs NET_ADMIN; the entrypoint then drops to an
+                                 # unprivileged user keeping only SYS_NICE (the loop's nice -10)
   secrets: [cohaptic_token]  # mounted at /run/secrets/cohaptic_token, never in the image
   environment:
     # Round trip of each link, seconds (the `three-user` session's; tests check they agree).

@@ -3,7 +3,8 @@
 Run by ``docker/compose-test.sh`` once every container is healthy: each site answers on
 127.0.0.1:800n; every link is connected and shaped (netem or the site's own emulation);
 each link's measured round trip is the session's within ±(10 % + 3 ms); each haptic
-loop runs at >= 990 Hz (the median of its own 1 s rate, Ch 3's 1 kHz); and a scheme
+loop runs at >= 990 Hz (the median of its own 1 s rate, Ch 3's 1 kHz) at nice -10 or
+better (the container's CAP_SYS_NICE kept by the entrypoint, docs/site.md); and a scheme
 changed live at one site reaches all of them (and back). Exit status 0 only if all hold.
 """
 
@@ -19,6 +20,7 @@ import urllib.request
 from typing import Any, Callable
 
 from cohaptic.engine import load_session
+from cohaptic.site.timing import LOOP_NICE
 
 RTT_REL_TOL, RTT_ABS_TOL_MS = 0.10, 3.0
 MIN_LOOP_HZ = 990.0
@@ -130,14 +132,20 @@ def main() -> int:
             time.sleep(0.5)
         errors = []
         for i, r in rates.items():
-            report["loops_hz"][str(i)] = {"median": statistics.median(r), "min": min(r)}
+            nice = get(port[i], "/api/metrics")["loop"]["nice"]
+            report["loops_hz"][str(i)] = {"median": statistics.median(r), "min": min(r),
+                                          "nice": nice}
+            if nice > LOOP_NICE:
+                errors.append(f"site {i}: loop at nice {nice}, not {LOOP_NICE}: does the container "
+                              "have cap_add: [SYS_NICE], kept by the entrypoint?")
             if statistics.median(r) < MIN_LOOP_HZ:
                 errors.append(f"site {i}: loop at {statistics.median(r):.1f} Hz < {MIN_LOOP_HZ:g} Hz "
                               f"(samples {[round(x) for x in r]})")
         return errors
     failures += retry(loop_errors, args.settle_s)
     for i, hz in report["loops_hz"].items():
-        print(f"compose-check: site {i}: loop {hz['median']:.1f} Hz (median over 5 s, min {hz['min']:.1f})")
+        print(f"compose-check: site {i}: loop {hz['median']:.1f} Hz (median over 5 s, min "
+              f"{hz['min']:.1f}), nice {hz['nice']}")
 
     # A live scheme change at one site reaches every site; then back from another.
     ids = sorted(port)

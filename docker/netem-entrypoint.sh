@@ -26,7 +26,8 @@
 #                                  off:   nobody (sites on real, distinct networks)
 #   COHAPTIC_RUN_AS              user the command runs as once shaping is done; empty
 #                                keeps the current user (changing qdiscs needs root
-#                                with CAP_NET_ADMIN, the command does not)           [empty]
+#                                with CAP_NET_ADMIN, the command does not; it keeps
+#                                only CAP_SYS_NICE, where the container has it)     [empty]
 set -euo pipefail
 
 me="cohaptic-netem"
@@ -37,6 +38,13 @@ die() { echo "$me: error: $*" >&2; exit 1; }
 number() {  # NAME VALUE
   [[ $2 =~ ^[0-9]+([.][0-9]*)?([eE][-+]?[0-9]+)?$ || $2 =~ ^[.][0-9]+$ ]] ||
     die "$1 must be a number >= 0, got '$2'"
+}
+# Whether this shell has capability number $1 in its effective set (/proc/PID/status).
+CAP_SYS_NICE=23
+has_cap() {
+  local eff
+  eff=$(awk '$1 == "CapEff:" { print $2 }' "/proc/$$/status" 2>/dev/null) || return 1
+  [[ -n $eff ]] && (( (16#$eff >> $1) & 1 ))
 }
 # awk does the arithmetic (bash has only integers); %g keeps tc's numbers short (88, 0.34).
 calc() { awk -v x="$1" "BEGIN { printf \"${3:-%g}\", ($2) }"; }  # X EXPR [FORMAT]
@@ -213,8 +221,16 @@ fi
 run_as=${COHAPTIC_RUN_AS:-}
 if [[ -n $run_as && $(id -u) == 0 ]]; then
   id "$run_as" >/dev/null 2>&1 || die "COHAPTIC_RUN_AS: no user '$run_as' in the image"
+  # Every capability goes, except CAP_SYS_NICE where the container has it (compose:
+  # cap_add: [SYS_NICE]): kept as an ambient capability, so that the site can put its loop
+  # at nice -10 and its main process at -5 (docs/site.md, the priority ladder).
+  if has_cap "$CAP_SYS_NICE"; then
+    caps=(--inh-caps=-all,+sys_nice --ambient-caps=+sys_nice --bounding-set=-all,+sys_nice)
+  else
+    caps=(--inh-caps=-all --bounding-set=-all)
+  fi
   drop=(setpriv --reuid="$(id -u "$run_as")" --regid="$(id -g "$run_as")" --init-groups
-        --inh-caps=-all --bounding-set=-all --)
+        "${caps[@]}" --)
   if [[ -n $token_file ]] && ! "${drop[@]}" test -r "$token_file"; then
     die "token file $token_file is not readable by user $run_as; on the host: chmod 644 docker/secrets/token.txt"
   fi

@@ -192,7 +192,7 @@ def test_ports_capabilities_health_and_token(compose):
         n = site_id(name)
         published = sorted(resolve(p).split(":", 1)[1] for p in svc["ports"])
         assert published == [f"{8000 + n}:{API_PORT}", f"{8080 + n}:{VIEWER_PORT}"]
-        assert "NET_ADMIN" in svc["cap_add"]
+        assert "NET_ADMIN" in svc["cap_add"] and "SYS_NICE" in svc["cap_add"]   # tc; nice -10
         probe = " ".join(svc["healthcheck"]["test"])
         assert f"127.0.0.1:{API_PORT}/api/health" in probe
         # The token comes from a compose secret, mounted where the command reads it.

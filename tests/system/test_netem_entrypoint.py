@@ -9,12 +9,14 @@ environment are the ones in ``docker-compose.yml``, and the delays must be the s
 
 from __future__ import annotations
 
+import ctypes
 import os
 import shutil
 import stat
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -91,13 +93,13 @@ class Box:
         with self.routes.open("a") as f:
             f.write(f"{addr} {dev}\n")
 
-    def run(self, args: list[str], **env: str) -> subprocess.CompletedProcess:
+    def run(self, args: list[str], preexec_fn: Any = None, **env: str) -> subprocess.CompletedProcess:
         self.log.write_text("")
         full_env = {"PATH": str(self.bin), "FAKE_LOG": str(self.log),
                     "FAKE_ROUTES": str(self.routes), "FAKE_TC_ERROR": "", "FAKE_TC_FAIL_ON": "",
                     **env}
         return subprocess.run(["/usr/bin/env", "bash", str(ENTRYPOINT), *args], env=full_env,
-                              capture_output=True, text=True, timeout=30)
+                              capture_output=True, text=True, timeout=30, preexec_fn=preexec_fn)
 
     def calls(self, tool: str) -> list[str]:
         return [ln for ln in self.log.read_text().splitlines() if ln.split(" ", 1)[0] == tool]
@@ -275,21 +277,67 @@ def test_netem_off_runs_the_site_without_touching_qdiscs(box):
     assert box.calls("tc") == [] and len(box.calls("ran")) == 1
 
 
+CAP_SYS_NICE = 23
+
+
+def _without_sys_nice() -> None:
+    """In the child, before exec: CAP_SYS_NICE out of the bounding, effective, permitted
+    and inheritable sets (a root container started without ``cap_add: [SYS_NICE]``)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(24, CAP_SYS_NICE, 0, 0, 0) != 0:            # PR_CAPBSET_DROP
+        raise OSError(ctypes.get_errno(), "PR_CAPBSET_DROP")
+    header = (ctypes.c_uint32 * 2)(0x20080522, 0)          # _LINUX_CAPABILITY_VERSION_3, self
+    data = (ctypes.c_uint32 * 6)()                         # {effective, permitted, inheritable} x 2
+    if libc.capget(header, data) != 0:
+        raise OSError(ctypes.get_errno(), "capget")
+    for k in range(3):
+        data[k] &= ~(1 << CAP_SYS_NICE)
+    if libc.capset(header, data) != 0:
+        raise OSError(ctypes.get_errno(), "capset")
+
+
 @pytest.mark.skipif(os.geteuid() != 0, reason="the drop to a user happens only as root")
-def test_as_root_the_site_runs_as_the_unprivileged_user(box):
+@pytest.mark.parametrize("sys_nice", [True, False])
+def test_as_root_the_site_runs_as_the_unprivileged_user(box, sys_nice):
+    """Every capability dropped, except CAP_SYS_NICE (kept ambient) when the container
+    has it."""
     _script(box.bin / "setpriv", FAKE_SETPRIV)
     command, env = compose_site("site1", box)
     route_peers(box, command)
     uid = subprocess.run(["id", "-u", "nobody"], capture_output=True, text=True).stdout.strip()
     gid = subprocess.run(["id", "-g", "nobody"], capture_output=True, text=True).stdout.strip()
-    result = box.run(command, COHAPTIC_RUN_AS="nobody", **env)
+    result = box.run(command, COHAPTIC_RUN_AS="nobody",
+                     preexec_fn=None if sys_nice else _without_sys_nice, **env)
     assert result.returncode == 0, result.stderr
-    drop = (f"setpriv --reuid={uid} --regid={gid} --init-groups --inh-caps=-all "
-            f"--bounding-set=-all --")
+    caps = ("--inh-caps=-all,+sys_nice --ambient-caps=+sys_nice --bounding-set=-all,+sys_nice"
+            if sys_nice else "--inh-caps=-all --bounding-set=-all")
+    drop = f"setpriv --reuid={uid} --regid={gid} --init-groups {caps} --"
     # First the token's readability as that user, then the site itself.
     assert box.calls("setpriv") == [f"{drop} test -r {box.token}",
                                     f"{drop} {' '.join(command)} --netem-links"]
     assert len(box.calls("ran")) == 1 and len(box.calls("tc")) == 8
+
+
+_AS_USER = ("/usr/bin/grep -E '^Cap(Eff|Amb):' /proc/self/status; /usr/bin/id -u; "
+            "/usr/bin/nice -n -10 /bin/sh -c 'echo nice $(/usr/bin/cut -d\" \" -f19 /proc/self/stat)'")
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None,
+                    reason="the drop to a user happens only as root, with util-linux's setpriv")
+@pytest.mark.parametrize("sys_nice", [True, False])
+def test_the_real_setpriv_leaves_the_user_sys_nice_alone(box, sys_nice):
+    """The real ``setpriv``: the unprivileged user's only capability is CAP_SYS_NICE where
+    the container has it (so the site can take nice -10), none where it has not."""
+    (box.bin / "setpriv").symlink_to(shutil.which("setpriv"))
+    result = box.run(["/bin/sh", "-c", _AS_USER], COHAPTIC_RUN_AS="nobody", COHAPTIC_NETEM="off",
+                     preexec_fn=None if sys_nice else _without_sys_nice)
+    assert result.returncode == 0, result.stderr
+    lines = dict((ln.split(None, 1) + [""])[:2] for ln in result.stdout.splitlines())
+    nobody = subprocess.run(["id", "-u", "nobody"], capture_output=True, text=True).stdout.strip()
+    assert nobody in lines
+    want = f"{1 << CAP_SYS_NICE:016x}" if sys_nice else f"{0:016x}"
+    assert lines["CapEff:"].strip() == want and lines["CapAmb:"].strip() == want
+    assert lines["nice"].strip() == ("-10" if sys_nice else "0")    # GNU nice: warns, runs at 0
 
 
 def test_an_unknown_run_as_user_is_an_error(box):
