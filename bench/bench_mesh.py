@@ -172,6 +172,25 @@ def _cpu_seconds(pid: int, roles: dict[int, str] | None = None) -> dict[str, flo
     return out
 
 
+def _host_jiffies() -> list[int]:
+    """The machine's CPU time by state, summed over its cores (/proc/stat's ``cpu`` line:
+    user nice system idle iowait irq softirq steal ...), in clock ticks."""
+    with open("/proc/stat") as f:
+        return [int(x) for x in f.readline().split()[1:9]]
+
+
+def host_cpu(before: list[int], after: list[int]) -> dict[str, float]:
+    """How busy the whole machine was between two :func:`_host_jiffies` readings: the
+    share of its cores' time not idle (iowait counts idle) and the share stolen by the
+    hypervisor, %. A saturated host explains lateness no loop can help."""
+    d = [b - a for a, b in zip(before, after)]
+    total = sum(d)
+    if total <= 0:
+        return {"busy_percent": float("nan"), "steal_percent": float("nan")}
+    idle = d[3] + d[4]
+    return {"busy_percent": 100.0 * (total - idle) / total, "steal_percent": 100.0 * d[7] / total}
+
+
 def _roles(metrics: dict[str, Any]) -> dict[int, str]:
     out = {}
     if metrics.get("loop", {}).get("loop_pid"):
@@ -207,6 +226,7 @@ async def _run(seconds: float, realtime: bool = False,
             bare = BareLoop(seconds, realtime=realtime).start()
             bare_events = BareEventLoop(seconds, realtime=realtime_bridge).start()
             cpu0 = [_cpu_seconds(p.pid, r) for p, r in zip(procs, roles)]
+            host0 = _host_jiffies()
             t0 = time.monotonic()
             stop = asyncio.Event()
             windows: dict[int, list[dict]] = {i: [] for i in IDS}
@@ -227,6 +247,7 @@ async def _run(seconds: float, realtime: bool = False,
             await asyncio.gather(*tasks, return_exceptions=True)
             wall = time.monotonic() - t0
             cpu1 = [_cpu_seconds(p.pid, r) for p, r in zip(procs, roles)]
+            host = host_cpu(host0, _host_jiffies())
             end = [(await client.get(u + "/api/metrics")).json() for u in urls]
             bare_result = await asyncio.get_running_loop().run_in_executor(None, bare.result)
             bare_result["event_loop_lag_ms"] = await asyncio.get_running_loop().run_in_executor(
@@ -242,6 +263,7 @@ async def _run(seconds: float, realtime: bool = False,
     out = _summarise(seconds, wall, viewer, viewer_msgs, start_loop, end_loop, windows,
                      cpu0, cpu1, bridges, api_ms, api_errors, peers_end)
     _add_bare_and_lag(out, bare_result, lags, [m.get("event_loop") for m in end], change)
+    out["host_cpu"] = host
     return out
 
 
@@ -326,6 +348,9 @@ def _summarise(seconds, wall, viewer, viewer_msgs, start_loop, end_loop, windows
 
 
 def _print(r: dict[str, Any]) -> None:
+    h = r.get("host_cpu") or {}
+    print(f"host CPU {h.get('busy_percent', float('nan')):.0f} % busy, "
+          f"{h.get('steal_percent', float('nan')):.1f} % stolen")
     print(f"load average {r['load_average'][0]:.2f} on {r['cpus']} cores; "
           f"viewer clients: {r['viewer_clients']}; API {r['api']['rate_hz']:.0f} req/s, "
           f"{r['api']['errors']} errors")
