@@ -13,6 +13,8 @@ from __future__ import annotations
 import math
 from collections import deque
 
+from ..sorted_window import SortedWindow
+
 __all__ = ["LinkStats", "JITTER_GAIN", "SRTT_GAIN", "DELAY_GAIN", "MAX_SANE_RTT_S",
            "RTT_MEDIAN_SAMPLES", "RTT_HISTORY_SAMPLES"]
 
@@ -55,8 +57,10 @@ class LinkStats:
         self.one_way_delay_s = math.nan
         self.rejected_rtt = 0
         self.last_arrival_s = math.nan
-        self._rtts: deque[float] = deque(maxlen=RTT_MEDIAN_SAMPLES)
-        self._history: deque[float] = deque(maxlen=RTT_HISTORY_SAMPLES)
+        # kept sorted as samples arrive: the reads (every request, every horizon step)
+        # are an index, not a sort of up to 2500 samples
+        self._rtts = SortedWindow(RTT_MEDIAN_SAMPLES)
+        self._history = SortedWindow(RTT_HISTORY_SAMPLES)
 
     # ------------------------------------------------------------------ arrivals
     def on_frame(self, seq: int, send_time_s: float, arrival_s: float) -> str:
@@ -119,12 +123,7 @@ class LinkStats:
     @property
     def rtt_median_s(self) -> float:
         """Median of the recent RTT samples (NaN before the first)."""
-        if not self._rtts:
-            return math.nan
-        ordered = sorted(self._rtts)
-        n = len(ordered)
-        mid = n // 2
-        return ordered[mid] if n % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
+        return self._rtts.median()
 
     @property
     def rtt_low_s(self) -> float:
@@ -134,20 +133,16 @@ class LinkStats:
         low percentile stays at the link's base delay through a stall's burst of inflated
         samples that drags the median and the mean up; with jitter σ it sits about 1.3σ
         under the mean RTT. It is what the prediction horizon follows (bridge.py)."""
-        if not self._rtts:
-            return math.nan
-        ordered = sorted(self._rtts)
-        return ordered[max(0, math.ceil(0.10 * len(ordered)) - 1)]
+        return self._rtts.nearest_rank(10.0) if self._rtts else math.nan
 
     def rtt_percentiles_s(self, qs: tuple[float, ...] = (50.0, 99.0)) -> dict[str, float]:
         """Nearest-rank percentiles of the last :data:`RTT_HISTORY_SAMPLES` RTT samples
         (``{"p50": …, "p99": …, "max": …, "n": …}``; empty before the first)."""
-        ordered = sorted(self._history)
-        n = len(ordered)
-        if not n:
+        window = self._history
+        if not window:
             return {}
-        out = {f"p{q:g}": ordered[min(n - 1, max(0, math.ceil(q / 100.0 * n) - 1))] for q in qs}
-        out["max"], out["n"] = ordered[-1], n
+        out: dict[str, float] = {f"p{q:g}": window.nearest_rank(q) for q in qs}
+        out["max"], out["n"] = window[-1], len(window)
         return out
 
     @property

@@ -13,11 +13,12 @@ window and the maximum since the probe started, which is the start of the site.
 from __future__ import annotations
 
 import asyncio
-import collections
 import gc
 import os
 import time
 from typing import Any
+
+from ..sorted_window import SortedWindow
 
 __all__ = ["LagProbe", "PROBE_INTERVAL_S", "STALL_S"]
 
@@ -27,8 +28,8 @@ STALL_S = 0.020               # a lag beyond this counts as a stall
 
 
 def _fifo() -> bool:
-    """Whether this thread (the event loop's, where the summary is usually asked from a
-    request's worker thread: it inherits the policy) runs under SCHED_FIFO."""
+    """Whether this thread (the event loop's: the read routes run on it) runs under
+    SCHED_FIFO."""
     try:
         policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
         return policy == os.SCHED_FIFO
@@ -43,7 +44,7 @@ class LagProbe:
         if not 0.0005 <= interval_s <= 1.0:
             raise ValueError(f"interval_s must be in [0.5 ms, 1 s], got {interval_s!r}")
         self.interval_s = interval_s
-        self.window: collections.deque[float] = collections.deque(maxlen=WINDOW_SAMPLES)
+        self.window = SortedWindow(WINDOW_SAMPLES)    # sorted as it fills: no sort per summary
         self.samples = 0
         self.max_s = 0.0
         self.max_at_s: float | None = None      # seconds after start of the worst lag
@@ -120,7 +121,7 @@ class LagProbe:
 
     def summary(self) -> dict[str, Any]:
         """Lag p50/p99/max of the recent window, and the worst since the start (ms)."""
-        w = sorted(self.window)
+        w = self.window
         n = len(w)
 
         def q(p: float) -> float | None:
