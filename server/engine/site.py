@@ -24,7 +24,7 @@ Pure code: no clock, no I/O. ``time_s`` is ``tick × Tc``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Mapping, Sequence
 
 from . import defaults as D
@@ -86,10 +86,16 @@ class SiteSnapshot:
     peers: tuple[PeerSnapshot, ...] = field(default_factory=tuple)
 
     def to_dict(self) -> dict[str, Any]:
-        """The snapshot as nested plain dicts and tuples."""
-        from dataclasses import asdict
+        """The snapshot as nested plain dicts and tuples: ``dataclasses.asdict``'s result,
+        built field by field (every value is immutable: asdict's deep copy was a tenth of
+        the site's ``GET /api/state``)."""
+        doc = {name: getattr(self, name) for name in _SITE_FIELDS}
+        doc["peers"] = tuple({name: getattr(p, name) for name in _PEER_FIELDS} for p in self.peers)
+        return doc
 
-        return asdict(self)
+
+_SITE_FIELDS = tuple(f.name for f in fields(SiteSnapshot))
+_PEER_FIELDS = tuple(f.name for f in fields(PeerSnapshot))
 
 
 class SiteVE:

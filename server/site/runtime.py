@@ -30,7 +30,7 @@ from ..engine.vec import vec3
 from . import ipc
 from .loop import DEFAULT_SPIN_S, LoopConfig, run_loop
 
-__all__ = ["SiteRuntime", "SiteRuntimeError", "MAX_RECORDING_S", "MAX_HAND_ABS_M"]
+__all__ = ["SiteRuntime", "SiteRuntimeError", "Published", "MAX_RECORDING_S", "MAX_HAND_ABS_M"]
 
 log = logging.getLogger("cohaptic.site")
 
@@ -39,6 +39,9 @@ STOP_TIMEOUT_S = 3.0
 TRACE_DRAIN_S = 0.05
 MAX_RECORDING_S = 600.0        # a recording stops growing after ten minutes
 MAX_HAND_ABS_M = 1.0           # the viewer's hand must stay within a metre of the origin
+
+
+Published = tuple[SiteSnapshot, dict[str, float]]    # one read of the block: snapshot, statistics
 
 
 class SiteRuntimeError(CohapticError):
@@ -70,7 +73,8 @@ class SiteRuntime:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._outgoing: Callable[[int, bytes], None] | None = None
         self._force_handler: Callable[[int, float, tuple[float, float, float]], None] | None = None
-        self._last: tuple[SiteSnapshot, dict[str, float]] | None = None
+        self._last: Published | None = None
+        self._facts: tuple[Session, str, dict[str, Any]] | None = None   # _session_facts
         self._serial_status: tuple[float, dict[str, Any]] | None = None   # (received, status)
         self.logs: collections.deque[str] = collections.deque(maxlen=50)
         # recording
@@ -170,21 +174,52 @@ class SiteRuntime:
         return self._process is not None and self._process.is_alive()
 
     # ------------------------------------------------------------------ reads
-    def _read(self) -> tuple[SiteSnapshot, dict[str, float]] | None:
+    def published(self) -> Published | None:
+        """The loop's newest (snapshot, statistics), read once from the block (None
+        before the first). Never blocks. A document built from several of the methods
+        below reads it once and passes it to each, rather than once per field."""
         if self._block is not None:
             data = self._block.read()
             if data is not None:
                 self._last = self.layout.decode(data)
         return self._last
 
-    def latest_snapshot(self) -> SiteSnapshot | None:
+    async def read_published(self) -> Published | None:
+        """:meth:`published` for the event loop: while the loop is mid-write it gives the
+        event loop back (:meth:`SeqlockBlock.read_async`) instead of spinning on it."""
+        if self._block is not None:
+            data = await self._block.read_async()
+            if data is not None:
+                self._last = self.layout.decode(data)
+        return self._last
+
+    @property
+    def fingerprint(self) -> str:
+        """The session's fingerprint, computed once per :class:`Session` object: it hashes
+        the session's JSON (about a tenth of ``GET /api/state``'s CPU per request), and a
+        live change replaces the object, never mutates it."""
+        return self._session_facts()[1]
+
+    def session_document(self) -> dict[str, Any]:
+        """``session.to_dict()``, built once per :class:`Session` object like
+        :attr:`fingerprint`. Shared between requests: read it, never change it."""
+        return self._session_facts()[2]
+
+    def _session_facts(self) -> tuple[Session, str, dict[str, Any]]:
+        facts, session = self._facts, self.session
+        if facts is None or facts[0] is not session:
+            facts = self._facts = (session, session.fingerprint(), session.to_dict())
+        return facts
+
+    def latest_snapshot(self, got: Published | None = None) -> SiteSnapshot | None:
         """The newest snapshot the loop published (None before the first). Never blocks."""
-        got = self._read()
+        got = got if got is not None else self.published()
         return got[0] if got is not None else None
 
-    def loop_stats(self) -> dict[str, Any]:
-        """Timing of the loop: window of the last 1000 ticks, and since the start."""
-        got = self._read()
+    def loop_stats(self, got: Published | None = None) -> dict[str, Any]:
+        """Timing of the loop: window of the last 1000 ticks, and since the start (of
+        ``got``, one :meth:`published` read; read now without it)."""
+        got = got if got is not None else self.published()
         if got is None:
             return {"running": False}
         snap, s = got
@@ -209,9 +244,9 @@ class SiteRuntime:
             "loop_pid": self.loop_pid,
         }
 
-    def device_status(self) -> dict[str, Any]:
+    def device_status(self, got: Published | None = None) -> dict[str, Any]:
         """The device section of ``GET /api/state`` (attached, data age, force, clamps)."""
-        got = self._read()
+        got = got if got is not None else self.published()
         if got is None:
             return {"kind": self.device}
         _, s = got
@@ -243,9 +278,9 @@ class SiteRuntime:
         out["status_age_s"] = time.monotonic() - received_s
         return out
 
-    def loop_counters(self) -> dict[str, int]:
+    def loop_counters(self, got: Published | None = None) -> dict[str, int]:
         """The loop's input counters: peer packets taken or not newer, bad messages."""
-        got = self._read()
+        got = got if got is not None else self.published()
         if got is None:
             return {}
         s = got[1]

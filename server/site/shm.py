@@ -10,6 +10,7 @@ Lifetime and resource-tracker rules: ``docs/site.md``.
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import struct
 import time
@@ -26,6 +27,26 @@ from ..engine.vec import Vec3
 __all__ = ["SeqlockBlock", "SnapshotLayout", "SnapshotReader", "TraceRing", "STAT_NAMES"]
 
 _SEQ = struct.Struct("<Q")
+_BUSY = object()        # SeqlockBlock._copy: every attempt met a write in progress
+
+
+class _Patience:
+    """How long a reader keeps retrying a block held by a write: the clock starts at the
+    first busy round (an uncontended read never looks at it) and runs ``patience_s``."""
+
+    __slots__ = ("patience_s", "deadline")
+
+    def __init__(self, patience_s: float) -> None:
+        self.patience_s = patience_s
+        self.deadline: float | None = None
+
+    def spent(self) -> bool:
+        """True once ``patience_s`` has passed since the first call."""
+        now = time.monotonic()
+        if self.deadline is None:
+            self.deadline = now + self.patience_s
+            return False
+        return now >= self.deadline
 
 
 class SeqlockBlock:
@@ -62,24 +83,38 @@ class SeqlockBlock:
         milliseconds, far longer than ``attempts`` spins: the reader then yields its core
         and tries again for up to ``patience_s`` rather than give up and leave its caller
         with an old snapshot."""
-        buf = self.buf
-        deadline: float | None = None
-        while True:
-            for _ in range(attempts):
-                s1 = _SEQ.unpack_from(buf, 0)[0]
-                if s1 == 0:
-                    return None
-                if s1 & 1:
-                    continue
-                data = bytes(buf[_SEQ.size:_SEQ.size + self.size])
-                if _SEQ.unpack_from(buf, 0)[0] == s1:
-                    return data
-            now = time.monotonic()
-            if deadline is None:
-                deadline = now + patience_s
-            elif now >= deadline:
+        patience = _Patience(patience_s)
+        while (got := self._copy(attempts)) is _BUSY:
+            if patience.spent():
                 return None
             time.sleep(0)
+        return got  # type: ignore[return-value]
+
+    async def read_async(self, attempts: int = 100, patience_s: float = 0.005) -> bytes | None:
+        """:meth:`read` for a reader on an event loop: while a write is in progress it
+        gives the loop back (one ``asyncio.sleep(0)`` per round) instead of yielding
+        the core, so the peer links' callbacks run while the writer finishes."""
+        patience = _Patience(patience_s)
+        while (got := self._copy(attempts)) is _BUSY:
+            if patience.spent():
+                return None
+            await asyncio.sleep(0)
+        return got  # type: ignore[return-value]
+
+    def _copy(self, attempts: int) -> bytes | None | object:
+        """Up to ``attempts`` tries at a consistent copy: the payload, None if never
+        written, or :data:`_BUSY` if every try met a write."""
+        buf = self.buf
+        for _ in range(attempts):
+            s1 = _SEQ.unpack_from(buf, 0)[0]
+            if s1 == 0:
+                return None
+            if s1 & 1:
+                continue
+            data = bytes(buf[_SEQ.size:_SEQ.size + self.size])
+            if _SEQ.unpack_from(buf, 0)[0] == s1:
+                return data
+        return _BUSY
 
     def close(self) -> None:
         """Detach; the creator also unlinks the block."""

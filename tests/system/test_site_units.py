@@ -3,8 +3,10 @@ statistics, force safety in the loop, live-change validation, tokens, the sim us
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -52,6 +54,83 @@ def test_seqlock_never_returns_a_torn_copy_of_a_concurrent_writer_in_another_pro
         stop.set()
         writer.join(10)
         block.close()
+
+
+_HEADER = struct.Struct("<Q")      # the block's sequence number, before the payload
+
+
+def _held_block(payload: tuple[float, ...]) -> tuple[ipc.SeqlockBlock, struct.Struct]:
+    """A block with a first payload published, then a second write begun (seq odd)."""
+    st = struct.Struct(f"<{len(payload)}d")
+    block = ipc.SeqlockBlock(st.size)
+    block.write(st.pack_into, *([0.0] * len(payload)))       # seq 2: published
+    _HEADER.pack_into(block.buf, 0, 3)                       # seq 3: a write begins
+    st.pack_into(block.buf, _HEADER.size, *payload)
+    return block, st
+
+
+def test_read_async_gives_the_event_loop_back_until_the_write_in_progress_ends():
+    steps = 40
+    block, st = _held_block((2.0, 2.0, 2.0))
+
+    async def main() -> tuple[bytes | None, int, list[str]]:
+        done, order = 0, []
+
+        async def writer() -> None:          # ends its write after `steps` loop steps
+            nonlocal done
+            for _ in range(steps):
+                await asyncio.sleep(0)
+                done += 1
+            _HEADER.pack_into(block.buf, 0, 4)
+            order.append("write ended")
+
+        task = asyncio.ensure_future(writer())
+        data = await block.read_async(attempts=3, patience_s=3600.0)   # no clock in play
+        order.append("read")
+        await task
+        return data, done, order
+
+    try:
+        data, done, order = asyncio.run(main())
+        assert data is not None and st.unpack(data) == (2.0, 2.0, 2.0)
+        assert done == steps and order == ["write ended", "read"]
+    finally:
+        block.close()
+
+
+def test_a_write_that_never_ends_gives_none_once_the_patience_is_spent():
+    block, _ = _held_block((1.0,))
+    try:
+        assert block.read(attempts=2, patience_s=0.0) is None
+        assert asyncio.run(block.read_async(attempts=2, patience_s=0.0)) is None
+        _HEADER.pack_into(block.buf, 0, 4)                   # the write ends
+        assert block.read(patience_s=0.0) == asyncio.run(block.read_async(patience_s=0.0)) \
+            == struct.pack("<d", 1.0)
+    finally:
+        block.close()
+
+
+def test_the_session_fingerprint_and_document_are_built_once_per_session_object(monkeypatch):
+    from cohaptic.engine.session import Session
+    from cohaptic.site.runtime import SiteRuntime
+    real = Session.fingerprint
+    calls: list[str] = []
+
+    def counted(self: Session) -> str:
+        calls.append(self.scheme)
+        return real(self)
+
+    monkeypatch.setattr(Session, "fingerprint", counted)
+    session = load_session("two-user-prediction")
+    rt = SiteRuntime(session, 1)
+    assert rt.fingerprint == rt.fingerprint == real(session)
+    assert rt.session_document() == session.to_dict()
+    assert calls == ["predictive"]
+    changed = validate_scheme_change(session, "ff-predictive")
+    rt.apply_session_change(changed)                  # (no loop: the post is only counted)
+    assert rt.fingerprint == real(changed) != real(session)
+    assert rt.session_document()["scheme"] == "ff-predictive"
+    assert calls == ["predictive", "ff-predictive"]
 
 
 def test_channel_never_blocks_and_counts_what_it_drops():
