@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import inspect
 import logging
 from dataclasses import dataclass, field
@@ -24,7 +25,7 @@ from .runtime import SiteRuntime
 if TYPE_CHECKING:
     from ..bridge.bridge import PeerBridge
 
-__all__ = ["SiteContext", "create_app", "STATIC_DIR"]
+__all__ = ["SiteContext", "SiteApp", "create_app", "STATIC_DIR"]
 
 log = logging.getLogger("cohaptic.site")
 
@@ -43,12 +44,28 @@ class SiteContext:
     lag_probe: Any = None                    # cohaptic.site.lag_probe.LagProbe, while serving
     recordings_dir: Path = field(default_factory=lambda: Path("out/recordings"))
     extra: dict[str, Any] = field(default_factory=dict)
+    fast_reads: int = 0                      # reads answered by cohaptic.site.fast_reads
+
+
+class SiteApp(FastAPI):
+    """The site's FastAPI app, with the fast read path (:class:`~.fast_reads.FastReads`)
+    in front of all of FastAPI's own layers: uvicorn calls this object, so the front
+    must be its ``__call__`` (a middleware added to FastAPI runs inside three of them)."""
+
+    front: Any = None
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if self.front is None:
+            await super().__call__(scope, receive, send)
+        else:
+            await self.front(scope, receive, send)
 
 
 def _preload_request_modules() -> None:
     """Import what the first request would import on the event loop: anyio's asyncio
-    backend (for the thread pool of the sync routes) took 50 ms there, a stall of every
-    peer link. Here it runs at composition, before the loop serves."""
+    backend (for the thread pool of the sync routes: the write routes still are) took
+    50 ms there, a stall of every peer link. Here it runs at composition, before the
+    loop serves."""
     import anyio._backends._asyncio  # noqa: F401
     import anyio.streams.memory  # noqa: F401
     import anyio.streams.stapled  # noqa: F401
@@ -69,8 +86,9 @@ def _warm_endpoints(app: FastAPI) -> None:
                 extract(endpoint)
 
 
-def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> FastAPI:
-    """The site's FastAPI app for ``ctx``: routes, websockets, dashboard, lifecycle."""
+def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> SiteApp:
+    """The site's FastAPI app for ``ctx``: routes, websockets, dashboard, lifecycle, and
+    the fast read path in front."""
     _preload_request_modules()
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -108,9 +126,11 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Fas
             from .session_control import analysis_worker
             analysis_worker().stop()
 
-    app = FastAPI(title=f"cohaptic site {ctx.runtime.site_id}",
+    app = SiteApp(title=f"cohaptic site {ctx.runtime.site_id}",
                   description="One site of a shared haptic VE: its loop, devices, peers.",
                   lifespan=lifespan)
+    from .fast_reads import FastReads
+    app.front = FastReads(functools.partial(FastAPI.__call__, app), ctx=ctx)
     app.state.ctx = ctx
     from .http_limits import BodyGuard          # token and size before any body is read
     app.add_middleware(BodyGuard, token=lambda: ctx.token, rejected=ctx.runtime.rejected)

@@ -7,18 +7,23 @@
   the frequency domain, here as the live distance, in metres);
 * rejected: messages refused, by source and reason (``peer:size``, ``device:json``, ...);
 * event_loop: the main process's event-loop lag (:mod:`cohaptic.site.lag_probe`);
-* viewer: the viewer process's state and update rate, when it runs.
+* viewer: the viewer process's state and update rate, when it runs;
+* api: how many reads the fast path answered (:mod:`cohaptic.site.fast_reads`).
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING, Any
 
 from fastapi import APIRouter, Request, Response
 
 from .json_out import json_response
 
-__all__ = ["router", "copy_discrepancy"]
+if TYPE_CHECKING:
+    from .app import SiteContext
+
+__all__ = ["router", "copy_discrepancy", "metrics_document"]
 
 router = APIRouter(tags=["metrics"])
 
@@ -32,19 +37,18 @@ def copy_discrepancy(snap) -> dict[str, float]:
     return out
 
 
-@router.get("/api/metrics")
-def metrics(request: Request) -> Response:
-    """Counters of the loop, the bridge, the viewer and every rejection by reason."""
-    ctx = request.app.state.ctx
+async def metrics_document(ctx: SiteContext) -> dict[str, Any]:
+    """The ``GET /api/metrics`` document, from one read of the loop's block."""
     rt = ctx.runtime
-    snap = rt.latest_snapshot()
+    got = await rt.read_published()
+    snap = got[0] if got is not None else None
     rejected = dict(rt.rejected)
-    counters = rt.loop_counters()
+    counters = rt.loop_counters(got)
     if counters.get("ipc_bad"):
         rejected["loop:bad_message"] = counters["ipc_bad"]
     doc = {
         "site": rt.site_id,
-        "loop": rt.loop_stats(),
+        "loop": rt.loop_stats(got),
         "sync": {
             "copy_discrepancy_m": copy_discrepancy(snap) if snap is not None else {},
             "peer_weight": {str(p.site_id): p.weight for p in snap.peers} if snap else {},
@@ -58,6 +62,7 @@ def metrics(request: Request) -> Response:
         },
         "rejected": rejected,
         "rejected_total": sum(rejected.values()),
+        "api": {"fast_reads": ctx.fast_reads},
     }
     if ctx.lag_probe is not None:
         doc["event_loop"] = ctx.lag_probe.summary()
@@ -72,4 +77,11 @@ def metrics(request: Request) -> Response:
             doc["bridge"] = bridge.metrics()
         except Exception as exc:          # the metrics page must not fail for a bridge bug
             doc["bridge"] = {"error": str(exc)}
-    return json_response(doc)
+    return doc
+
+
+# async, and answered before FastAPI for plain GETs: see routes_health.py
+@router.get("/api/metrics")
+async def metrics(request: Request) -> Response:
+    """Counters of the loop, the bridge, the viewer and every rejection by reason."""
+    return json_response(await metrics_document(request.app.state.ctx))

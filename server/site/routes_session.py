@@ -7,25 +7,35 @@ naming it, gains the analysis finds unstable a 409 with the spectral radius (unl
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from fastapi import APIRouter, Body, Depends, HTTPException, Request
+from fastapi import APIRouter, Body, Depends, HTTPException, Request, Response
 
 from ..engine.errors import SessionError
 from .auth import require_token
+from .json_out import json_response
 from .session_control import UnstableChange
 
-__all__ = ["router"]
+if TYPE_CHECKING:
+    from .app import SiteContext
+
+__all__ = ["router", "session_document"]
 
 router = APIRouter(tags=["session"])
 
 
+async def session_document(ctx: SiteContext) -> dict[str, Any]:
+    """The ``GET /api/session`` document; its parts are built once per session object
+    (:attr:`SiteRuntime.fingerprint`)."""
+    rt = ctx.runtime
+    return {"site": rt.site_id, "fingerprint": rt.fingerprint, "session": rt.session_document()}
+
+
+# async, and answered before FastAPI for plain GETs: see routes_health.py
 @router.get("/api/session")
-def get_session(request: Request) -> dict:
+async def get_session(request: Request) -> Response:
     """The session in force (with its fingerprint)."""
-    rt = request.app.state.ctx.runtime
-    doc = rt.session.to_dict()
-    return {"site": rt.site_id, "fingerprint": rt.session.fingerprint(), "session": doc}
+    return json_response(await session_document(request.app.state.ctx))
 
 
 def _run(fn: Any, *args: Any) -> dict:
