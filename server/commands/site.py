@@ -249,6 +249,8 @@ def run(args: argparse.Namespace) -> int:
     sys.stdout.flush()
     config = uvicorn.Config(app, host=args.api_host, port=api_port, log_level="warning",
                             ws_max_size=64 * 1024, lifespan="on", **uvicorn_tls_options(tls),
+                            proxy_headers=False,   # no proxy in front: not parsed per request
+                            access_log=False,      # off at log level warning, still paid per request
                             **uvicorn_limits(runtime.rejected))
     server = _server_class(realtime_bridge=args.realtime_bridge)(config)
     if args.realtime_bridge:         # from the start of serving; the processes spawned while
