@@ -32,7 +32,8 @@ __all__ = ["free_port", "SiteProcess", "start_site", "site_process", "loop_clock
 
 REPO = Path(__file__).resolve().parents[2]
 TOKEN = "test-token-0123456789"
-START_TIMEOUT_S = 30.0
+START_TIMEOUT_S = 90.0      # a site with its viewer serves once viser is imported: 20-30 s on a loaded
+                            # machine (the viewer process allows itself 90 s, as here)
 
 
 def free_port() -> int:
