@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+from typing import Any, Sequence
 
 __all__ = ["CHROMIUM", "CHROMIUM_ARGS", "launch_options", "raw_viewer_client", "RawViewerClients",
            "RawGuiClient", "decode_viser_frame", "connect_as_viewer"]
@@ -95,15 +96,49 @@ class RawViewerClients:
 
 
 def decode_viser_frame(raw: bytes) -> list[dict]:
-    """The messages of one server→client websocket frame (viser's wire format: two
-    little-endian sizes, a zstd-compressed msgpack body, then raw binary buffers)."""
+    """The messages of one server→client websocket frame, numpy arrays in place.
+
+    viser's wire format: two little-endian uint64 sizes (msgpack decompressed and
+    compressed), the zstd-compressed msgpack body ``{"messages", "binaryBufferLengths"}``,
+    then the raw binary buffers, each 8-byte aligned from the frame's start. A buffer is
+    referred to in a message by ``{"__binary_index": i, "dtype": "<f4"}``; here that is
+    replaced by a read-only 1-D ``numpy`` array of that dtype (the shape is the field's
+    to know: points are (N, 2, 3), plot series 1-D)."""
     import msgspec
     import zstandard
 
     size = int.from_bytes(raw[0:8], "little")
     csize = int.from_bytes(raw[8:16], "little")
-    body = zstandard.ZstdDecompressor().decompress(raw[16:16 + csize], max_output_size=size)
-    return list(msgspec.msgpack.decode(body).get("messages", ()))
+    body = msgspec.msgpack.decode(
+        zstandard.ZstdDecompressor().decompress(raw[16:16 + csize], max_output_size=size))
+    buffers = _binary_buffers(raw, 16 + csize, body.get("binaryBufferLengths") or ())
+    return [_resolve_binary(m, buffers) for m in body.get("messages", ())]
+
+
+def _binary_buffers(raw: bytes, offset: int, lengths: Sequence[int]) -> list[memoryview]:
+    """The frame's binary buffers (8-byte aligned after the msgpack body)."""
+    view = memoryview(raw)
+    out = []
+    for n in lengths:
+        offset += (8 - offset % 8) % 8
+        if offset + int(n) > len(raw):
+            raise ValueError(f"binary buffer of {n} bytes runs past the frame's {len(raw)}")
+        out.append(view[offset:offset + int(n)])
+        offset += int(n)
+    return out
+
+
+def _resolve_binary(value: Any, buffers: list[memoryview]) -> Any:
+    """``value`` with every binary placeholder replaced by its numpy array."""
+    import numpy as np
+
+    if isinstance(value, dict):
+        if "__binary_index" in value and "dtype" in value:
+            return np.frombuffer(buffers[int(value["__binary_index"])], dtype=value["dtype"])
+        return {k: _resolve_binary(v, buffers) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_resolve_binary(v, buffers) for v in value]
+    return value
 
 
 class RawGuiClient:

@@ -1,18 +1,24 @@
 """A viewer client that speaks viser's wire protocol without a browser, for the tests.
 
 It announces a camera (so viser streams the scene to it), decodes every server message
-(16-byte header, zstd-compressed msgpack ``{"messages": [...]}``), remembers the GUI
-components by label and the scene nodes' positions as they arrive, and sends GUI updates
-the way the browser does (``GuiUpdateMessage``; a button fires on any update). Used to
-drive a viewer that runs in another process exactly as a user's page would.
+(16-byte header, zstd-compressed msgpack ``{"messages": [...]}``, then the raw binary
+buffers that carry numpy arrays: trails, arrows, plot data; see
+:func:`~cohaptic.viewer.headless.decode_viser_frame`), remembers the GUI components by
+label, the scene nodes' positions and points and the plots' data as they arrive, and sends
+GUI updates the way the browser does (``GuiUpdateMessage``; a button fires on any update).
+Used to drive a viewer that runs in another process exactly as a user's page would, and
+to check that what viser sends is what the loop's snapshots say.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import threading
 import time
 from typing import Any
+
+import numpy as np
 
 from cohaptic.viewer.headless import connect_as_viewer, decode_viser_frame
 
@@ -27,6 +33,10 @@ class WireViewerClient:
         self.components: dict[str, dict[str, Any]] = {}     # label -> create message
         self.positions: dict[str, list[tuple[float, tuple[float, ...]]]] = {}
         self.controls: dict[str, dict[str, Any]] = {}       # transform controls by name
+        self.points: dict[str, np.ndarray] = {}             # node -> latest (N, 2, 3) points
+        self.gui: dict[str, dict[str, Any]] = {}            # uuid -> create message
+        self.gui_updates: dict[str, dict[str, Any]] = {}    # uuid -> latest value per prop
+        self.counts: collections.Counter[tuple[str, str]] = collections.Counter()
         self.messages = 0
         self.error: str | None = None
         self._lock = threading.Lock()
@@ -73,12 +83,22 @@ class WireViewerClient:
                 self.messages += 1
                 kind = m.get("type", "")
                 props = m.get("props")
-                if kind.startswith("Gui") and isinstance(props, dict) and "label" in props:
-                    self.components[str(props["label"])] = m
+                self.counts[(kind, str(m.get("name", m.get("uuid", ""))))] += 1
+                if kind.startswith("Gui") and "uuid" in m and isinstance(props, dict):
+                    self.gui[m["uuid"]] = m
+                    self.gui_updates.pop(m["uuid"], None)
+                    if "label" in props:
+                        self.components[str(props["label"])] = m
+                elif kind == "GuiUpdateMessage":
+                    self.gui_updates.setdefault(m["uuid"], {}).update(m.get("updates", {}))
                 elif kind == "TransformControlsMessage":
                     self.controls[m["name"]] = m
                 elif kind == "SetPositionMessage":
                     self.positions.setdefault(m["name"], []).append((now, tuple(m["position"])))
+                elif kind == "SceneNodeUpdateMessage" and "points" in m.get("updates", {}):
+                    self.points[m["name"]] = _segments(m["updates"]["points"])
+                elif isinstance(props, dict) and "name" in m and "points" in props:
+                    self.points[m["name"]] = _segments(props["points"])   # created with them
 
     # ------------------------------------------------------------------ queries
     def wait_for(self, label: str, timeout_s: float = 30.0) -> dict[str, Any]:
@@ -102,6 +122,32 @@ class WireViewerClient:
         with self._lock:
             return list(self.positions.get(name, ()))
 
+    def position(self, name: str) -> tuple[float, ...] | None:
+        """The position last sent for node ``name`` (None: never sent)."""
+        with self._lock:
+            track = self.positions.get(name)
+            return track[-1][1] if track else None
+
+    def segments(self, name: str) -> np.ndarray | None:
+        """The (N, 2, 3) points last sent for a line-segments or arrows node."""
+        with self._lock:
+            return self.points.get(name)
+
+    def count(self, kind: str, name: str) -> int:
+        """How many messages of type ``kind`` for node (or GUI uuid) ``name`` arrived."""
+        with self._lock:
+            return self.counts[(kind, name)]
+
+    def plot(self, title: str) -> tuple[np.ndarray, ...] | None:
+        """The data last sent for the uPlot element titled ``title`` (its creation's data
+        until an update came)."""
+        with self._lock:
+            for uuid, m in self.gui.items():
+                if m.get("type") == "GuiUplotMessage" and m["props"].get("title") == title:
+                    data = self.gui_updates.get(uuid, {}).get("data", m["props"]["data"])
+                    return tuple(np.asarray(a) for a in data)
+        return None
+
     # ------------------------------------------------------------------ actions
     def set_value(self, label: str, value: Any) -> None:
         """Change a GUI component's value as a browser would (a button: click it)."""
@@ -114,6 +160,7 @@ class WireViewerClient:
         asyncio.run_coroutine_threadsafe(self._ws.send(data), self._loop).result(10.0)
 
     def click(self, label: str) -> None:
+        """Press the button labelled ``label``."""
         self.set_value(label, True)
 
     def _send(self, msg: Any) -> None:
@@ -142,3 +189,8 @@ class WireViewerClient:
         self._send(_messages.TransformControlsUpdateMessage(
             name=name, wxyz=(1.0, 0.0, 0.0, 0.0), position=tuple(position), owner=owner))
         self._send(_messages.TransformControlsDragEndMessage(name=name, owner=owner))
+
+
+def _segments(flat: Any) -> np.ndarray:
+    """A points buffer (flat float32 from the wire) as (N, 2, 3)."""
+    return np.asarray(flat, dtype=np.float32).reshape(-1, 2, 3)
