@@ -23,6 +23,7 @@ from ..engine.session import SCHEMES, Session
 from ..engine.site import SiteSnapshot
 from .access import ViewerAccess
 from .client_controls import ClientControls
+from .direct_writes import DirectWrites
 from .history import SnapshotHistory
 from .palette import site_css
 from .seams import ViewerRuntime
@@ -100,8 +101,11 @@ class ControlPanel:
                  on_show_predicted: Callable[[bool], None],
                  on_release_hand: Callable[[], None], access: ViewerAccess | None = None,
                  on_unlock: Callable[[viser.ClientHandle], None] | None = None,
-                 history_samples: int = 300) -> None:
+                 history_samples: int = 300, writes: DirectWrites | None = None) -> None:
+        """``writes``: how the plot data reaches viser (default: direct writes, checked
+        against the installed viser)."""
         self.server = server
+        self.writes = writes if writes is not None else DirectWrites()
         self.gui = server.gui
         self.runtime = runtime
         self.changes = changes
@@ -263,6 +267,8 @@ class ControlPanel:
             self.plot_force = g.add_uplot((empty,) * 3, self._series(frc),
                                           title=f"force rendered to user {me} (N)",
                                           scales=scales, height=PLOT_HEIGHT_PX)
+        for plot in (self.plot_pos, self.plot_gap, self.plot_force):
+            self.writes.adopt(plot, "data")
 
     def record(self, snap: SiteSnapshot) -> None:
         """Add one snapshot to the plot window (cheap; call at the scene rate)."""
@@ -270,15 +276,18 @@ class ControlPanel:
         self.history.append(snap)
 
     def refresh_plots(self) -> None:
-        """Push the recent history to the plots."""
+        """Push the recent history to the plots (fresh float64 arrays, as the writes
+        want)."""
         h = self.history
         if h.count < 2:
             return
         t = h.times_s()
-        self.plot_pos.data = (t, h.box_y_m() * 1e3, *(row * 1e3 for row in h.peer_y_m()))
-        gaps = h.discrepancy_m() * 1e3
-        self.plot_gap.data = (t, *gaps) if len(gaps) else (t, np.zeros_like(t))
-        self.plot_force.data = (t, h.user_force_y_n(), h.user_force_norm_n())
+        put = self.writes.plot_data
+        with self.server.atomic():          # one wake-up of viser's sender, not three
+            put(self.plot_pos, (t, h.box_y_m() * 1e3, *(h.peer_y_m() * 1e3)))
+            gaps = h.discrepancy_m() * 1e3
+            put(self.plot_gap, (t, *gaps) if len(gaps) else (t, np.zeros_like(t)))
+            put(self.plot_force, (t, h.user_force_y_n(), h.user_force_norm_n()))
 
     # ------------------------------------------------------------------ recording
     def _build_recording(self) -> None:

@@ -71,9 +71,11 @@ class SnapshotHistory:
         self.count = 0
 
     def _ordered(self, a: np.ndarray) -> np.ndarray:
+        """A new array, oldest first (one concatenate: np.roll was 40 % of a plot push)."""
         if self.count < self.capacity:
             return a[..., : self.count].copy()
-        return np.roll(a, -self._next, axis=-1)
+        k = self._next
+        return np.concatenate((a[..., k:], a[..., :k]), axis=-1)
 
     def times_s(self) -> np.ndarray:
         """Sample times (s), oldest first."""

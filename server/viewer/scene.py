@@ -18,6 +18,7 @@ import viser
 
 from ..engine.session import Session
 from ..engine.site import SiteSnapshot
+from .direct_writes import DEADBAND_M, DirectWrites
 from .palette import NEUTRAL_RGB, WALL_RGB, site_rgb
 
 __all__ = ["SceneView", "Trail", "arrow_segment", "FORCE_SCALE_M_PER_N"]
@@ -54,31 +55,53 @@ class Trail:
             raise ValueError(f"a trail needs >= 2 samples, got {samples!r}")
         self._pts = np.tile(np.asarray(start, dtype=np.float32), (samples, 1))
         self._next = 0
+        # per ring offset, the (samples − 1, 2) indices of each segment's two ends, so a
+        # frame's segments are one fancy-indexing copy (np.roll + np.stack were 3 copies)
+        seg = np.arange(samples - 1)[:, None] + np.arange(2)[None, :]
+        self._segment_index = [(seg + k) % samples for k in range(samples)]
+        self._anchor = tuple(float(c) for c in start)
+        self._still = samples            # samples in a row within the dead-band of the anchor
 
     def add(self, pos: Sequence[float]) -> None:
-        self._pts[self._next] = pos
+        x, y, z = float(pos[0]), float(pos[1]), float(pos[2])
+        a = self._anchor
+        if (x - a[0]) ** 2 + (y - a[1]) ** 2 + (z - a[2]) ** 2 < DEADBAND_M * DEADBAND_M:
+            self._still += 1
+        else:
+            self._anchor, self._still = (x, y, z), 1
+        self._pts[self._next] = (x, y, z)
         self._next = (self._next + 1) % len(self._pts)
+
+    @property
+    def settled(self) -> bool:
+        """Whether every sample was within the dead-band of one point already when the
+        trail was last drawn (so drawing it again would move nothing by a dead-band)."""
+        return self._still > len(self._pts)
 
     def points(self) -> np.ndarray:
         """Shape (samples, 3), oldest first."""
         return np.roll(self._pts, -self._next, axis=0)
 
     def segments(self) -> np.ndarray:
-        """Shape (samples − 1, 2, 3) for ``add_line_segments``."""
-        p = self.points()
-        return np.stack([p[:-1], p[1:]], axis=1)
+        """Shape (samples − 1, 2, 3) for ``add_line_segments``: a new array each call."""
+        return self._pts[self._segment_index[self._next]]
 
 
 class SceneView:
     """Scene nodes for site ``site_id`` of ``session``; :meth:`update` moves them."""
 
-    def __init__(self, scene: viser.SceneApi, session: Session, site_id: int) -> None:
+    def __init__(self, scene: viser.SceneApi, session: Session, site_id: int, *,
+                 writes: DirectWrites | None = None) -> None:
+        """``writes``: how the per-frame updates reach viser (default: direct writes,
+        checked against the installed viser)."""
         self.scene = scene
+        self.writes = writes if writes is not None else DirectWrites()
         self.session = session
         self.site_id = site_id
         self.peer_ids = tuple(session.peers(site_id))
         self.show_predicted = session.uses_prediction
         self._build()
+        self._adopt()
 
     # ------------------------------------------------------------------ building
     def _build(self) -> None:
@@ -140,16 +163,25 @@ class SceneView:
             for j in self.peer_ids
         }
 
+    def _adopt(self) -> None:
+        """The one check, at start, that every per-frame node takes direct writes."""
+        w = self.writes
+        for h in (self.local_box, self.sent_box, *self.peer_boxes.values(),
+                  *self.avatars.values()):
+            w.adopt(h, "position")
+        for h in (*self.trail_lines.values(), self.box_trail_line, self.user_arrow,
+                  *self.coupling_arrows.values()):
+            w.adopt(h, "points")
+
     # ------------------------------------------------------------------ updating
-    @staticmethod
-    def _set_arrow(handle: viser.ArrowsHandle, origin: Sequence[float],
+    def _set_arrow(self, handle: viser.ArrowsHandle, origin: Sequence[float],
                    force: Sequence[float]) -> None:
         seg = arrow_segment(origin, force)
         if seg is None:
             if handle.visible:
                 handle.visible = False
             return
-        handle.points = seg
+        self.writes.points(handle, seg)
         if not handle.visible:
             handle.visible = True
 
@@ -158,27 +190,32 @@ class SceneView:
         self.sent_box.visible = self.show_predicted
 
     def update(self, snap: SiteSnapshot) -> None:
-        """Move every node to ``snap`` (call from one thread; viser batches the messages)."""
-        me = self.site_id
-        self.local_box.position = snap.box_pos
+        """Move every node to ``snap`` (call from one thread; viser batches the messages).
+        A node that moved less than the dead-band is not sent again."""
+        me, move = self.site_id, self.writes.position
+        move(self.local_box, snap.box_pos)
         if self.show_predicted:
-            self.sent_box.position = snap.predicted_pos
-        self.avatars[me].position = snap.hip_pos
+            move(self.sent_box, snap.predicted_pos)
+        move(self.avatars[me], snap.hip_pos)
         self.trails[me].add(snap.hip_pos)
         self._set_arrow(self.user_arrow, snap.hip_pos, snap.user_force)
         for p in snap.peers:
             j = p.site_id
             if j not in self.peer_boxes:
                 continue
-            self.peer_boxes[j].position = p.copy_pos
+            move(self.peer_boxes[j], p.copy_pos)
             opacity = round(0.1 + 0.3 * max(0.0, min(1.0, p.weight)), 2)
             if opacity != self._peer_opacity[j]:
                 self._peer_opacity[j] = opacity
                 self.peer_boxes[j].opacity = opacity
-            self.avatars[j].position = p.hip_pos
+            move(self.avatars[j], p.hip_pos)
             self.trails[j].add(p.hip_pos)
             self._set_arrow(self.coupling_arrows[j], snap.box_pos, p.coupling_force)
         self.box_trail.add(snap.box_pos)
+        points = self.writes.points
         for i, line in self.trail_lines.items():
-            line.points = self.trails[i].segments()
-        self.box_trail_line.points = self.box_trail.segments()
+            trail = self.trails[i]
+            if not trail.settled:
+                points(line, trail.segments())
+        if not self.box_trail.settled:
+            points(self.box_trail_line, self.box_trail.segments())

@@ -22,6 +22,7 @@ import viser
 
 from .access import ViewerAccess
 from .browser_hand import BrowserHand
+from .direct_writes import DirectWrites
 from .gui import ControlPanel
 from .scene import SceneView
 from .seams import LinkStatusSource, ViewerRuntime
@@ -46,12 +47,13 @@ class SiteViewer:
                  session_control: Any = None, links: LinkStatusSource | None = None,
                  update_hz: float = UPDATE_HZ,
                  token: str | None = None, key: str | None = None,
-                 allowed_origins: tuple[str, ...] = ()) -> None:
+                 allowed_origins: tuple[str, ...] = (), direct_writes: bool = True) -> None:
         """``links``: the link table's source (the peer bridge), if the site has peers;
         ``token``: the session token that unlocks a browser tab's controls (so does
         ``key``, default derived from the token: :func:`~cohaptic.viewer.access.viewer_key`);
         ``allowed_origins``: web origins besides the viewer's own page whose websockets
-        are served (e.g. a reverse proxy's)."""
+        are served (e.g. a reverse proxy's); ``direct_writes``: False sends the per-frame
+        updates through viser's public setters (the benchmark's "before")."""
         if not 1.0 <= update_hz <= 240.0:
             raise ValueError(f"update_hz must be in [1, 240], got {update_hz!r}")
         self.runtime = runtime
@@ -72,10 +74,13 @@ class SiteViewer:
         self.errors = 0
         self.last_error = ""
         self._session_fp = ""
+        self.writes = DirectWrites(direct=direct_writes)
+        self.plot_pushes = 0
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> None:
-        """Bind the port, build the scene and GUI, start the update thread."""
+    def start(self, *, thread: bool = True) -> None:
+        """Bind the port, build the scene and GUI, start the update thread (``thread=False``:
+        no thread; the caller draws with :meth:`frame`, as the benchmark and tests do)."""
         if self.server is not None:
             return
         rt = self.runtime
@@ -91,7 +96,7 @@ class SiteViewer:
         server.scene.set_up_direction("+z")
         server.scene.configure_default_lights(enabled=True, cast_shadow=False)
         self.access.guard_origins(server)
-        self.scene = SceneView(server.scene, session, rt.site_id)
+        self.scene = SceneView(server.scene, session, rt.site_id, writes=self.writes)
         snap = rt.latest_snapshot()
         start = snap.hip_pos if snap is not None else session.box.initial_position_m
         access = self.access
@@ -103,7 +108,7 @@ class SiteViewer:
         self.panel = panel = ControlPanel(server, rt, changes, status=self._link_status,
                                           on_show_predicted=self.scene.set_show_predicted,
                                           on_release_hand=self.hand.release, access=access,
-                                          on_unlock=self.hand.attach)
+                                          on_unlock=self.hand.attach, writes=self.writes)
         hand = self.hand
         server.on_client_connect(panel.add_client)
 
@@ -114,6 +119,8 @@ class SiteViewer:
         server.on_client_disconnect(gone)
         self._session_fp = session.fingerprint()
         self._stop.clear()
+        if not thread:
+            return
         self._thread = threading.Thread(target=self._run, name=f"viewer-site{rt.site_id}",
                                         daemon=True)
         self._thread.start()
@@ -152,9 +159,13 @@ class SiteViewer:
         if len(recent) >= 2:
             rate = (len(recent) - 1) / (recent[-1] - recent[0]) if recent[-1] > recent[0] else 0.0
         clients = len(self.server.get_clients()) if self.server is not None else 0
+        w = self.writes
         return {"update_hz": rate, "target_hz": self.update_hz, "updates": self.updates,
                 "clients": clients, "errors": self.errors, "last_error": self.last_error,
-                "port": self.port, "access": self.access.stats()}
+                "port": self.port, "access": self.access.stats(),
+                "plot_pushes": self.plot_pushes,
+                "writes": {"direct": w.direct, "positions_sent": w.sent,
+                           "positions_held": w.held}}
 
     # ------------------------------------------------------------------ the thread
     def _run(self) -> None:
@@ -165,10 +176,10 @@ class SiteViewer:
         while not self._stop.is_set():
             now = time.monotonic()
             try:
-                last_tick = self._frame(last_tick)
+                last_tick = self.frame(last_tick)
                 if now >= next_plot:
                     next_plot = now + 1.0 / PLOT_HZ
-                    self.panel.refresh_plots()
+                    self.push_plots()
                 if now >= next_links:
                     next_links = now + 1.0 / LINKS_HZ
                     self.panel.refresh_links()
@@ -183,7 +194,19 @@ class SiteViewer:
                 delay = 0.0
             self._stop.wait(max(0.0, delay))
 
-    def _frame(self, last_tick: int) -> int:
+    def push_plots(self) -> bool:
+        """Push the plot window, only while some browser is connected to see it (viser
+        does not tell which folders a page has open); one that connects later gets the
+        next push, 1 / ``PLOT_HZ`` later. True if pushed."""
+        if not self.server.get_clients():
+            return False
+        self.panel.refresh_plots()
+        self.plot_pushes += 1
+        return True
+
+    def frame(self, last_tick: int) -> int:
+        """Draw the newest snapshot if it is newer than ``last_tick`` (and a browser is
+        connected; the plot window records it either way). Returns its tick."""
         snap = self.runtime.latest_snapshot()
         if snap is None or snap.tick == last_tick:
             return last_tick
