@@ -14,6 +14,13 @@ bridge waits for), and the viewer's achieved scene update rate is read from its 
 aims at 50 updates/s and must reach at least 30 with clients connected.
 
     .venv/bin/python -m bench.bench_viewer [--seconds 8] [--realtime]
+    .venv/bin/python -m bench.bench_viewer --frame-cost [--frames 2000]
+
+``--frame-cost`` measures instead, in this process, the CPU time of the viewer's thread
+for one frame in which every node moves and for one push of the plots, through viser's
+public setters ("before") and with the direct writes (``cohaptic.viewer.direct_writes``,
+"after"), and prints the ratio (one raw client connected, so frames are drawn; the CPU of
+viser's event-loop thread that sends them is not in these numbers).
 
 On a shared 2-core machine the absolute lateness mostly reflects the other load; what
 matters is the difference between conditions.
@@ -28,7 +35,9 @@ import statistics
 import time
 from typing import Any
 
-from bench.common import write_report
+from bench.common import percentiles, write_report
+
+MAX_FRAMES = 1_000_000
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -136,12 +145,104 @@ async def _run(seconds: float, realtime: bool) -> dict[str, Any]:
     return results
 
 
+def frame_count(text: str) -> int:
+    """``--frames``: an integer 1 .. 1e6 (argparse turns the ValueError into a usage error)."""
+    try:
+        n = int(text, 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 1 <= n <= MAX_FRAMES:
+        raise argparse.ArgumentTypeError(f"must be 1 .. {MAX_FRAMES}, got {n}")
+    return n
+
+
+def _wait_for(predicate: Any, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise RuntimeError(what)
+        time.sleep(0.02)
+
+
+def _cost_us(call: Any, n: int) -> list[float]:
+    """The viewer thread's CPU time (µs) of each of ``n`` calls of ``call(k)``."""
+    out = []
+    clock = time.thread_time_ns
+    for k in range(n):
+        t0 = clock()
+        call(k)
+        out.append((clock() - t0) / 1e3)
+    return out
+
+
+def _frame_cost_of(direct: bool, frames: int) -> dict[str, Any]:
+    """Per-frame and per-plot-push CPU (µs) of a thread-less viewer, one raw client."""
+    from cohaptic.engine import load_session
+    from cohaptic.viewer import SiteViewer
+    from cohaptic.viewer.headless import RawViewerClients
+    from cohaptic.viewer.scripted import ScriptedRuntime, moving_snapshot
+
+    session = load_session("three-user")           # the most nodes: two peers
+    runtime = ScriptedRuntime(session, 1)
+    viewer = SiteViewer(runtime, port=_free_port(), direct_writes=direct)
+    viewer.start(thread=False)
+    try:
+        with RawViewerClients(viewer.port, 1):
+            _wait_for(lambda: viewer.server.get_clients(), 60.0, "the raw client did not connect")
+            warm = min(200, frames)
+            state = {"k": 0}
+
+            def one_frame(_: int) -> None:
+                state["k"] += 1
+                runtime.publish(moving_snapshot(session, 1, state["k"]))
+                viewer.frame(state["k"] - 1)
+
+            _cost_us(one_frame, warm + viewer.panel.history.capacity)   # warm, fill the plots
+            frame_us = _cost_us(one_frame, frames)
+            plot_us = _cost_us(lambda _: viewer.panel.refresh_plots(), max(1, frames // 5))
+        w = viewer.writes
+        return {"direct": w.direct, "frame_us": percentiles(frame_us),
+                "plot_push_us": percentiles(plot_us), "positions_sent": w.sent,
+                "positions_held": w.held}
+    finally:
+        viewer.stop()
+
+
+def frame_cost(frames: int) -> dict[str, Any]:
+    """Public setters (before) against direct writes (after); ratios of the medians."""
+    before = _frame_cost_of(False, frames)
+    after = _frame_cost_of(True, frames)
+    ratio = after["frame_us"]["p50"] / before["frame_us"]["p50"]
+    plot_ratio = after["plot_push_us"]["p50"] / before["plot_push_us"]["p50"]
+    return {"frames": frames, "session": "three-user", "public_setters": before,
+            "direct_writes": after, "frame_cost_ratio": ratio, "plot_push_ratio": plot_ratio}
+
+
+def _print_frame_cost(r: dict[str, Any]) -> None:
+    for key in ("public_setters", "direct_writes"):
+        f, p = r[key]["frame_us"], r[key]["plot_push_us"]
+        print(f"{key:>15}: frame p50 {f['p50']:7.1f} µs p99 {f['p99']:7.1f} µs; "
+              f"plot push p50 {p['p50']:7.1f} µs p99 {p['p99']:7.1f} µs")
+    print(f"direct / public: frame {r['frame_cost_ratio']:.2f}x, plot push "
+          f"{r['plot_push_ratio']:.2f}x")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=8.0, help="measurement time per condition")
     ap.add_argument("--realtime", action="store_true",
                     help="run the loop under SCHED_FIFO (as cohaptic site --realtime)")
+    ap.add_argument("--frame-cost", action="store_true",
+                    help="measure the CPU of one frame (every node moving) and one plot push, "
+                         "public setters against direct writes, in this process")
+    ap.add_argument("--frames", type=frame_count, default=2000,
+                    help=f"frames measured by --frame-cost (1 .. {MAX_FRAMES})")
     args = ap.parse_args(argv)
+    if args.frame_cost:
+        r = frame_cost(args.frames)
+        _print_frame_cost(r)
+        write_report("viewer-frame-cost", r)
+        return 0
     results = asyncio.run(_run(args.seconds, args.realtime))
     for key in ("no_viewer", "viewer_0_clients", "viewer_1_raw_client", "viewer_5_raw_clients",
                 "viewer_1_chromium", "viewer_process_1_raw_client",
