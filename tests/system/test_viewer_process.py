@@ -27,6 +27,8 @@ from viewer_wire import WireViewerClient
 
 pytestmark = pytest.mark.timeout(240)
 
+HIP_SETTLED_M = 2e-5     # two reads of a HIP at rest differ by less (the viewer's dead-band: 1e-5)
+
 
 def _maps(pid: int, fragment: str) -> bool:
     """Whether ``fragment`` is in a path the process has mapped (its loaded C code)."""
@@ -79,25 +81,42 @@ def test_the_viewer_is_a_process_of_its_own_that_draws_the_loops_snapshot(tmp_pa
                     break
             assert at_target(), "the browser hand did not move the loop's HIP"
             assert site.get("/api/state")["device"]["browser_hand"] is True
-            # and what the viewer draws is the loop's snapshot: the avatar where the HIP is
-            hip = np.asarray(site.get("/api/state")["hip_pos"])
+            # and what the viewer draws is the loop's snapshot: the avatar where the HIP is.
+            # The HIP is still moving (the arm settles, later drag messages), so each poll
+            # re-reads it: settled (the same on two reads) and the last avatar drawn there
+            settled: dict[str, np.ndarray] = {}
 
-            def drawn_at_hip() -> bool:
+            def drawn_at_settled_hip() -> bool:
+                before = np.asarray(site.get("/api/state")["hip_pos"])
                 track = client.track("/avatars/site1")
-                return bool(track) and np.linalg.norm(np.subtract(track[-1][1], hip)) < 2e-4
+                hip_now = np.asarray(site.get("/api/state")["hip_pos"])
+                settled["hip"] = hip_now
+                if not track or np.linalg.norm(hip_now - before) > HIP_SETTLED_M:
+                    return False
+                return bool(np.linalg.norm(np.subtract(track[-1][1], hip_now)) < 2e-4)
 
-            wait_until(drawn_at_hip, 20, f"the avatar drawn is not at the HIP {hip}")
+            wait_until(drawn_at_settled_hip, 60,
+                       f"the avatar drawn is not at the settled HIP (last read {settled})")
+            hip = settled["hip"]
             track = client.track("/avatars/site1")
             start = np.asarray(track[0][1])
             assert np.linalg.norm(start - hip) > 5e-3  # it was drawn moving there ...
             between = [p for _, p in track[1:-1]
                        if 1e-4 < np.linalg.norm(np.subtract(p, hip)) < np.linalg.norm(start - hip)]
             assert len(between) >= 2                 # ... frame by frame, not in one jump
-        v = _viewer(site)
-        loop_ticks = site.get("/api/metrics")["loop"]["ticks"]
-        assert v["errors"] == 0 and v["snapshot_reads"] > 50
-        assert 0 <= loop_ticks - v["last_tick"] < 3000      # frames of the live loop
-        assert v["hand_posts"] >= 1
+        report: dict = {}
+
+        def reads_the_live_loop() -> bool:
+            """The viewer's report (once a second, late on a loaded machine) shows it
+            reading snapshots, recent frames of the live loop."""
+            report.update(_viewer(site))
+            ticks = site.get("/api/metrics")["loop"]["ticks"]
+            last = report.get("last_tick")
+            return (report.get("snapshot_reads", 0) > 50 and last is not None
+                    and 0 <= ticks - last < 3000)
+
+        wait_until(reads_the_live_loop, 60, f"the viewer does not read the live loop: {report}")
+        assert report["errors"] == 0 and report["hand_posts"] >= 1
 
 
 def test_a_scheme_chosen_in_the_viewer_process_reaches_the_loop(tmp_path):
