@@ -27,6 +27,7 @@ from .shm import STAT_NAMES, SeqlockBlock, SnapshotLayout, SnapshotReader, Trace
 
 __all__ = [
     "Channel", "channel_pair", "IpcError", "Message", "MESSAGES", "encode", "decode",
+    "encode_peer_packet_in", "peer_packet_out_fields",
     "PeerPacketIn", "DeviceSample", "SetHorizon", "BrowserHand", "DeviceLink", "SessionChange",
     "RecordStart", "RecordStop", "Quit", "PeerRestarted", "PeerPacketOut", "DeviceForce", "LogLine",
     "DeviceStatus", "SeqlockBlock", "SnapshotLayout", "SnapshotReader", "TraceRing",
@@ -274,6 +275,31 @@ class LogLine(Message):
 class DeviceStatus(Message):
     """A serial device's ``status()`` (sent at 10 Hz)."""
     status: dict
+
+
+# ---------------------------------------------------------------- the per-packet fast paths
+# The two messages of the main process's hot path (250 each per second at a site with two
+# peers) skip the generic codec's per-field loop, field dict and frozen-dataclass
+# construction. They produce and accept exactly the bytes the generic codec does (a tag
+# byte, PeerPacketOut's ``<q`` dest, then the packet); ``tests/unit/test_ipc_messages.py``
+# checks them against it.
+_PEER_IN_TAG = bytes((PeerPacketIn.TAG,))
+_PEER_OUT_TAG = PeerPacketOut.TAG
+_PEER_OUT_DEST = struct.Struct("<q")
+_PEER_OUT_MIN = 1 + _PEER_OUT_DEST.size
+
+
+def encode_peer_packet_in(data: bytes) -> bytes:
+    """``encode(PeerPacketIn(data))``, without building the message."""
+    return _PEER_IN_TAG + data
+
+
+def peer_packet_out_fields(raw: bytes) -> tuple[int, bytes] | None:
+    """``(dest, data)`` of a raw ``PeerPacketOut`` as :func:`decode` would give them;
+    None when ``raw`` is not a well-formed one (then :func:`decode` says what it is)."""
+    if len(raw) < _PEER_OUT_MIN or raw[0] != _PEER_OUT_TAG:
+        return None
+    return _PEER_OUT_DEST.unpack_from(raw, 1)[0], raw[_PEER_OUT_MIN:]
 
 
 # ---------------------------------------------------------------- the socket channel

@@ -303,7 +303,9 @@ class SiteRuntime:
         if len(data) != PACKET_SIZE:
             self.rejected["peer:size"] += 1
             return
-        self._send(ipc.PeerPacketIn(data), "peer")
+        ch = self._channel                 # _send(ipc.PeerPacketIn(data)), without the message
+        if ch is None or not ch.send(ipc.encode_peer_packet_in(data)):
+            self.rejected["peer:ipc_full"] += 1
 
     def reset_peer_order(self, peer_id: int) -> None:
         """The bridge met a new instance of ``peer_id``: the loop takes its next packet
@@ -369,6 +371,14 @@ class SiteRuntime:
                     if self._process is not None:
                         log.warning("site %d: the loop process closed its channel", self.site_id)
                 return
+            out = ipc.peer_packet_out_fields(msg)    # most messages: no generic decode
+            if out is not None:
+                if self._outgoing is not None:
+                    try:
+                        self._outgoing(out[0], out[1])
+                    except Exception:      # a bridge bug must not stop the reader
+                        log.exception("site %d: outgoing handler failed", self.site_id)
+                continue
             try:
                 m = ipc.decode(msg)
             except ipc.IpcError:

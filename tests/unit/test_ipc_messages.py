@@ -109,3 +109,33 @@ def test_a_snapshot_read_waits_out_a_writer_preempted_mid_write():
         assert data is not None and struct.unpack("<d", data)[0] == 2.0
     finally:
         block.close()
+
+
+# ---- the per-packet fast paths give exactly what the generic codec gives
+def test_encode_peer_packet_in_is_the_generic_encoding():
+    import random
+    rng = random.Random(7)
+    for n in (0, 1, 180, 212, 4000):
+        data = bytes(rng.randrange(256) for _ in range(n))
+        assert ipc.encode_peer_packet_in(data) == ipc.encode(ipc.PeerPacketIn(data))
+
+
+def test_peer_packet_out_fields_agree_with_decode_on_every_message():
+    import random
+    rng = random.Random(11)
+    raws = [ipc.encode(m) for m in EXAMPLES]
+    raws += [ipc.encode(ipc.PeerPacketOut(rng.randrange(-2**63, 2**63),
+                                          bytes(rng.randrange(256) for _ in range(n))))
+             for n in (0, 1, 212, 300)]
+    raws += [b"", b"O", bytes((ipc.PeerPacketOut.TAG,)) + b"\x01" * 7]   # short: not one
+    raws += [bytes(rng.randrange(256) for _ in range(rng.randrange(0, 40))) for _ in range(500)]
+    for raw in raws:
+        fast = ipc.peer_packet_out_fields(raw)
+        try:
+            msg = ipc.decode(raw)
+        except ipc.IpcError:
+            msg = None
+        if isinstance(msg, ipc.PeerPacketOut):
+            assert fast == (msg.dest, msg.data), raw
+        else:
+            assert fast is None, raw
