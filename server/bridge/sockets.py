@@ -80,25 +80,29 @@ class ServerSocket:
 class ClientSocket:
     """A ``websockets`` client connection (the dialing side)."""
 
+    __slots__ = ("ws", "_connection_closed")
+
     def __init__(self, ws: Any) -> None:
+        from websockets.exceptions import ConnectionClosed
+
         self.ws = ws
+        # imported once per connection, not per frame: a ``from … import`` in send/recv
+        # went through the import machinery (and websockets' lazy module __getattr__)
+        # twice per frame
+        self._connection_closed = ConnectionClosed
 
     async def send(self, data: bytes | str) -> None:
         """Send one frame; :class:`Closed` once the connection is closed."""
-        from websockets.exceptions import ConnectionClosed
-
         try:
             await self.ws.send(data)
-        except ConnectionClosed as exc:
+        except self._connection_closed as exc:
             raise Closed(str(exc), _close_code(exc)) from None
 
     async def recv(self) -> bytes | str:
         """The next frame; :class:`Closed` once the connection is closed."""
-        from websockets.exceptions import ConnectionClosed
-
         try:
             return await self.ws.recv()
-        except ConnectionClosed as exc:
+        except self._connection_closed as exc:
             raise Closed(str(exc), _close_code(exc)) from None
 
     async def close(self, code: int, reason: str) -> None:
