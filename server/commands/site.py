@@ -186,7 +186,6 @@ def run(args: argparse.Namespace) -> int:
     """Run ``cohaptic site`` with the parsed ``args``; the exit status."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # kill -USR1 <pid>: dump stacks
-    _raise_main_priority()
     import uvicorn
 
     from ..engine import load_session
@@ -253,6 +252,7 @@ def run(args: argparse.Namespace) -> int:
                             access_log=False,      # off at log level warning, still paid per request
                             **uvicorn_limits(runtime.rejected))
     server = _server_class(realtime_bridge=args.realtime_bridge)(config)
+    _raise_main_priority()           # after the imports: a starting site does not outrank running ones
     if args.realtime_bridge:         # from the start of serving; the processes spawned while
         _request_main_fifo(reset_on_fork=True)    # it starts up do not inherit it
     server.run()
@@ -261,10 +261,11 @@ def run(args: argparse.Namespace) -> int:
 
 def _raise_main_priority() -> None:
     """The main process (bridge, API) one rung below the loop on the priority ladder
-    (:data:`cohaptic.site.timing.MAIN_NICE`), before any thread starts: on Linux nice is
-    per thread and inherited by the threads created after. Its children reset
-    themselves (the loop up to nice −10, the viewer and the analysis worker down to 0 and
-    +5). Refused without CAP_SYS_NICE: said once, and the site runs at its nice."""
+    (:data:`cohaptic.site.timing.MAIN_NICE`), once its imports are done (seconds of CPU
+    that, at −5, made the event loops of the sites already running wait up to 29 ms)
+    and before it serves. Its children reset themselves (the loop up to nice −10, the
+    viewer and the analysis worker down to +5 and 0). Refused without CAP_SYS_NICE: said
+    once, and the site runs at its nice."""
     from ..site.timing import MAIN_NICE, set_nice
 
     if not set_nice(MAIN_NICE):

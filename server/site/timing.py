@@ -31,7 +31,7 @@ import numpy as np
 __all__ = ["Deadlines", "LatenessStats", "RESYNC_S", "DEFAULT_SPIN_S", "WINDOW_TICKS", "LATE_S",
            "PHASE_SLOTS", "LOOP_NICE", "MAIN_NICE", "LOOP_SLICE_S", "loop_phase_s",
            "set_parent_death_signal", "set_timer_slack_ns", "request_fifo", "normal_scheduling",
-           "set_nice", "set_fair_slice", "prioritise_loop"]
+           "set_nice", "set_thread_nice", "set_fair_slice", "prioritise_loop"]
 
 RESYNC_S = 1.0              # further behind than this: re-base the deadlines
 DEFAULT_SPIN_S = 0.0         # no busy-wait before a deadline (COHAPTIC_LOOP_SPIN_US sets one)
@@ -255,6 +255,17 @@ def set_nice(nice: int) -> bool:
     except OSError:
         return False
     return os.getpriority(os.PRIO_PROCESS, 0) == nice
+
+
+def set_thread_nice(tid: int, nice: int) -> bool:
+    """Another thread's nice value, such as a just-spawned child's main thread (its pid):
+    a parent lowers a child at once, before the child's imports run at the parent's
+    rung. False when refused or gone."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except OSError:
+        return False
+    return True
 
 
 _SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}

@@ -23,6 +23,7 @@ from typing import Any
 
 from ..engine.errors import CohapticError, SessionError
 from ..engine.session import Session
+from ..site.timing import set_thread_nice
 from .remote import MAX_WIRE_BYTES, decode, encode
 from .seams import HostRuntime, LinkStatusSource
 
@@ -117,6 +118,7 @@ class ViewerProcess:
                                     name=f"cohaptic-viewer-{self.runtime.site_id}", daemon=True)
         self._ready = loop.create_future()
         self._process.start()
+        set_thread_nice(self._process.pid, VIEWER_NICE)   # before its imports, not after
         theirs.close()
         loop.add_reader(mine.fileno(), self._on_readable)
         deadline = time.monotonic() + START_TIMEOUT_S
