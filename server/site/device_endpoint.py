@@ -14,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import time
 
 from fastapi import WebSocket, WebSocketDisconnect
@@ -33,7 +32,8 @@ from ..devices.ws_protocol import (
 from ..engine import defaults as D
 from .tokens import token_matches
 
-__all__ = ["device_websocket", "HELLO_TIMEOUT_S", "MAX_CONSECUTIVE_BAD", "MAX_BAD_FRAMES"]
+__all__ = ["device_websocket", "HELLO_TIMEOUT_S", "MAX_CONSECUTIVE_BAD", "MAX_BAD_FRAMES",
+           "TokenBucket", "POST_BURST"]
 
 log = logging.getLogger("cohaptic.site")
 
@@ -45,6 +45,37 @@ CLOSE_MESSAGE_TOO_BIG = 1009
 YIELD_EVERY_FRAMES = 16       # a flooding client gives the event loop back this often
 PARSE_BUDGET_HZ = 2000.0      # frames parsed on arrival per client and second ...
 PARSE_BURST = 200             # ... with this burst; beyond, parsed only when posted
+POST_BURST = 2                # samples posted to the loop: one per control period on
+                              # average, two back to back after a late one
+
+
+class TokenBucket:
+    """``rate_hz`` grants a second on average, at most ``burst`` at once: the budget of
+    the frames parsed on arrival and of the samples posted to the loop. Pure (the
+    caller passes the time), so its bounds can be checked against a closed form."""
+
+    __slots__ = ("rate_hz", "burst", "tokens", "t_s")
+
+    def __init__(self, rate_hz: float, burst: float, now_s: float) -> None:
+        self.rate_hz, self.burst = rate_hz, burst
+        self.tokens, self.t_s = float(burst), now_s
+
+    def _refill(self, now_s: float) -> None:
+        self.tokens = min(self.burst, self.tokens + max(0.0, now_s - self.t_s) * self.rate_hz)
+        self.t_s = max(self.t_s, now_s)
+
+    def take(self, now_s: float) -> bool:
+        """One grant now, if there is one."""
+        self._refill(now_s)
+        if self.tokens >= 1.0 - 1e-9:         # a timer set by wait_s may fire a hair early
+            self.tokens = max(0.0, self.tokens - 1.0)
+            return True
+        return False
+
+    def wait_s(self, now_s: float) -> float:
+        """How long until :meth:`take` would grant (0: now)."""
+        self._refill(now_s)
+        return max(0.0, (1.0 - self.tokens) / self.rate_hz)
 
 
 class _ForceOut:
@@ -137,20 +168,23 @@ async def device_websocket(websocket: WebSocket) -> None:
 
 
 class _Intake:
-    """Newest sample wins: at most one is checked and posted to the loop per control
-    period, the rest counted as coalesced. Frames are parsed on arrival (a bad one is
-    counted by its reason) up to :data:`PARSE_BUDGET_HZ` per client; beyond that budget a
-    frame is kept raw and parsed only if it is the one posted, so a flood costs no more."""
+    """Newest sample wins: one is checked and posted to the loop per control period on
+    average (:data:`POST_BURST` back to back, so a sample that follows a late one close
+    behind is not held for a period: held, it missed its tick and the device's force
+    came a millisecond late), the rest counted as coalesced. Frames are parsed on arrival
+    (a bad one is counted by its reason) up to :data:`PARSE_BUDGET_HZ` per client;
+    beyond that budget a frame is kept raw and parsed only if it is the one posted, so a
+    flood costs no more."""
 
     def __init__(self, rt, gate: SampleGate) -> None:
         self.rt, self.gate = rt, gate
-        self.period_s = rt.session.control_period_s
+        now = time.monotonic()
+        self.posts = TokenBucket(1.0 / rt.session.control_period_s, POST_BURST, now)
+        self.parses = TokenBucket(PARSE_BUDGET_HZ, PARSE_BURST, now)
         self.pending: Sample | str | bytes | None = None
-        self.last_post_s = -math.inf
         self.timer: asyncio.TimerHandle | None = None
         self.bad_in_row = self.bad_total = 0
         self.close_reason: str | None = None
-        self._tokens, self._tokens_s = float(PARSE_BURST), time.monotonic()
 
     def _parse(self, frame: str | bytes) -> Sample | None:
         try:
@@ -164,21 +198,20 @@ class _Intake:
 
     def offer(self, frame: str | bytes) -> None:
         now = time.monotonic()
-        self._tokens = min(float(PARSE_BURST), self._tokens + (now - self._tokens_s) * PARSE_BUDGET_HZ)
-        self._tokens_s = now
         item: Sample | str | bytes | None = frame
-        if self._tokens >= 1.0:
-            self._tokens -= 1.0
+        if self.parses.take(now):
             item = self._parse(frame)
             if item is None:
                 return
         if self.pending is not None:
             self.rt.rejected["device:coalesced"] += 1
         self.pending = item
-        wait = self.last_post_s + self.period_s - now
+        if self.timer is not None:            # a post is due already: it takes this one
+            return
+        wait = self.posts.wait_s(now)
         if wait <= 0.0:
             self.flush()
-        elif self.timer is None:
+        else:
             self.timer = asyncio.get_running_loop().call_later(wait, self.flush)
 
     def flush(self) -> None:
@@ -187,7 +220,7 @@ class _Intake:
         if item is None or self.close_reason is not None:
             return
         now = time.monotonic()
-        self.last_post_s = now
+        self.posts.take(now)
         msg = item if isinstance(item, Sample) else self._parse(item)
         if msg is None:
             return

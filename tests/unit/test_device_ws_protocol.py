@@ -72,3 +72,43 @@ def test_encoders_refuse_nan_at_the_sender():
     with pytest.raises(W.DeviceMessageError) as info:
         W.encode_force(seq=0, t_s=0.0, force_n=(float("nan"), 0, 0))
     assert info.value.reason == "non_finite"
+
+
+# ---------------------------------------------------------------- the intake's budgets
+def _grants(bucket, times):
+    return [t for t in times if bucket.take(t)]
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_token_bucket_never_grants_more_than_rate_times_window_plus_burst(seed):
+    """Over any window of length T: at most rate·T + burst grants (the loop's bound),
+    for requests at random times, bursts and floods."""
+    import random
+
+    from cohaptic.site.device_endpoint import TokenBucket
+
+    rng = random.Random(seed)
+    t, times = 0.0, []
+    for _ in range(5000):
+        t += rng.choice([0.0, 1e-5, 2e-4, 1e-3, 3e-3]) * rng.random()
+        times.append(t)
+    rate, burst = 1000.0, 2
+    got = _grants(TokenBucket(rate, burst, 0.0), times)
+    for i, a in enumerate(got):
+        for b in got[i:i + 50]:
+            n = sum(1 for x in got[i:i + 50] if a <= x <= b)
+            assert n <= rate * (b - a) + burst + 1e-6, (a, b, n)
+
+
+def test_token_bucket_takes_a_sample_that_follows_a_late_one_at_once():
+    """A 1 kHz device whose second sample is 0.3 ms late: the third, 0.7 ms after it, is
+    granted at once (held for the rest of a period it would miss its tick and the force
+    would come a millisecond late); a fourth 0.1 ms later waits for its token: (1 - 0.8)
+    tokens at 1000 a second, 0.2 ms."""
+    from cohaptic.site.device_endpoint import TokenBucket
+
+    b = TokenBucket(1000.0, 2, 0.0)
+    assert b.take(0.0) and b.take(0.0013) and b.take(0.0020)
+    assert not b.take(0.0021)
+    assert b.wait_s(0.0021) == pytest.approx(2e-4)
+    assert not b.take(0.0022) and b.take(0.0021 + 2e-4)
