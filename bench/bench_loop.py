@@ -3,7 +3,10 @@
 Per configuration (without / with ``--realtime``, and with ``--realtime
 --realtime-bridge``, the main process too): a site with ``--device ws``, a
 websocket device client streaming samples at 1 kHz, and a client doing
-``--api-rps`` GETs of ``/api/state`` per second. Reported:
+``--api-rps`` GETs of ``/api/state`` and ``/api/metrics`` per second, in a process of its
+own (sharing the device client's event loop, the HTTP client's own parsing, about a
+millisecond per request, showed up as device-to-force latency the site did not add).
+Reported:
 
 * loop lateness p50/p99/p99.9/max and the share of ticks > 1 ms late, since the end of
   the first second (the loop's own histogram, 10 µs bins), and the loop's tick rate;
@@ -25,6 +28,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import multiprocessing
 import os
 import socket
 import subprocess
@@ -133,6 +137,12 @@ async def _api_load(port: int, rps: float, seconds: float) -> dict[str, Any]:
             "latency_ms": {k: v * 1e3 if k != "n" else v for k, v in percentiles(times).items()}}
 
 
+def _api_load_process(port: int, rps: float, seconds: float, ready: Any, out: Any) -> None:
+    """:func:`_api_load` in a process of its own (spawned): ready once imported."""
+    ready.set()
+    out.put(asyncio.run(_api_load(port, rps, seconds)))
+
+
 @contextlib.contextmanager
 def _client_fifo(on: bool) -> Any:
     """With ``--realtime-bridge``, the device client (this process) under SCHED_FIFO 10
@@ -167,15 +177,20 @@ def run_config(session: str, realtime: bool | str, seconds: float, api_rps: floa
             tick0, w0 = m0["loop"]["ticks"], time.monotonic()
             tick0 = httpx.get(f"http://127.0.0.1:{port}/api/state").json()["tick"]
 
-            async def both() -> tuple[list[float], dict[str, Any]]:
-                return await asyncio.gather(_device(port, seconds), _api_load(port, api_rps, seconds))
-
             w0 = time.monotonic()
             bare = BareLoop(seconds, realtime=bool(realtime),
                             spin_s=spin_us * 1e-6 if spin_us is not None else None).start()
             if loaded:
+                ctx = multiprocessing.get_context("spawn")
+                ready, out = ctx.Event(), ctx.Queue()
+                loader = ctx.Process(target=_api_load_process,
+                                     args=(port, api_rps, seconds, ready, out))
+                loader.start()
+                ready.wait(60.0)
                 with _client_fifo(realtime == "bridge"):
-                    lat, api = asyncio.run(both())
+                    lat = asyncio.run(_device(port, seconds))
+                api = out.get(timeout=60.0)
+                loader.join(10.0)
             else:
                 time.sleep(seconds)
                 lat, api = [], {"requests": 0}
