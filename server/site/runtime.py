@@ -178,19 +178,17 @@ class SiteRuntime:
         """The loop's newest (snapshot, statistics), read once from the block (None
         before the first). Never blocks. A document built from several of the methods
         below reads it once and passes it to each, rather than once per field."""
-        if self._block is not None:
-            data = self._block.read()
-            if data is not None:
-                self._last = self.layout.decode(data)
-        return self._last
+        return self._keep(self._block.read() if self._block is not None else None)
 
     async def read_published(self) -> Published | None:
         """:meth:`published` for the event loop: while the loop is mid-write it gives the
         event loop back (:meth:`SeqlockBlock.read_async`) instead of spinning on it."""
-        if self._block is not None:
-            data = await self._block.read_async()
-            if data is not None:
-                self._last = self.layout.decode(data)
+        return self._keep(await self._block.read_async() if self._block is not None else None)
+
+    def _keep(self, data: bytes | None) -> Published | None:
+        """Decode a fresh read of the block and keep it; the last one kept if none."""
+        if data is not None:
+            self._last = self.layout.decode(data)
         return self._last
 
     @property
