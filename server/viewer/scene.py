@@ -55,10 +55,10 @@ class Trail:
             raise ValueError(f"a trail needs >= 2 samples, got {samples!r}")
         self._pts = np.tile(np.asarray(start, dtype=np.float32), (samples, 1))
         self._next = 0
-        # per ring offset, the (samples − 1, 2) indices of each segment's two ends, so a
-        # frame's segments are one fancy-indexing copy (np.roll + np.stack were 3 copies)
-        seg = np.arange(samples - 1)[:, None] + np.arange(2)[None, :]
-        self._segment_index = [(seg + k) % samples for k in range(samples)]
+        # the (samples − 1, 2) ring indices of each segment's two ends from the oldest
+        # sample, so a frame's segments are one fancy-indexing copy (np.roll + np.stack
+        # were three copies)
+        self._segment_ends = np.arange(samples - 1)[:, None] + np.arange(2)[None, :]
         self._anchor = tuple(float(c) for c in start)
         self._still = samples            # samples in a row within the dead-band of the anchor
 
@@ -84,7 +84,7 @@ class Trail:
 
     def segments(self) -> np.ndarray:
         """Shape (samples − 1, 2, 3) for ``add_line_segments``: a new array each call."""
-        return self._pts[self._segment_index[self._next]]
+        return self._pts[(self._segment_ends + self._next) % len(self._pts)]
 
 
 class SceneView:
