@@ -16,7 +16,6 @@ measure delays against; only beyond :data:`RESYNC_S` behind does it re-base.
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import math
 import os
@@ -248,21 +247,19 @@ def set_nice(nice: int) -> bool:
         tids = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:
         tids = [0]
-    try:
-        for tid in tids:
-            with contextlib.suppress(ProcessLookupError):      # a thread that just ended
-                os.setpriority(os.PRIO_PROCESS, tid, nice)
-    except OSError:
+    if not all(set_thread_nice(tid, nice) for tid in tids):
         return False
     return os.getpriority(os.PRIO_PROCESS, 0) == nice
 
 
 def set_thread_nice(tid: int, nice: int) -> bool:
-    """Another thread's nice value, such as a just-spawned child's main thread (its pid):
-    a parent lowers a child at once, before the child's imports run at the parent's
-    rung. False when refused or gone."""
+    """One thread's nice value, such as a just-spawned child's main thread (its pid): a
+    parent lowers a child at once, before the child's imports run at the parent's rung.
+    False when refused; a thread already gone counts as done."""
     try:
         os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except ProcessLookupError:
+        return True
     except OSError:
         return False
     return True
