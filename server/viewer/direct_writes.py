@@ -157,12 +157,9 @@ class DirectWrites:
     def points(self, handle: Any, points: np.ndarray) -> None:
         """Replace a line-segment or arrow node's points (float32, shape (N, 2, 3));
         ``points`` becomes the queued message's own: the caller must not reuse it."""
-        if self.problem is not None:
-            handle.points = points
+        impl = self._direct_target(handle, "points", points)
+        if impl is None:
             return
-        impl = handle._impl
-        if impl.removed:
-            raise RuntimeError(f"Cannot assign to 'points' on a removed {type(handle).__name__}.")
         current = impl.props.points
         if current.shape == points.shape:
             current[...] = points           # the handle's state, never the queued array
@@ -173,11 +170,19 @@ class DirectWrites:
     def plot_data(self, handle: Any, data: tuple[np.ndarray, ...]) -> None:
         """Replace a uPlot element's data (1-D float64 arrays, fresh: they become the
         queued message's own)."""
-        if self.problem is not None:
-            handle.data = data
+        impl = self._direct_target(handle, "data", data)
+        if impl is None:
             return
-        impl = handle._impl
-        if impl.removed:
-            raise RuntimeError(f"Cannot assign to 'data' on a removed {type(handle).__name__}.")
         impl.props.data = data
         impl.gui_api._websock_interface.queue_message(self._gui_update(impl.uuid, {"data": data}))
+
+    def _direct_target(self, handle: Any, attr: str, value: Any) -> Any:
+        """The handle's internal state to write ``value`` into directly, or None when the
+        public setter took it (the fallback). A removed handle raises, as the setter does."""
+        if self.problem is not None:
+            setattr(handle, attr, value)
+            return None
+        impl = handle._impl
+        if impl.removed:
+            raise RuntimeError(f"Cannot assign to {attr!r} on a removed {type(handle).__name__}.")
+        return impl
