@@ -3,12 +3,12 @@
 On a shared machine a loop's lateness is mostly what the other tasks do to it, so the
 honest figure for the site loop is its lateness *relative to* a loop that does nothing
 but wait for its deadlines the same way, measured in the same run under the same load.
-This runs the loop's own scheduler (:class:`cohaptic.site.timing.Deadlines`: the same
+This runs the loop's own scheduler (:class:`cohaptic.site.loop.clock.Deadlines`: the same
 deadlines in a phase slot of its own, adaptive spin and resync; the same
-:class:`~cohaptic.site.timing.LatenessStats`; the loop process's set-up,
-:func:`~cohaptic.site.timing.prioritise_loop`: timer slack, nice and slice, SCHED_FIFO
+:class:`~cohaptic.site.loop.clock.LatenessStats`; the loop process's set-up,
+:func:`~cohaptic.site.scheduling.prioritise_loop`: timer slack, nice and slice, SCHED_FIFO
 when asked, gc frozen) exactly as
-:meth:`cohaptic.site.loop.HapticLoop.run` does, with the drain, the tick and the snapshot
+:meth:`cohaptic.site.loop.haptic_loop.HapticLoop.run` does, with the drain, the tick and the snapshot
 publish left out. :class:`BareEventLoop` is
 the same for the sites' event loops: the site's lag probe on an asyncio loop with nothing
 else to do, the reference for the main processes' event-loop lag.
@@ -24,21 +24,22 @@ from typing import Any
 
 __all__ = ["BareLoop", "BareEventLoop", "bare_summary", "BARE_SLOT"]
 
-BARE_SLOT = 4          # the phase slot after the three sites' (cohaptic.site.timing.loop_phase_s)
+BARE_SLOT = 4          # the phase slot after the three sites' (cohaptic.site.loop.clock.loop_phase_s)
 
 
 def _bare_main(seconds: float, dt: float, spin_s: float, realtime: bool, out: Any) -> None:
     """The loop process's set-up and :meth:`HapticLoop.run`'s schedule, with no work."""
-    from cohaptic.site import timing
+    from cohaptic.site import scheduling
+    from cohaptic.site.loop import clock as loop_clock
 
-    timing.set_parent_death_signal()
-    granted = timing.prioritise_loop(realtime, lambda text: None)
+    scheduling.set_parent_death_signal()
+    granted = scheduling.prioritise_loop(realtime, lambda text: None)
     gc.collect()
     gc.freeze()
     gc.disable()
     clock = time.perf_counter
-    deadlines = timing.Deadlines(dt, spin_s, clock, phase_s=timing.loop_phase_s(BARE_SLOT, dt))
-    stats = timing.LatenessStats()
+    deadlines = loop_clock.Deadlines(dt, spin_s, clock, phase_s=loop_clock.loop_phase_s(BARE_SLOT, dt))
+    stats = loop_clock.LatenessStats()
     stats.window_started = deadlines.t0
     windows: list[dict[str, float]] = []
     end = clock() + seconds
@@ -85,7 +86,7 @@ class BareLoop:
 
     def __init__(self, seconds: float, *, dt: float = 0.001, spin_s: float | None = None,
                  realtime: bool = False) -> None:
-        from cohaptic.site.timing import DEFAULT_SPIN_S
+        from cohaptic.site.loop.clock import DEFAULT_SPIN_S
 
         self.seconds = seconds
         self.args = (seconds, dt, DEFAULT_SPIN_S if spin_s is None else spin_s, realtime)
@@ -112,7 +113,7 @@ def _bare_event_loop_main(seconds: float, realtime: bool, out: Any) -> None:
     import asyncio
     import os
 
-    from cohaptic.site.lag_probe import LagProbe
+    from cohaptic.site.api.lag_probe import LagProbe
 
     if realtime:                     # as a --realtime-bridge site's main process
         try:

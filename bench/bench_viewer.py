@@ -49,7 +49,7 @@ async def _sample(runtime: Any, viewer: Any, seconds: float) -> dict[str, Any]:
     """Once a second: the loop's lateness p99 (last 1000 ticks) and the viewer's rate; and
     this process's event-loop lag over the condition (the site's main process: the
     bridge's loop, which an in-process viewer shares the GIL with)."""
-    from cohaptic.site.lag_probe import LagProbe
+    from cohaptic.site.api.lag_probe import LagProbe
 
     p99, p50, rates, clients = [], [], [], []
     end = time.monotonic() + seconds

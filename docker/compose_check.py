@@ -20,7 +20,7 @@ import urllib.request
 from typing import Any, Callable
 
 from cohaptic.engine import load_session
-from cohaptic.site.timing import LOOP_NICE
+from cohaptic.site.scheduling import LOOP_NICE
 
 RTT_REL_TOL, RTT_ABS_TOL_MS = 0.10, 3.0
 MIN_LOOP_HZ = 990.0

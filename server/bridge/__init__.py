@@ -5,7 +5,7 @@ the handshake (``handshake.py``), the wire frame (``frames.py``), the socket ada
 (``sockets.py``), one link's state (``link.py``), link statistics (``link_stats.py``), the
 horizon controller (``horizon.py``), the session flood (``announcements.py``), the status
 tables (``status.py``), the link emulator (``emulation.py``) and what the bridge needs of
-the runtime (``seams.py``).
+the runtime (``protocols.py``).
 """
 
 from .bridge import BridgeConfigError, PeerBridge

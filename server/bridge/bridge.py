@@ -36,7 +36,7 @@ from .horizon import HORIZON_SLEW_S_PER_S, MIN_RTT_SAMPLES, StallHold, next_hori
 from .link import GarbageMeter, Link
 from .link_stats import LinkStats
 from .log_limit import RateLimitedLog
-from .seams import BridgeRuntime
+from .protocols import BridgeRuntime
 from .sockets import CLOSE_MESSAGE_TOO_BIG, ClientSocket, Closed, ServerSocket, Socket
 from .status import metrics_row, peer_row
 
@@ -212,7 +212,7 @@ class PeerBridge:
             except asyncio.CancelledError:
                 raise
             except Exception as exc:   # refused, unreachable, HTTP error, timeout, TLS
-                from ..site.tls import explain_tls_error
+                from ..security.tls import explain_tls_error
 
                 reason = explain_tls_error(exc, over_tls=bool(tls))
                 if reason is not None and reason != link.last_error:   # once per new reason

@@ -33,7 +33,7 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``cohaptic certs`` with the parsed ``args``; the exit status."""
-    from ..site.certificates import make_session_certificates
+    from ..security.certificates import make_session_certificates
 
     if not 1 <= args.sites <= 64:
         raise CohapticError(f"--sites {args.sites}: must be in [1, 64]")

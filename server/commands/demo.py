@@ -240,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
     token_file.write_text(token + "\n")
     certs_dir: Path | None = None
     if args.tls:
-        from ..site.certificates import make_session_certificates
+        from ..security.certificates import make_session_certificates
 
         certs_dir = workdir / "certs"
         make_session_certificates(certs_dir, SITE_IDS)

@@ -21,8 +21,8 @@ import sys
 from typing import TYPE_CHECKING, Any
 
 from ..engine.errors import CohapticError
-from ..site import link_shaping
-from ..site.peer_args import parse_peer_items
+from . import link_shaping
+from .peer_args import parse_peer_items
 
 if TYPE_CHECKING:             # imported lazily at run time: the CLI loads without them
     from ..bridge.bridge import PeerBridge
@@ -131,8 +131,8 @@ def _check_port(host: str, port: int, what: str) -> None:
 
 def _spin_s() -> float:
     """The loop's busy-wait before each deadline: ``COHAPTIC_LOOP_SPIN_US`` (a tuning
-    knob for benchmarks; by default none, :data:`cohaptic.site.timing.DEFAULT_SPIN_S`)."""
-    from ..site.loop import DEFAULT_SPIN_S
+    knob for benchmarks; by default none, :data:`cohaptic.site.loop.clock.DEFAULT_SPIN_S`)."""
+    from ..site.loop.haptic_loop import DEFAULT_SPIN_S
 
     raw = os.environ.get("COHAPTIC_LOOP_SPIN_US")
     if raw is None:
@@ -189,12 +189,12 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from ..engine import load_session
-    from ..site.http_limits import uvicorn_limits
-    from ..site.app import SiteContext, create_app
+    from ..site.api.http_limits import uvicorn_limits
+    from ..site.api.app import SiteContext, create_app
     from ..site.runtime import SiteRuntime
     from ..site.session_control import SessionControl
-    from ..site.tls import TlsFiles, client_context, uvicorn_tls_options
-    from ..site.tokens import load_token
+    from ..security.tls import TlsFiles, client_context, uvicorn_tls_options
+    from ..security.tokens import load_token
 
     session = load_session(args.session)
     if args.site not in session.site_ids:
@@ -221,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
     runtime = SiteRuntime(session, args.site, device=device, realtime=args.realtime,
                           spin_s=_spin_s(), device_config=device_config)
     ctx = SiteContext(runtime=runtime, token=token)
-    ctx.extra["peer_cert_required"] = tls is not None and tls.ca is not None
+    ctx.peer_cert_required = tls is not None and tls.ca is not None
     ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
     ctx.bridge = _make_bridge(runtime, peers, token, args.emulate_links,
                               args.link_profile, ctx.session_control.apply_remote,
@@ -261,12 +261,12 @@ def run(args: argparse.Namespace) -> int:
 
 def _raise_main_priority() -> None:
     """The main process (bridge, API) one rung below the loop on the priority ladder
-    (:data:`cohaptic.site.timing.MAIN_NICE`), once its imports are done (seconds of CPU
+    (:data:`cohaptic.site.scheduling.MAIN_NICE`), once its imports are done (seconds of CPU
     that, at −5, made the event loops of the sites already running wait up to 29 ms)
     and before it serves. Its children reset themselves (the loop up to nice −10, the
     viewer and the analysis worker down to +5 and 0). Refused without CAP_SYS_NICE: said
     once, and the site runs at its nice."""
-    from ..site.timing import MAIN_NICE, set_nice
+    from ..site.scheduling import MAIN_NICE, set_nice
 
     if not set_nice(MAIN_NICE):
         log.info("main process: nice %d refused (needs CAP_SYS_NICE); running at nice %d",
@@ -285,7 +285,7 @@ def _request_main_fifo(*, reset_on_fork: bool) -> bool:
     machine the bridge's frames wait for a core as long as any other task's time slice;
     measured in ``bench.bench_mesh``, that, not the bridge's own work, sets its added
     latency. The loop asks for its own FIFO with ``--realtime``; the viewer and the analysis
-    worker also reset themselves (:func:`cohaptic.site.timing.normal_scheduling`) should
+    worker also reset themselves (:func:`cohaptic.site.scheduling.normal_scheduling`) should
     one be restarted later."""
     policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
     try:

@@ -22,7 +22,7 @@ from .metrics import WORKSPACE_LIMIT_M, RunMetrics, compute_metrics
 from .packet import PeerPacket
 from .scenarios import DEFAULT_DURATION_S, face_contact, make_behaviours
 from .session import Session
-from .site import SiteVE
+from .environment import SiteVE
 from .trace import TraceRecorder
 from .users import ZERO3, Behaviour, HandCommand, SimulatedHand
 

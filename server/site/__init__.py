@@ -5,5 +5,5 @@ commands to it without ever blocking it. See ``docs/site.md``.
 Public surface::
 
     from cohaptic.site.runtime import SiteRuntime
-    from cohaptic.site.app import create_app
+    from cohaptic.site.api.app import create_app
 """

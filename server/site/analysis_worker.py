@@ -23,7 +23,7 @@ from typing import Any
 
 from ..engine.errors import CohapticError, SessionError
 from ..engine.session import Session
-from .timing import normal_scheduling
+from .scheduling import normal_scheduling
 
 __all__ = ["AnalysisWorker", "AnalysisUnavailable"]
 

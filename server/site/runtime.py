@@ -24,11 +24,11 @@ import numpy as np
 from ..engine.errors import CohapticError
 from ..engine.packet import PACKET_SIZE
 from ..engine.session import Session
-from ..engine.site import SiteSnapshot
+from ..engine.environment import SiteSnapshot
 from ..engine.trace import write_csv
 from ..engine.vec import vec3
 from . import ipc
-from .loop import DEFAULT_SPIN_S, LoopConfig, run_loop
+from .loop.haptic_loop import DEFAULT_SPIN_S, LoopConfig, run_loop
 
 __all__ = ["SiteRuntime", "SiteRuntimeError", "Published", "MAX_RECORDING_S", "MAX_HAND_ABS_M"]
 

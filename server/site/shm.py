@@ -20,7 +20,7 @@ from operator import attrgetter
 from typing import Any, Callable, Sequence
 
 from ..engine.session import SCHEMES
-from ..engine.site import PeerSnapshot, SiteSnapshot, SiteVE
+from ..engine.environment import PeerSnapshot, SiteSnapshot, SiteVE
 from ..engine.trace import trace_columns
 from ..engine.vec import Vec3
 

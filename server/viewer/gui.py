@@ -20,13 +20,13 @@ import viser
 import viser.uplot as uplot
 
 from ..engine.session import SCHEMES, Session
-from ..engine.site import SiteSnapshot
+from ..engine.environment import SiteSnapshot
 from .access import ViewerAccess
 from .client_controls import ClientControls
 from .direct_writes import DirectWrites
 from .history import SnapshotHistory
 from .palette import site_css
-from .seams import ViewerRuntime
+from .protocols import ViewerRuntime
 from .session_changes import GAIN_FIELDS, LOCAL_FIELDS, SessionChanges
 from ..engine.vec import Vec3
 

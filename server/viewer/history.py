@@ -15,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..engine.site import SiteSnapshot
+from ..engine.environment import SiteSnapshot
 
 __all__ = ["SnapshotHistory"]
 

@@ -23,9 +23,9 @@ from typing import Any
 
 from ..engine.errors import CohapticError, SessionError
 from ..engine.session import Session
-from ..site.timing import set_thread_nice
+from ..site.scheduling import set_thread_nice
 from .remote import MAX_WIRE_BYTES, decode, encode
-from .seams import HostRuntime, LinkStatusSource
+from .protocols import HostRuntime, LinkStatusSource
 
 __all__ = ["ViewerProcess", "ViewerConfig", "run_viewer", "VIEWER_NICE"]
 
@@ -308,7 +308,7 @@ def run_viewer(config: ViewerConfig, sock: socket.socket) -> None:
     until the site's main process goes, or on SIGTERM."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)          # the site stops us
     _die_with_parent()
-    from ..site.timing import normal_scheduling
+    from ..site.scheduling import normal_scheduling
 
     normal_scheduling(VIEWER_NICE)           # never SCHED_FIFO like the bridge; below it
     from .remote import LinkError, MainLink, RemoteControl, RemoteRuntime

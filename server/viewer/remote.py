@@ -21,7 +21,7 @@ from typing import Any, Sequence
 
 from ..engine.errors import CohapticError, SessionError
 from ..engine.session import Session, parse_session
-from ..engine.site import SiteSnapshot
+from ..engine.environment import SiteSnapshot
 from ..site.shm import SnapshotReader
 
 __all__ = ["MainLink", "LinkError", "RemoteRuntime", "RemoteControl", "MAX_WIRE_BYTES",

@@ -17,7 +17,7 @@ import numpy as np
 import viser
 
 from ..engine.session import Session
-from ..engine.site import SiteSnapshot
+from ..engine.environment import SiteSnapshot
 from .direct_writes import DEADBAND_M, DirectWrites
 from .palette import NEUTRAL_RGB, WALL_RGB, site_rgb
 

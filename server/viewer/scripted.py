@@ -14,7 +14,7 @@ import threading
 from typing import Any, Sequence
 
 from ..engine.session import Session
-from ..engine.site import PeerSnapshot, SiteSnapshot
+from ..engine.environment import PeerSnapshot, SiteSnapshot
 
 __all__ = ["ScriptedRuntime", "moving_snapshot"]
 
@@ -41,7 +41,7 @@ def moving_snapshot(session: Session, site_id: int, k: int) -> SiteSnapshot:
 
 
 class ScriptedRuntime:
-    """A :class:`~cohaptic.viewer.seams.ViewerRuntime` that serves what was published."""
+    """A :class:`~cohaptic.viewer.protocols.ViewerRuntime` that serves what was published."""
 
     def __init__(self, session: Session, site_id: int) -> None:
         self.session = session

@@ -15,7 +15,7 @@ from typing import Any, Mapping
 
 from ..engine.errors import CohapticError
 from ..engine.session import Session
-from .seams import ViewerRuntime
+from .protocols import ViewerRuntime
 
 __all__ = ["SessionChanges", "GAIN_FIELDS", "LOCAL_FIELDS"]
 

@@ -2,7 +2,7 @@
 
 ``SimulatedRuntime`` steps the engine's :class:`~cohaptic.engine.simulator.Simulator`
 (every site, simulated hands, channels with the session's delays) in real time and
-satisfies the viewer's :class:`~cohaptic.viewer.seams.ViewerRuntime`. It lets a researcher
+satisfies the viewer's :class:`~cohaptic.viewer.protocols.ViewerRuntime`. It lets a researcher
 watch what a delay does to a scenario (``python -m cohaptic.viewer``), and the viewer's own
 tests and screenshots run against it. The browser hand steers this site's person
 (:class:`~cohaptic.engine.users.Steerable`), as the site loop does.
@@ -17,7 +17,7 @@ from typing import Any, Sequence
 from ..engine.scenarios import DEFAULT_DURATION_S, SCENARIOS, face_contact, make_behaviours
 from ..engine.session import Session
 from ..engine.simulator import Simulator
-from ..engine.site import SiteSnapshot
+from ..engine.environment import SiteSnapshot
 from ..engine.trace import TraceRecorder, write_csv
 from ..engine.users import Steerable
 

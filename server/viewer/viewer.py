@@ -25,7 +25,7 @@ from .browser_hand import BrowserHand
 from .direct_writes import DirectWrites
 from .gui import ControlPanel
 from .scene import SceneView
-from .seams import LinkStatusSource, ViewerRuntime
+from .protocols import LinkStatusSource, ViewerRuntime
 from .session_changes import SessionChanges
 
 __all__ = ["SiteViewer", "UPDATE_HZ"]

@@ -28,7 +28,7 @@ from cohaptic.bridge.frames import encode_packet_frame
 from cohaptic.bridge.handshake import encode_hello
 from cohaptic.engine import load_session
 from cohaptic.engine.packet import PeerPacket
-from cohaptic.engine.site import SiteVE
+from cohaptic.engine.environment import SiteVE
 
 TOKEN = "loopback-token"
 SESSION = load_session("three-user")

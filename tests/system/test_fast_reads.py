@@ -1,4 +1,4 @@
-"""The fast read path (``cohaptic.site.fast_reads``) answers exactly as FastAPI does.
+"""The fast read path (``cohaptic.site.api.fast_reads``) answers exactly as FastAPI does.
 
 Against two real linked sites on loopback (site 1's bridge has a live link, so the peer
 and metrics documents carry RTT windows): a plain GET of each read path is answered by the
@@ -19,7 +19,7 @@ from typing import Any
 import httpx
 import pytest
 
-from cohaptic.site.fast_reads import READ_DOCUMENTS
+from cohaptic.site.api.fast_reads import READ_DOCUMENTS
 from site_helpers import TOKEN, free_port, site_process, wait_until
 
 SESSION = "two-user-prediction"
@@ -173,7 +173,7 @@ def test_what_the_document_cannot_answer_falls_through_to_fastapi():
     import asyncio
 
     from cohaptic.engine import load_session
-    from cohaptic.site.app import SiteContext, create_app
+    from cohaptic.site.api.app import SiteContext, create_app
     from cohaptic.site.runtime import SiteRuntime
 
     ctx = SiteContext(runtime=SiteRuntime(load_session(SESSION), 1), token=TOKEN)

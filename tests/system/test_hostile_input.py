@@ -22,7 +22,7 @@ import websockets
 from cohaptic.devices.ws_protocol import encode_hello
 from cohaptic.engine import load_session
 from cohaptic.engine.limits import limits_for
-from cohaptic.site.http_limits import HEAD_TIMEOUT_S
+from cohaptic.site.api.http_limits import HEAD_TIMEOUT_S
 from site_helpers import TOKEN, free_port, site_process, start_site, wait_until
 
 pytestmark = pytest.mark.timeout(240)

@@ -6,7 +6,7 @@ use: links come up and measure the emulated round trips (176/80/112 ms, ±(10 % 
 the loops run at 1 kHz; scheme and gains switch live on all sites (and back); bad peers
 are refused; one site is killed (the other two keep serving and stay stable) and
 restarted (it rejoins); finally, in the simulated users' ``hands-off`` phase, every copy
-converges. The sim users' scenarios are phased by the wall clock (``cohaptic.site.sim_user``),
+converges. The sim users' scenarios are phased by the wall clock (``cohaptic.site.loop.sim_user``),
 so the hands-off window is known in advance.
 """
 

@@ -357,7 +357,7 @@ def site_args_of(ran_line: str) -> list[str]:
 def emulated_links(argv: list[str]) -> dict[int, tuple[float, float, float, float]]:
     """What the real site makes of ``argv``: per peer (out delay, back delay, jitter, loss)."""
     from cohaptic.cli import build_parser
-    from cohaptic.site.link_shaping import link_shaping
+    from cohaptic.commands.link_shaping import link_shaping
 
     args = build_parser().parse_args(argv)
     assert args.emulate_links and not args.netem_links

@@ -244,7 +244,7 @@ def test_openapi_docs_and_the_dashboard_are_served(site):
     for p in ("/api/health", "/api/state", "/api/peers", "/api/metrics", "/api/session",
               "/api/session/scheme", "/api/session/gains", "/api/recording/start"):
         assert p in paths, p
-    from cohaptic.site.app import STATIC_DIR
+    from cohaptic.site.api.app import STATIC_DIR
     if (STATIC_DIR / "index.html").is_file():
         r = site.client.get("/")
         assert r.status_code == 200 and "html" in r.headers["content-type"]

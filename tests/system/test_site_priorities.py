@@ -11,7 +11,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from cohaptic.site.timing import LOOP_NICE, MAIN_NICE
+from cohaptic.site.scheduling import LOOP_NICE, MAIN_NICE
 from cohaptic.viewer.process import VIEWER_NICE
 from site_helpers import site_process, wait_until
 

@@ -136,7 +136,7 @@ def test_peer_clients_need_a_session_certificate_and_devices_use_wss(tmp_path):
     import websockets
 
     from cohaptic.devices import ws_protocol as W
-    from cohaptic.site.tls import explain_tls_error
+    from cohaptic.security.tls import explain_tls_error
 
     certs = _certs(tmp_path / "c")
     foreign = _certs(tmp_path / "f")

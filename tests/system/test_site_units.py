@@ -14,16 +14,16 @@ import pytest
 from cohaptic.analysis import is_stable
 from cohaptic.engine import SessionError, load_session
 from cohaptic.engine.scenarios import DEFAULT_DURATION_S, SCENARIOS
-from cohaptic.engine.site import SiteVE
+from cohaptic.engine.environment import SiteVE
 from cohaptic.site import ipc
-from cohaptic.site.loop import RAMP_S, STALE_AFTER_S, HapticLoop, LatenessStats, LoopConfig
+from cohaptic.site.loop.haptic_loop import RAMP_S, STALE_AFTER_S, HapticLoop, LatenessStats, LoopConfig
 from cohaptic.site.session_control import (
     UnstableChange,
     validate_gain_change,
     validate_scheme_change,
 )
-from cohaptic.site.sim_user import SimUser
-from cohaptic.site.tokens import TokenError, bearer_token, load_token, token_matches
+from cohaptic.site.loop.sim_user import SimUser
+from cohaptic.security.tokens import TokenError, bearer_token, load_token, token_matches
 
 
 # ------------------------------------------------------------------ IPC
@@ -430,6 +430,6 @@ def test_recording_from_another_thread_while_the_loop_thread_drains(tmp_path):
 def test_json_out_writes_non_finite_numbers_as_null():
     import json
 
-    from cohaptic.site.json_out import json_response
+    from cohaptic.site.api.json_out import json_response
     r = json_response({"box_pos": [1.0, float("nan"), float("inf")], "peers": [{"w": -float("inf")}]})
     assert json.loads(r.body) == {"box_pos": [1.0, None, None], "peers": [{"w": None}]}

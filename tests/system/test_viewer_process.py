@@ -21,7 +21,7 @@ import numpy as np
 import psutil
 import pytest
 
-from cohaptic.site.lag_probe import LagProbe
+from cohaptic.site.api.lag_probe import LagProbe
 from site_helpers import TOKEN, free_port, pid_alive, site_process, start_site, wait_until
 from viewer_wire import WireViewerClient
 

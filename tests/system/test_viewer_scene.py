@@ -16,7 +16,7 @@ import viser
 
 from cohaptic.analysis import is_stable
 from cohaptic.engine import load_session
-from cohaptic.engine.site import PeerSnapshot, SiteSnapshot
+from cohaptic.engine.environment import PeerSnapshot, SiteSnapshot
 from cohaptic.viewer.gui import camera_pose, links_markdown
 from cohaptic.viewer.history import SnapshotHistory
 from cohaptic.viewer.palette import site_css, site_rgb

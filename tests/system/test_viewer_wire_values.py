@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from cohaptic.engine import load_session
-from cohaptic.engine.site import SiteSnapshot
+from cohaptic.engine.environment import SiteSnapshot
 from cohaptic.viewer import SiteViewer
 from cohaptic.viewer.direct_writes import DEADBAND_M, DirectWrites
 from cohaptic.viewer.scene import TRAIL_SAMPLES, arrow_segment

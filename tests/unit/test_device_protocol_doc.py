@@ -50,7 +50,7 @@ def test_every_rejection_reason_is_documented():
 
 
 def test_every_close_reason_of_the_endpoint_is_documented():
-    src = (ROOT / "server" / "site" / "device_endpoint.py").read_text()
+    src = (ROOT / "server" / "site" / "api" / "device_endpoint.py").read_text()
     reasons = re.findall(r'reason=f?"([^"{]+)', src)
     assert len(reasons) >= 5
     table = DOC[DOC.index("## Closing"):DOC.index("## Rejected frames")]

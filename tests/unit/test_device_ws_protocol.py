@@ -85,7 +85,7 @@ def test_token_bucket_never_grants_more_than_rate_times_window_plus_burst(seed):
     for requests at random times, bursts and floods."""
     import random
 
-    from cohaptic.site.device_endpoint import TokenBucket
+    from cohaptic.site.api.device_endpoint import TokenBucket
 
     rng = random.Random(seed)
     t, times = 0.0, []
@@ -105,7 +105,7 @@ def test_token_bucket_takes_a_sample_that_follows_a_late_one_at_once():
     granted at once (held for the rest of a period it would miss its tick and the force
     would come a millisecond late); a fourth 0.1 ms later waits for its token: (1 - 0.8)
     tokens at 1000 a second, 0.2 ms."""
-    from cohaptic.site.device_endpoint import TokenBucket
+    from cohaptic.site.api.device_endpoint import TokenBucket
 
     b = TokenBucket(1000.0, 2, 0.0)
     assert b.take(0.0) and b.take(0.0013) and b.take(0.0020)

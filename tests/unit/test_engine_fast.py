@@ -268,7 +268,7 @@ def test_an_option_the_kernel_lacks_falls_back_with_a_note(monkeypatch):
 def test_new_state_in_the_reference_site_sends_runs_to_the_reference(monkeypatch):
     # Someone adds a feature to SiteVE that the kernel has not been taught: the fast
     # engine must notice it (not silently differ) and let the reference run.
-    import cohaptic.engine.site as site_module
+    import cohaptic.engine.environment as site_module
 
     init = site_module.SiteVE.__init__
 

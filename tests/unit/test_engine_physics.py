@@ -14,7 +14,7 @@ from cohaptic.engine import PairGains, load_session
 from cohaptic.engine.integrator import zoh_step_1d
 from cohaptic.engine.packet import PeerPacket
 from cohaptic.engine.predictor import predict_axis
-from cohaptic.engine.site import SiteVE
+from cohaptic.engine.environment import SiteVE
 
 Z = (0.0, 0.0, 0.0)
 

@@ -27,7 +27,7 @@ from cohaptic.engine.limits import limits_for, packet_violation
 from cohaptic.engine.packet import PACKET_SIZE, PeerPacket
 from cohaptic.engine.session import parse_session
 from cohaptic.site import ipc
-from cohaptic.site.http_limits import MAX_JSON_INT, huge_number_path
+from cohaptic.site.api.http_limits import MAX_JSON_INT, huge_number_path
 from cohaptic.site.session_control import validate_gain_change, validate_scheme_change
 
 SETTINGS = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -12,8 +12,8 @@ import pytest
 
 from cohaptic.devices.force_safety import RAMP_S, STALE_AFTER_S
 from cohaptic.engine import load_session
-from cohaptic.engine.site import SiteVE
-from cohaptic.site.hip_input import HipInput
+from cohaptic.engine.environment import SiteVE
+from cohaptic.site.loop.hip_input import HipInput
 
 SESSION = load_session("two-user-prediction")
 

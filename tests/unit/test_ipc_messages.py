@@ -58,7 +58,7 @@ def test_long_log_lines_are_cut():
 
 
 def test_snapshot_reader_sees_what_the_loop_published():
-    from cohaptic.engine.site import SiteVE
+    from cohaptic.engine.environment import SiteVE
     from cohaptic.site.shm import STAT_NAMES, SeqlockBlock, SnapshotLayout, SnapshotReader
 
     layout = SnapshotLayout(1, SESSION.peers(1))

@@ -11,7 +11,7 @@ from collections import deque
 import pytest
 
 from cohaptic.bridge.link_stats import RTT_HISTORY_SAMPLES, LinkStats
-from cohaptic.site.lag_probe import WINDOW_SAMPLES, LagProbe
+from cohaptic.site.api.lag_probe import WINDOW_SAMPLES, LagProbe
 from cohaptic.sorted_window import SortedWindow
 
 PERCENTS = (0.0, 1.0, 10.0, 50.0, 90.0, 99.0, 99.9, 100.0)

@@ -12,10 +12,10 @@ import sys
 import pytest
 
 from cohaptic.engine import load_session
-from cohaptic.engine.site import SiteVE
+from cohaptic.engine.environment import SiteVE
 from cohaptic.engine.trace import TraceRecorder, trace_columns, trace_row
-from cohaptic.site.timing import (LOOP_NICE, LOOP_SLICE_S, PHASE_SLOTS, RESYNC_S, Deadlines,
-                                   loop_phase_s)
+from cohaptic.site.loop.clock import PHASE_SLOTS, RESYNC_S, Deadlines, loop_phase_s
+from cohaptic.site.scheduling import LOOP_NICE, LOOP_SLICE_S
 
 
 class Clock:
@@ -112,7 +112,7 @@ def test_a_period_that_is_not_positive_and_finite_is_refused(dt):
 
 _PRIORITISE = """
 import os, sys
-from cohaptic.site.timing import prioritise_loop
+from cohaptic.site.scheduling import prioritise_loop
 lines = []
 prioritise_loop(False, lines.append)
 sched = open("/proc/self/sched").read()

@@ -6,8 +6,8 @@ import ssl
 
 import pytest
 
-from cohaptic.site.certificates import CertificateError, make_session_certificates
-from cohaptic.site.tls import TlsError, TlsFiles, client_context, explain_tls_error, \
+from cohaptic.security.certificates import CertificateError, make_session_certificates
+from cohaptic.security.tls import TlsError, TlsFiles, client_context, explain_tls_error, \
     server_context, uvicorn_tls_options
 
 

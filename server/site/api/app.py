@@ -1,6 +1,6 @@
 """The FastAPI app of one site: routers composed over one :class:`SiteContext`.
 
-One router per resource (``routes_*.py``), the device websocket, the peer websocket
+One router per resource (``routes/``), the device websocket, the peer websocket
 (served by the bridge when it is present), and the dashboard in ``static/`` at ``/``
 when it has an ``index.html``. The app's lifespan starts the loop process, then the
 bridge and the viewer, and stops them in the reverse order. Routes stay thin: they call
@@ -14,37 +14,18 @@ import contextlib
 import functools
 import inspect
 import logging
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, AsyncIterator
 
 from fastapi import FastAPI, WebSocket
 
-from .runtime import SiteRuntime
+from ...static import STATIC_DIR
 
-if TYPE_CHECKING:
-    from ..bridge.bridge import PeerBridge
+from .context import SiteContext
 
 __all__ = ["SiteContext", "SiteApp", "create_app", "STATIC_DIR"]
 
 log = logging.getLogger("cohaptic.site")
-
-STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
-
-
-@dataclass
-class SiteContext:
-    """What the routes share: the runtime, the token, and the optional parts."""
-
-    runtime: SiteRuntime
-    token: str
-    bridge: "PeerBridge | None" = None       # when the site has peers
-    viewer: Any = None                       # cohaptic.viewer.SiteViewer, when present
-    session_control: Any = None              # cohaptic.site.session_control.SessionControl
-    lag_probe: Any = None                    # cohaptic.site.lag_probe.LagProbe, while serving
-    recordings_dir: Path = field(default_factory=lambda: Path("out/recordings"))
-    extra: dict[str, Any] = field(default_factory=dict)
-    fast_reads: int = 0                      # reads answered by cohaptic.site.fast_reads
 
 
 class SiteApp(FastAPI):
@@ -96,7 +77,7 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Sit
         ctx.lag_probe = LagProbe()
         ctx.lag_probe.start()                # from the first moment: start-up stalls count
         if ctx.session_control is None:
-            from .session_control import SessionControl
+            from ..session_control import SessionControl
             ctx.session_control = SessionControl(ctx.runtime, lambda: ctx.bridge)
         ctx.session_control.bind_loop(asyncio.get_running_loop())
         await ctx.runtime.start()
@@ -123,7 +104,7 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Sit
                     await ctx.bridge.stop()
             await ctx.runtime.stop()
             ctx.lag_probe.stop()
-            from .session_control import analysis_worker
+            from ..session_control import analysis_worker
             analysis_worker().stop()
 
     app = SiteApp(title=f"cohaptic site {ctx.runtime.site_id}",
@@ -134,10 +115,9 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Sit
     app.state.ctx = ctx
     from .http_limits import BodyGuard          # token and size before any body is read
     app.add_middleware(BodyGuard, token=lambda: ctx.token, rejected=ctx.runtime.rejected)
-    from . import (routes_health, routes_metrics, routes_recording, routes_session,
-                   routes_state)
+    from .routes import health, metrics, recording, session, state
     from .device_endpoint import device_websocket
-    for module in (routes_health, routes_state, routes_metrics, routes_session, routes_recording):
+    for module in (health, state, metrics, session, recording):
         app.include_router(module.router)
     app.add_api_websocket_route("/ws/device", device_websocket)
 
@@ -147,8 +127,8 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Sit
             ctx.runtime.rejected["peer:no_bridge"] += 1
             await websocket.close(code=1013, reason="this site runs without a peer bridge")
             return
-        if ctx.extra.get("peer_cert_required"):
-            from .tls import client_certificate_name
+        if ctx.peer_cert_required:
+            from ...security.tls import client_certificate_name
             if client_certificate_name(websocket.scope) is None:
                 ctx.runtime.rejected["peer:tls"] += 1
                 log.warning("site %d refused a peer: no client certificate from the session "

@@ -6,10 +6,10 @@ from typing import TYPE_CHECKING, Any
 
 from fastapi import APIRouter, Request, Response
 
-from .json_out import json_response
+from ..json_out import json_response
 
 if TYPE_CHECKING:
-    from .app import SiteContext
+    from ..context import SiteContext
 
 __all__ = ["router", "health_document"]
 
@@ -24,7 +24,7 @@ async def health_document(ctx: SiteContext) -> dict[str, Any]:
 
 # The read routes are ``async``: a sync route runs in the thread pool, and that hop was
 # the larger part of a read's CPU. Plain GETs of them are answered before FastAPI by
-# :mod:`cohaptic.site.fast_reads`, from the same document function.
+# :mod:`cohaptic.site.api.fast_reads`, from the same document function.
 @router.get("/api/health")
 async def health(request: Request) -> Response:
     """Liveness: ``ok`` while the loop runs, else ``degraded``, and the site id."""

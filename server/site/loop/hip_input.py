@@ -14,12 +14,12 @@ import math
 import time
 from typing import Any, Protocol, Sequence
 
-from ..devices.force_safety import RAMP_S, STALE_AFTER_S, clamp_force, stale_force_scale
-from ..engine.scenarios import rest_position
-from ..engine.session import Session
-from ..engine.site import SiteVE
-from ..engine.users import SimulatedHand, Steerable, hold
-from ..engine.vec import ZERO3, Vec3
+from ...devices.force_safety import RAMP_S, STALE_AFTER_S, clamp_force, stale_force_scale
+from ...engine.scenarios import rest_position
+from ...engine.session import Session
+from ...engine.environment import SiteVE
+from ...engine.users import SimulatedHand, Steerable, hold
+from ...engine.vec import ZERO3, Vec3
 from .sim_user import SimUser
 
 __all__ = ["HardwareDevice", "DeviceReading", "HipInput", "SOURCES", "VELOCITY_CUTOFF_HZ"]

@@ -15,10 +15,10 @@ import math
 import time
 from typing import Callable, Sequence
 
-from ..engine.scenarios import DEFAULT_DURATION_S, SCENARIOS, make_behaviours, min_jerk
-from ..engine.session import Session
-from ..engine.users import HandCommand, SimulatedHand
-from ..engine.vec import Vec3
+from ...engine.scenarios import DEFAULT_DURATION_S, SCENARIOS, make_behaviours, min_jerk
+from ...engine.session import Session
+from ...engine.users import HandCommand, SimulatedHand
+from ...engine.vec import Vec3
 
 __all__ = ["SimUser", "TRANSITION_S", "BACKOFF_M"]
 

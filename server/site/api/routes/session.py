@@ -11,13 +11,13 @@ from typing import TYPE_CHECKING, Any
 
 from fastapi import APIRouter, Body, Depends, HTTPException, Request, Response
 
-from ..engine.errors import SessionError
-from .auth import require_token
-from .json_out import json_response
-from .session_control import UnstableChange
+from ....engine.errors import SessionError
+from ..auth import require_token
+from ..json_out import json_response
+from ...session_control import UnstableChange
 
 if TYPE_CHECKING:
-    from .app import SiteContext
+    from ..context import SiteContext
 
 __all__ = ["router", "session_document"]
 
@@ -31,7 +31,7 @@ async def session_document(ctx: SiteContext) -> dict[str, Any]:
     return {"site": rt.site_id, "fingerprint": rt.fingerprint, "session": rt.session_document()}
 
 
-# async, and answered before FastAPI for plain GETs: see routes_health.py
+# async, and answered before FastAPI for plain GETs: see routes/health.py
 @router.get("/api/session")
 async def get_session(request: Request) -> Response:
     """The session in force (with its fingerprint)."""

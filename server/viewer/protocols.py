@@ -13,7 +13,7 @@ from collections import Counter
 from typing import Any, Protocol, Sequence
 
 from ..engine.session import Session
-from ..engine.site import SiteSnapshot
+from ..engine.environment import SiteSnapshot
 
 __all__ = ["ViewerRuntime", "LinkStatusSource", "HostRuntime"]
 

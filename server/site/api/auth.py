@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import Header, HTTPException, Request
 
-from .tokens import bearer_token, token_matches
+from ...security.tokens import bearer_token, token_matches
 
 __all__ = ["require_token"]
 

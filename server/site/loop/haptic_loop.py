@@ -6,7 +6,7 @@ with the fixed Tc, whatever the wall-clock jitter (the engine's time is ``tick Ã
 Ch 3.3, Appendix A); emit the packets due and the device force, record a trace row if
 recording, and every :data:`PUBLISH_EVERY_TICKS` ticks publish the snapshot and timing
 statistics (:mod:`.shm`). The deadlines and
-statistics are :mod:`.timing`'s. Why a process, and the measured timing: ``docs/site.md``.
+statistics are :mod:`.clock`'s. Why a process, and the measured timing: ``docs/site.md``.
 """
 
 from __future__ import annotations
@@ -19,16 +19,16 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from ..devices.force_safety import RAMP_S, STALE_AFTER_S
-from ..engine.errors import PacketError
-from ..engine.packet import PeerPacket
-from ..engine.session import Session
-from ..engine.site import SiteVE
-from ..engine.trace import trace_row
-from . import ipc
+from ...devices.force_safety import RAMP_S, STALE_AFTER_S
+from ...engine.errors import PacketError
+from ...engine.packet import PeerPacket
+from ...engine.session import Session
+from ...engine.environment import SiteVE
+from ...engine.trace import trace_row
+from .. import ipc
 from .hip_input import HipInput
-from .timing import (DEFAULT_SPIN_S, RESYNC_S, Deadlines, LatenessStats, loop_phase_s,
-                     prioritise_loop, set_parent_death_signal)
+from ..scheduling import prioritise_loop, set_parent_death_signal
+from .clock import DEFAULT_SPIN_S, RESYNC_S, Deadlines, LatenessStats, loop_phase_s
 
 __all__ = ["LoopConfig", "run_loop", "HapticLoop", "LatenessStats", "STALE_AFTER_S",
            "RAMP_S", "RESYNC_S", "DEFAULT_SPIN_S"]
@@ -105,9 +105,9 @@ class HapticLoop:
         """The hardware adapter for ``--device KIND:TARGET`` (:mod:`cohaptic.devices.registry`),
         with the device file's mapping or the kind's default onto the rest position, and
         the smaller of the device's and the session's force limit."""
-        from ..devices.adapter import MissingDeviceSupport
-        from ..devices.registry import effective_config, make_adapter, parse_device_spec
-        from ..engine.scenarios import rest_position
+        from ...devices.adapter import MissingDeviceSupport
+        from ...devices.registry import effective_config, make_adapter, parse_device_spec
+        from ...engine.scenarios import rest_position
 
         spec = parse_device_spec(device)
         cfg = effective_config(spec.kind, self.config.device_config,
@@ -278,8 +278,8 @@ class HapticLoop:
         self.block.write(self.layout.struct.pack_into, *values)
 
     def run(self) -> None:
-        """Absolute deadlines at Tc (:class:`~.timing.Deadlines`) in this site's phase slot
-        (:func:`~.timing.loop_phase_s`): wait, drain, tick, publish; the statistics and
+        """Absolute deadlines at Tc (:class:`~.clock.Deadlines`) in this site's phase slot
+        (:func:`~.clock.loop_phase_s`): wait, drain, tick, publish; the statistics and
         the device status in the slack after the tick."""
         clock = time.perf_counter
         self._summary_to_stats()

@@ -13,8 +13,8 @@ import time
 
 from fastapi import APIRouter, Body, Depends, HTTPException, Request
 
-from .auth import require_token
-from .runtime import SiteRuntimeError
+from ..auth import require_token
+from ...runtime import SiteRuntimeError
 
 __all__ = ["router"]
 

@@ -18,7 +18,7 @@ import time
 
 from fastapi import WebSocket, WebSocketDisconnect
 
-from ..devices.ws_protocol import (
+from ...devices.ws_protocol import (
     CLOSE_POLICY_VIOLATION,
     MAX_FRAME_BYTES,
     DeviceMessageError,
@@ -29,8 +29,8 @@ from ..devices.ws_protocol import (
     encode_welcome,
     parse_device_message,
 )
-from ..engine import defaults as D
-from .tokens import token_matches
+from ...engine import defaults as D
+from ...security.tokens import token_matches
 
 __all__ = ["device_websocket", "HELLO_TIMEOUT_S", "MAX_CONSECUTIVE_BAD", "MAX_BAD_FRAMES",
            "TokenBucket", "POST_BURST"]
@@ -137,10 +137,10 @@ async def device_websocket(websocket: WebSocket) -> None:
         await websocket.close(code=CLOSE_POLICY_VIOLATION,
                               reason=f"this site runs --device {rt.device}, not ws")
         return
-    if ctx.extra.get("device_busy"):
+    if ctx.device_busy:
         await websocket.close(code=CLOSE_TRY_AGAIN, reason="a device is already attached")
         return
-    ctx.extra["device_busy"] = True
+    ctx.device_busy = True
     limit = min(hello.max_force_n, rt.session.site(rt.site_id).max_force_n)
     out = _ForceOut()
     rt.set_force_handler(out)
@@ -163,7 +163,7 @@ async def device_websocket(websocket: WebSocket) -> None:
             await sender
         rt.set_force_handler(None)
         rt.device_detached()
-        ctx.extra["device_busy"] = False
+        ctx.device_busy = False
         log.info("site %d: device %r detached", rt.site_id, hello.name)
 
 

@@ -1,7 +1,7 @@
 """What the peer bridge needs of the site runtime, as a typed seam.
 
 :class:`~cohaptic.site.runtime.SiteRuntime` satisfies :class:`BridgeRuntime`; tests pass a
-smaller fake that steps a :class:`~cohaptic.engine.site.SiteVE`. Every call is from the
+smaller fake that steps a :class:`~cohaptic.engine.environment.SiteVE`. Every call is from the
 asyncio thread and must not block.
 """
 

@@ -12,7 +12,7 @@ from typing import Any
 
 from fastapi.responses import Response
 
-from ..jsonsafe import finite_or_none
+from ...jsonsafe import finite_or_none
 
 __all__ = ["json_response", "json_bytes", "finite_or_none", "MEDIA_TYPE"]
 
@@ -30,5 +30,5 @@ def json_bytes(doc: Any) -> bytes:
 
 def json_response(doc: Any, status_code: int = 200) -> Response:
     """``doc`` as a JSON response, encoded by :func:`json_bytes` (as the fast read path
-    encodes it, :mod:`cohaptic.site.fast_reads`: both answers are the same bytes)."""
+    encodes it, :mod:`cohaptic.site.api.fast_reads`: both answers are the same bytes)."""
     return Response(json_bytes(doc), status_code=status_code, media_type=MEDIA_TYPE)

@@ -6,9 +6,9 @@
   copy state last received from each peer j (the quantity the thesis's f2/f3 measure in
   the frequency domain, here as the live distance, in metres);
 * rejected: messages refused, by source and reason (``peer:size``, ``device:json``, ...);
-* event_loop: the main process's event-loop lag (:mod:`cohaptic.site.lag_probe`);
+* event_loop: the main process's event-loop lag (:mod:`cohaptic.site.api.lag_probe`);
 * viewer: the viewer process's state and update rate, when it runs;
-* api: how many reads the fast path answered (:mod:`cohaptic.site.fast_reads`).
+* api: how many reads the fast path answered (:mod:`cohaptic.site.api.fast_reads`).
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ from typing import TYPE_CHECKING, Any
 
 from fastapi import APIRouter, Request, Response
 
-from .json_out import json_response
+from ..json_out import json_response
 
 if TYPE_CHECKING:
-    from .app import SiteContext
+    from ..context import SiteContext
 
 __all__ = ["router", "copy_discrepancy", "metrics_document"]
 
@@ -80,7 +80,7 @@ async def metrics_document(ctx: SiteContext) -> dict[str, Any]:
     return doc
 
 
-# async, and answered before FastAPI for plain GETs: see routes_health.py
+# async, and answered before FastAPI for plain GETs: see routes/health.py
 @router.get("/api/metrics")
 async def metrics(request: Request) -> Response:
     """Counters of the loop, the bridge, the viewer and every rejection by reason."""

@@ -17,7 +17,7 @@ import json
 from collections import Counter
 from typing import Any, Awaitable, Callable, MutableMapping
 
-from .tokens import bearer_token, token_matches
+from ...security.tokens import bearer_token, token_matches
 
 __all__ = ["HEAD_TIMEOUT_S", "BODY_TIMEOUT_S", "MAX_CONNECTIONS", "MAX_BODY_BYTES",
            "MAX_JSON_INT", "BodyGuard", "guarded_protocol", "uvicorn_limits", "huge_number_path"]

@@ -6,14 +6,14 @@ Starlette's layers (middlewares, routing, dependency solving, the thread pool of
 routes), not in building the answer. :class:`FastReads` sits in front of the app and
 answers ``GET /api/health``, ``/api/state``, ``/api/peers``, ``/api/metrics`` and
 ``/api/session`` itself, from the same document functions the routes call, encoded by the
-same :func:`~cohaptic.site.json_out.json_bytes`: the same status, body and headers.
+same :func:`~cohaptic.site.api.json_out.json_bytes`: the same status, body and headers.
 
 It answers only what it can answer exactly as FastAPI would: method ``GET``, no query
 string, one of those paths (``scope["path"]``, already percent-decoded, as FastAPI routes
 on it) with no ``root_path``, and a document that builds. Everything else, and any error
 the document raises (the 503 before the loop's first snapshot), goes to FastAPI
 untouched, which answers it the usual way. None of these routes needs the token, and the
-app's own middleware (:class:`~cohaptic.site.http_limits.BodyGuard`) acts only on write
+app's own middleware (:class:`~cohaptic.site.api.http_limits.BodyGuard`) acts only on write
 methods, so nothing that guards a request is stepped over; the connection limits and
 timeouts are uvicorn's protocol's, before any app.
 """
@@ -24,13 +24,13 @@ from typing import TYPE_CHECKING, Any, Awaitable, Callable, Mapping
 
 from .http_limits import Receive, Scope, Send
 from .json_out import MEDIA_TYPE, json_bytes
-from .routes_health import health_document
-from .routes_metrics import metrics_document
-from .routes_session import session_document
-from .routes_state import peers_document, state_document
+from .routes.health import health_document
+from .routes.metrics import metrics_document
+from .routes.session import session_document
+from .routes.state import peers_document, state_document
 
 if TYPE_CHECKING:
-    from .app import SiteContext
+    from .context import SiteContext
 
 __all__ = ["FastReads", "READ_DOCUMENTS"]
 

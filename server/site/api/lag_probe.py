@@ -18,7 +18,7 @@ import os
 import time
 from typing import Any
 
-from ..sorted_window import SortedWindow
+from ...sorted_window import SortedWindow
 
 __all__ = ["LagProbe", "PROBE_INTERVAL_S", "STALL_S"]
 

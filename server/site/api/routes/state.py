@@ -11,10 +11,10 @@ from typing import TYPE_CHECKING, Any
 
 from fastapi import APIRouter, HTTPException, Request, Response
 
-from .json_out import json_response
+from ..json_out import json_response
 
 if TYPE_CHECKING:
-    from .app import SiteContext
+    from ..context import SiteContext
 
 __all__ = ["router", "state_document", "peers_document"]
 
@@ -43,7 +43,7 @@ async def peers_document(ctx: SiteContext) -> list[dict[str, Any]]:
     return [] if ctx.bridge is None else ctx.bridge.peers_status()
 
 
-# async, and answered before FastAPI for plain GETs: see routes_health.py
+# async, and answered before FastAPI for plain GETs: see routes/health.py
 @router.get("/api/state")
 async def state(request: Request) -> Response:
     """This site's state now (one snapshot of the loop)."""
