@@ -203,6 +203,13 @@ def site_block(session: Session, site: int, *, environment: str, coupled: frozen
         A[_XH, _VH] = tc
         A[_XH, _FD] = tc**2 / (2 * mh)
         A[_VH, _FD] = tc / mh
+        # the arm toward the intent (x = 0): -k_h x_h - b_h v_h, applied within the tick
+        # as the simulator's impedance user does; unstated = the thesis's pure mass
+        kh, bh = me.hand_stiffness_n_per_m or 0.0, me.hand_damping_n_s_per_m or 0.0
+        A[_XH, _XH] -= tc**2 / (2 * mh) * kh
+        A[_XH, _VH] -= tc**2 / (2 * mh) * bh
+        A[_VH, _XH] -= tc / mh * kh
+        A[_VH, _VH] -= tc / mh * bh
         A[_FD, :] = 0.0   # f_d <- f_h + k(x_o - x_h) + b(v_o - v_h)  (eq A.6-A.7)
         A[_FD, _XH], A[_FD, _VH] = -k, -b
         A[_FD, states.index("x_o")], A[_FD, states.index("v_o")] = k, b

@@ -129,6 +129,11 @@ class SiteConfig:
     hand_mass_kg: float = D.HAND_MASS_KG
     max_force_n: float = D.MAX_FORCE_N
     name: str = ""
+    # The arm's impedance toward the user's intent (docs/analysis.md, hands). None: not
+    # stated, so the linear model keeps the thesis's pure-mass hand and the simulator's
+    # impedance user its default arm (defaults.ARM_*).
+    hand_stiffness_n_per_m: float | None = None
+    hand_damping_n_s_per_m: float | None = None
 
     @property
     def label(self) -> str:
@@ -358,7 +363,7 @@ _TOP_KEYS = {
     "box", "wall", "sites", "links", "passivity", "deadband", "force_predictor",
 }
 _SITE_KEYS = {"id", "name", "hand_mass_kg", "local_stiffness_n_per_m", "local_damping_n_s_per_m",
-              "max_force_n"}
+              "max_force_n", "hand_stiffness_n_per_m", "hand_damping_n_s_per_m"}
 _GAIN_KEYS = ("user_stiffness_n_per_m", "user_damping_n_s_per_m",
               "copy_stiffness_n_per_m", "copy_damping_n_s_per_m")
 _CHANNEL_KEYS = ("jitter_s", "loss", "loss_model", "mean_burst_packets", "duplicate")
@@ -468,6 +473,8 @@ def _parse_site(k: int, table: Any) -> SiteConfig:
                                      table["local_damping_n_s_per_m"]),
         max_force_n=_num(f"{where}max_force_n", table.get("max_force_n", D.MAX_FORCE_N),
                          positive=True),
+        **{key: _num(f"{where}{key}", table[key])
+           for key in ("hand_stiffness_n_per_m", "hand_damping_n_s_per_m") if key in table},
     )
 
 
@@ -679,7 +686,9 @@ def _session_to_doc(s: Session) -> dict[str, Any]:
              "hand_mass_kg": x.hand_mass_kg,
              "local_stiffness_n_per_m": x.local_stiffness_n_per_m,
              "local_damping_n_s_per_m": x.local_damping_n_s_per_m,
-             "max_force_n": x.max_force_n}
+             "max_force_n": x.max_force_n,
+             **{key: getattr(x, key) for key in ("hand_stiffness_n_per_m", "hand_damping_n_s_per_m")
+                if getattr(x, key) is not None}}
             for x in s.sites
         ],
         "links": [],

@@ -24,7 +24,7 @@ from .scenarios import DEFAULT_DURATION_S, face_contact, make_behaviours
 from .session import Session
 from .environment import SiteVE
 from .trace import TraceRecorder
-from .users import ZERO3, Behaviour, HandCommand, SimulatedHand
+from .users import ZERO3, Behaviour, HandCommand, SimulatedHand, arm_impedance
 
 __all__ = ["Simulator", "SimulationResult", "run_scenario", "USER_MODELS"]
 
@@ -95,10 +95,13 @@ class Simulator:
                  for i in ids}
         self.hands: dict[int, SimulatedHand] = {}
         for i in ids:
-            mh = session.site(i).hand_mass_kg
+            cfg = session.site(i)
+            mh = cfg.hand_mass_kg
+            k_arm, b_arm = arm_impedance(cfg.hand_stiffness_n_per_m, cfg.hand_damping_n_s_per_m)
             self.hands[i] = (SimulatedHand.linear(mass_kg=mh, position_m=start[i], control_period_s=self.dt)
                              if user_model == "linear"
-                             else SimulatedHand(mass_kg=mh, position_m=start[i], control_period_s=self.dt))
+                             else SimulatedHand(mass_kg=mh, position_m=start[i], control_period_s=self.dt,
+                                                stiffness_n_per_m=k_arm, damping_n_s_per_m=b_arm))
         self.sites: dict[int, SiteVE] = {
             i: SiteVE(session, i, hip_pos=start[i], grasp_offsets=grasp_offsets) for i in ids
         }

@@ -18,7 +18,16 @@ from . import defaults as D
 from .integrator import zoh_step
 from .vec import ZERO3, Vec3
 
-__all__ = ["Vec3", "HandCommand", "Behaviour", "SimulatedHand", "ZERO3", "hold", "Steerable"]
+__all__ = ["Vec3", "HandCommand", "Behaviour", "SimulatedHand", "ZERO3", "hold", "Steerable",
+           "arm_impedance"]
+
+
+def arm_impedance(stiffness_n_per_m: float | None,
+                  damping_n_s_per_m: float | None) -> tuple[float, float]:
+    """(k_arm, b_arm) of an impedance user: a site's stated hand, else the default arm."""
+    k = D.ARM_STIFFNESS_N_PER_M if stiffness_n_per_m is None else float(stiffness_n_per_m)
+    b = D.ARM_DAMPING_N_S_PER_M if damping_n_s_per_m is None else float(damping_n_s_per_m)
+    return k, b
 
 
 @dataclass(frozen=True)

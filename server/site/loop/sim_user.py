@@ -17,7 +17,7 @@ from typing import Callable, Sequence
 
 from ...engine.scenarios import DEFAULT_DURATION_S, SCENARIOS, make_behaviours, min_jerk
 from ...engine.session import Session
-from ...engine.users import HandCommand, SimulatedHand
+from ...engine.users import HandCommand, SimulatedHand, arm_impedance
 from ...engine.vec import Vec3
 
 __all__ = ["SimUser", "TRANSITION_S", "BACKOFF_M"]
@@ -45,8 +45,10 @@ class SimUser:
         self.index, t = self._phase()
         self.offset: Vec3 = (0.0, 0.0, 0.0)
         start = self._command(self.index, t).intent_position_m
-        self.hand = SimulatedHand(mass_kg=session.site(site_id).hand_mass_kg, position_m=start,
-                                  control_period_s=self.dt)
+        me = session.site(site_id)
+        k_arm, b_arm = arm_impedance(me.hand_stiffness_n_per_m, me.hand_damping_n_s_per_m)
+        self.hand = SimulatedHand(mass_kg=me.hand_mass_kg, position_m=start, control_period_s=self.dt,
+                                  stiffness_n_per_m=k_arm, damping_n_s_per_m=b_arm)
         self._cmd = HandCommand(start)
         self._path: list[Vec3] = []
         self._path_t0 = 0.0
