@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-unit test-system compose-test bench venv clean
+.PHONY: demo test test-unit test-system lint compose-test bench venv clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -27,6 +27,10 @@ test-unit: $(STAMP)
 
 test-system: $(STAMP)
 	$(BIN)/python -m pytest -q tests/system
+
+# The layers and the absence of import circles (contracts in pyproject.toml).
+lint: $(STAMP)
+	$(BIN)/lint-imports --no-cache
 
 # The compose demo in real containers, checked through its ports (docs/docker.md); root.
 compose-test: $(STAMP)

@@ -14,16 +14,39 @@ counted, the control is put back to the session's value and the tab is told why.
 from __future__ import annotations
 
 import threading
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable, Protocol
 
 import viser
 
 from .access import UNLOCK_HINT, ViewerAccess
+from .protocols import ViewerRuntime
+from .session_changes import SessionChanges
 
-if TYPE_CHECKING:
-    from .gui import ControlPanel
+__all__ = ["ClientControls", "SharedPanel", "LOCKED_TEXT", "UNLOCKED_TEXT"]
 
-__all__ = ["ClientControls", "LOCKED_TEXT", "UNLOCKED_TEXT"]
+
+class SharedPanel(Protocol):
+    """What a client's controls need of the shared panel (:class:`~.gui.ControlPanel`):
+    its folders to place controls in, and the validated paths that change the session."""
+
+    runtime: ViewerRuntime
+    changes: SessionChanges
+    schemes: Any
+    slider_labels: dict[tuple[int, str], str]
+    recording_default: str
+    order_after_session_md: float
+    session_folder: Any
+    recording_folder: Any
+    view_folder: Any
+
+    def choose_scheme(self, scheme: str, client: viser.ClientHandle | None = None) -> bool: ...
+
+    def apply_gains(self, values: dict[tuple[int, str], float], *, force: bool = False,
+                    client: viser.ClientHandle | None = None) -> bool: ...
+
+    def recording_label(self) -> str: ...
+
+    def toggle_recording(self, path: str) -> None: ...
 
 LOCKED_TEXT = ("**Read-only** until unlocked: changing the scheme, the gains or the recording, "
                "or dragging the hand, needs the **session token** (the first line of the "
@@ -37,7 +60,7 @@ UNLOCKED_TEXT = ("**Unlocked** for this browser tab: the controls below change t
 class ClientControls:
     """One client's lockable controls, placed into the shared panel's folders."""
 
-    def __init__(self, client: viser.ClientHandle, panel: "ControlPanel",
+    def __init__(self, client: viser.ClientHandle, panel: SharedPanel,
                  access: ViewerAccess, *, on_unlock: Callable[[viser.ClientHandle], None],
                  on_release_hand: Callable[[], None]) -> None:
         self.client = client

@@ -294,3 +294,23 @@ def test_out_of_workspace_readings_are_rejected_and_counted(rig: Rig):
         assert cfg.in_range(dev.latest().position_m)
     finally:
         dev.stop()
+
+
+@pytest.mark.parametrize("kind,needs", [
+    ("forcedimension", "Force Dimension SDK's libdrd"),
+    ("touch", "OpenHaptics' libHD.so"),
+])
+def test_missing_vendor_library_is_one_line(kind, needs):
+    """The Python wrapper installed but not the vendor's library: one line naming it
+    (in a fresh interpreter: the wrappers load their library once, on import)."""
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ, FDSDK="/nonexistent", HOME="/nonexistent", LD_LIBRARY_PATH="")
+    code = ("from cohaptic.devices.registry import check_support\n"
+            "from cohaptic.devices.adapter import MissingDeviceSupport\n"
+            "try:\n    check_support(%r)\nexcept MissingDeviceSupport as e:\n    print('MISSING', e)\n" % kind)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=60).stdout
+    lines = [ln for ln in out.splitlines() if ln.startswith("MISSING")]
+    assert len(lines) == 1 and needs in lines[0], out

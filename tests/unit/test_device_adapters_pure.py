@@ -10,11 +10,9 @@ import math
 import pytest
 
 from cohaptic.client_sim.haply_emulator import joint_force, pantograph_fk, pantograph_ik
-from cohaptic.devices.adapter import MissingDeviceSupport
 from cohaptic.devices.device_config import DeviceConfig
 from cohaptic.devices.inverse3 import encode_force_command, parse_state
-from cohaptic.devices.registry import (default_config, effective_config, make_adapter,
-                                       parse_device_spec)
+from cohaptic.devices.registry import (default_config, effective_config, parse_device_spec)
 from cohaptic.engine.errors import CohapticError
 
 HaplyHAPI = pytest.importorskip("HaplyHAPI")
@@ -85,7 +83,7 @@ def test_inverse_service_messages_follow_the_isaaclab_format():
         parse_state("{not json")
 
 
-def test_device_specs():
+def test_a_device_spec_names_a_kind_and_a_target_and_a_bad_one_is_one_line():
     assert parse_device_spec("haply-2diy:/dev/ttyACM0").target == "/dev/ttyACM0"
     assert parse_device_spec("inverse3:ws://127.0.0.1:10001").kind == "inverse3"
     assert parse_device_spec("touch").target == ""
@@ -118,23 +116,3 @@ def test_default_mapping_puts_the_device_home_on_the_rest_position(kind):
     # the limit is the smaller of the device's and the session's
     assert effective_config(kind, None, rest, 2.5).max_force_n == 2.5
     assert effective_config(kind, DeviceConfig(max_force_n=1.5), rest, 2.5).max_force_n == 1.5
-
-
-@pytest.mark.parametrize("kind,needs", [
-    ("forcedimension", "Force Dimension SDK's libdrd"),
-    ("touch", "OpenHaptics' libHD.so"),
-])
-def test_missing_vendor_library_is_one_line(kind, needs):
-    """The Python wrapper installed but not the vendor's library: one line naming it
-    (in a fresh interpreter: the wrappers load their library once, on import)."""
-    import os
-    import subprocess
-    import sys
-    env = dict(os.environ, FDSDK="/nonexistent", HOME="/nonexistent", LD_LIBRARY_PATH="")
-    code = ("from cohaptic.devices.registry import check_support\n"
-            "from cohaptic.devices.adapter import MissingDeviceSupport\n"
-            "try:\n    check_support(%r)\nexcept MissingDeviceSupport as e:\n    print('MISSING', e)\n" % kind)
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         timeout=60).stdout
-    lines = [ln for ln in out.splitlines() if ln.startswith("MISSING")]
-    assert len(lines) == 1 and needs in lines[0], out

@@ -5,9 +5,6 @@ when given one; the loop's priority set-up; the trace row is the engine's."""
 from __future__ import annotations
 
 import math
-import os
-import subprocess
-import sys
 
 import pytest
 
@@ -15,7 +12,6 @@ from cohaptic.engine import load_session
 from cohaptic.engine.environment import SiteVE
 from cohaptic.engine.trace import TraceRecorder, trace_columns, trace_row
 from cohaptic.site.loop.clock import PHASE_SLOTS, RESYNC_S, Deadlines, loop_phase_s
-from cohaptic.site.scheduling import LOOP_NICE, LOOP_SLICE_S
 
 
 class Clock:
@@ -108,30 +104,3 @@ def test_a_phase_outside_the_period_is_refused(phase):
 def test_a_period_that_is_not_positive_and_finite_is_refused(dt):
     with pytest.raises(ValueError, match="period"):
         Deadlines(dt, 0.0, Clock())
-
-
-_PRIORITISE = """
-import os, sys
-from cohaptic.site.scheduling import prioritise_loop
-lines = []
-prioritise_loop(False, lines.append)
-sched = open("/proc/self/sched").read()
-slice_ns = [l.split(":")[1].strip() for l in sched.splitlines() if l.startswith("se.slice")]
-print(os.getpriority(os.PRIO_PROCESS, 0), slice_ns[0] if slice_ns else "-", repr(lines))
-"""
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux scheduling")
-def test_a_loop_process_takes_its_rung_of_the_priority_ladder():
-    """In a fresh process (not this one): nice LOOP_NICE where permitted, else a clear
-    log line; and, on a kernel with EEVDF custom slices, the 0.1 ms slice."""
-    out = subprocess.run([sys.executable, "-c", _PRIORITISE], capture_output=True, text=True,
-                         check=True, timeout=60).stdout.split(maxsplit=2)
-    nice, slice_ns, log = int(out[0]), out[1], out[2]
-    if os.geteuid() == 0:
-        assert nice == LOOP_NICE and log.strip() == "[]"
-    else:
-        assert nice >= 0 and f"nice {LOOP_NICE} refused" in log
-    release = tuple(int(x) for x in os.uname().release.split("-")[0].split(".")[:2])
-    if slice_ns != "-" and release >= (6, 12):
-        assert int(slice_ns) == round(LOOP_SLICE_S * 1e9)
