@@ -23,6 +23,7 @@ COMMANDS = {
     "sweep": "cohaptic.commands.sweep",
     "compose": "cohaptic.commands.compose",
     "certs": "cohaptic.commands.certs",
+    "netpath": "cohaptic.commands.netpath",
 }
 
 
