@@ -26,12 +26,14 @@ from ..engine.errors import CohapticError, PacketError
 from ..engine.limits import limits_for, packet_violation
 from ..engine.packet import PACKET_SIZE, PeerPacket
 from ..engine.session import Session
+from ..security.site_secrets import SiteSecrets, link_secret
 from .announcements import AnnouncementFlood
 from .emulation import LinkEmulator, LinkImpairment, impairment_for
 from .frames import MAX_CONTROL_BYTES, MAX_ECHO_HOLD_S, PACKET_FRAME_SIZE, decode_packet_frame, \
     encode_packet_frame
 from .handshake import CLOSE_POLICY_VIOLATION, Refusal, check_accept, check_hello, \
     encode_accept, encode_hello, encode_refuse, parse_control
+from .identity import ReplayGuard, sign_accept, sign_hello, verify_accept, verify_hello
 from .horizon import HORIZON_SLEW_S_PER_S, MIN_RTT_SAMPLES, StallHold, next_horizon_s
 from .link import GarbageMeter, Link
 from .link_stats import LinkStats
@@ -50,6 +52,9 @@ IDLE_TIMEOUT_S = 5.0            # no frame for this long on an open link: close 
 REDIAL_CAP_S = 2.0              # a restarted peer is redialed within 2.4 s of answering
                                 # (a refused connect on a dead port costs next to nothing)
 MAINTENANCE_PERIOD_S = 0.1      # horizon updates and idle checks
+STILL_SENDING_S = 1.0           # a linked peer that sent a frame this recently is alive: a
+                                # hello from another instance of it is a duplicate process
+DUPLICATE_REDIAL_S = 10.0       # a dialer refused as a duplicate tries again this rarely
 SEND_QUEUE_FRAMES = 512         # per link; a full queue drops (and counts) the frame
 CLOSE_NORMAL, CLOSE_GOING_AWAY = 1000, 1001
 
@@ -74,7 +79,12 @@ class PeerBridge:
                  impairments: Mapping[int, tuple[LinkImpairment, LinkImpairment]] | None = None,
                  shaped_by: str | None = None,
                  on_session_change: Callable[[Session], Any] | None = None,
-                 seed: int | None = None, ssl_context: Any = None) -> None:
+                 seed: int | None = None, ssl_context: Any = None,
+                 site_secrets: SiteSecrets | None = None,
+                 certificate_names: bool = False) -> None:
+        """``site_secrets``: this site's pair keys (``--site-secrets``): the hello proves
+        the site with them, not with the token. ``certificate_names``: over TLS with the
+        session CA, the peer's certificate must name the site it claims (both ends)."""
         if not token:
             raise BridgeConfigError("the peer token must not be empty")
         self.runtime = runtime
@@ -125,6 +135,24 @@ class PeerBridge:
         self._limits = limits_for(session)       # packets carrying more are refused
         self._warn = RateLimitedLog(log)         # refusals: counted always, logged sparingly
         self._stall = StallHold(MAINTENANCE_PERIOD_S, time.monotonic())
+        self._links_log = RateLimitedLog(log)    # link up/down: a flapping link, sparingly
+        self.site_secrets = site_secrets
+        self.certificate_names = certificate_names
+        if site_secrets is not None:
+            missing = [pid for pid in self._peer_ids if site_secrets.key_for(pid) is None]
+            if site_secrets.site_id != self.site_id or missing:
+                raise BridgeConfigError(f"--site-secrets: the file is site "
+                                        f"{site_secrets.site_id}'s and holds no key for "
+                                        f"site(s) {missing} (make it for every site of the "
+                                        f"session: cohaptic tokens --sites N)")
+        self._replays = ReplayGuard()
+        self._duplicate_of: set[int] = set()     # peers that refused us as a duplicate
+
+    def link_secret(self, peer_id: int) -> bytes:
+        """The secret this site shares with ``peer_id`` alone: its pair key
+        (``--site-secrets``) or, without one, the token-derived key. The hello is
+        signed with it; derive other link keys from it with a label of their own."""
+        return link_secret(self.site_id, peer_id, self.token, self.site_secrets)
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -155,8 +183,11 @@ class PeerBridge:
         return self.runtime.session.fingerprint()
 
     # ------------------------------------------------------------------ accepting
-    async def handle_incoming(self, websocket: Any) -> None:
-        """Serve one connection at ``/ws/peer`` (a lower-id site dialing us)."""
+    async def handle_incoming(self, websocket: Any, *, certificate_name: str | None = None,
+                              on_hello: Callable[[], None] | None = None) -> None:
+        """Serve one connection at ``/ws/peer`` (a lower-id site dialing us).
+        ``certificate_name``: the TLS client certificate's common name; ``on_hello`` is
+        called once the hello has proved who dials (the connection is a peer's now)."""
         task = asyncio.current_task()
         if task is not None:
             self._serving.add(task)
@@ -165,9 +196,13 @@ class PeerBridge:
             sock = ServerSocket(websocket)
             try:
                 first = await asyncio.wait_for(sock.recv(), HANDSHAKE_TIMEOUT_S)
-                hello = check_hello(parse_control(first, MAX_CONTROL_BYTES),
-                                    my_site=self.site_id, peers=self._peer_ids,
+                msg = parse_control(first, MAX_CONTROL_BYTES)
+                hello = check_hello(msg, my_site=self.site_id, peers=self._peer_ids,
                                     fingerprint=self.fingerprint, token=self.token)
+                nonce = verify_hello(msg, self.link_secret(hello.site_id), self.site_id,
+                                     self._replays)
+                self._check_certificate(hello.site_id, certificate_name)
+                self._check_duplicate(self._links[hello.site_id], hello.epoch)
             except Refusal as r:
                 self._count(None, f"refused_{r.reason}")
                 self._warn.warning(("refused", r.reason), "site %d refused a peer: %s",
@@ -188,14 +223,40 @@ class PeerBridge:
             if self._stopping:
                 await sock.close(CLOSE_GOING_AWAY, "site stopping")
                 return
+            if on_hello is not None:
+                on_hello()
             try:
-                await sock.send(encode_accept(self.site_id, self.fingerprint, self.epoch))
+                await sock.send(sign_accept(encode_accept(self.site_id, self.fingerprint,
+                                                          self.epoch),
+                                            self.link_secret(hello.site_id), hello.site_id, nonce))
             except Closed:
                 return
             await self._serve(self._links[hello.site_id], sock, hello.epoch)
         finally:
             if task is not None:
                 self._serving.discard(task)
+
+    def _check_certificate(self, peer_id: int, name: str | None) -> None:
+        """Over TLS with the session CA: the certificate must be the claimed site's
+        (``cohaptic certs`` names each one ``site I``)."""
+        if self.certificate_names and name != f"site {peer_id}":
+            raise Refusal("identity", f"the peer claims to be site {peer_id} but its TLS "
+                                      f"certificate names {name!r}")
+
+    def _check_duplicate(self, link: Link, epoch: int) -> None:
+        """A hello from another instance of a peer whose link is open and still sending
+        is a second process configured as that site: refused, the link kept. The same
+        instance redialing, or any instance once the link has gone silent (the old
+        process is stopped or gone), takes the link."""
+        if link.sock is None or (epoch != 0 and epoch == link.peer_epoch):
+            return
+        arrival = link.stats.last_arrival_s
+        last = arrival if math.isfinite(arrival) else link.connected_since_s
+        if time.monotonic() - last < STILL_SENDING_S:
+            raise Refusal("duplicate", f"site {link.peer_id} is already linked to site "
+                                       f"{self.site_id} from another running process; two "
+                                       f"processes are configured as site {link.peer_id}, "
+                                       f"and this newer one is refused")
 
     # ------------------------------------------------------------------ dialing
     async def _dial_forever(self, link: Link) -> None:
@@ -221,28 +282,53 @@ class PeerBridge:
             else:
                 if await self._dial_handshake(link, ClientSocket(ws)):
                     attempt = 0
+                if link.peer_id in self._duplicate_of:    # told once; not a redial storm
+                    await asyncio.sleep(DUPLICATE_REDIAL_S * (0.9 + 0.2 * self._rng.random()))
+                    continue
             await asyncio.sleep(backoff_delay_s(attempt, self._rng, cap_s=REDIAL_CAP_S))
             attempt += 1
 
     async def _dial_handshake(self, link: Link, sock: ClientSocket) -> bool:
         """Say hello, check the answer, serve the link; True if it was established."""
+        key = self.link_secret(link.peer_id)
         try:
-            await sock.send(encode_hello(self.site_id, self.fingerprint, self.token,
-                                         self.runtime.session.name, self.epoch))
+            hello, nonce = sign_hello(encode_hello(self.site_id, self.fingerprint, self.token,
+                                                   self.runtime.session.name, self.epoch),
+                                      key, link.peer_id)
+            await sock.send(hello)
             reply = await asyncio.wait_for(sock.recv(), HANDSHAKE_TIMEOUT_S)
-            epoch = check_accept(parse_control(reply, MAX_CONTROL_BYTES),
-                                 expected_site=link.peer_id, fingerprint=self.fingerprint)
+            msg = parse_control(reply, MAX_CONTROL_BYTES)
+            epoch = check_accept(msg, expected_site=link.peer_id, fingerprint=self.fingerprint)
+            verify_accept(msg, key, self.site_id, nonce)
+            if self.certificate_names and link.url is not None and link.url.startswith("wss://"):
+                from ..security.tls import peer_certificate_name
+                self._check_certificate(link.peer_id,
+                                        peer_certificate_name(getattr(sock.ws, "transport", None)))
         except Refusal as r:
             link.last_error = f"refused: {r}"
             self._count(link, f"refused_{r.reason}")
-            self._warn.warning(("refused by", link.peer_id, r.reason),
-                               "site %d: link to site %d refused: %s", self.site_id, link.peer_id, r)
+            if r.reason == "duplicate":
+                if link.peer_id not in self._duplicate_of:
+                    self._duplicate_of.add(link.peer_id)
+                    log.error("site %d: site %d refused this process: %s. Another process "
+                              "runs as site %d; stop one of them (this one retries every "
+                              "%.0f s, silently)", self.site_id, link.peer_id, r.detail,
+                              self.site_id, DUPLICATE_REDIAL_S)
+            else:
+                self._duplicate_of.discard(link.peer_id)
+                self._warn.warning(("refused by", link.peer_id, r.reason),
+                                   "site %d: link to site %d refused: %s", self.site_id,
+                                   link.peer_id, r)
             await sock.close(CLOSE_POLICY_VIOLATION, r.reason)
             return False
         except (Closed, asyncio.TimeoutError, TimeoutError) as exc:
             link.last_error = f"handshake: {type(exc).__name__}: {exc}"
             await sock.close(CLOSE_NORMAL, "handshake failed")
             return False
+        if link.peer_id in self._duplicate_of:
+            self._duplicate_of.discard(link.peer_id)
+            log.warning("site %d: site %d took this process as site %d now",
+                        self.site_id, link.peer_id, self.site_id)
         await self._serve(link, sock, epoch)
         return True
 
@@ -254,7 +340,8 @@ class PeerBridge:
             link.close_request = (CLOSE_NORMAL, "replaced by a newer connection")
             await old.close(CLOSE_NORMAL, "replaced by a newer connection")
         self._attach(link, sock)
-        log.info("site %d: link to site %d up", self.site_id, link.peer_id)
+        self._links_log.info(("up", link.peer_id), "site %d: link to site %d up",
+                             self.site_id, link.peer_id)
         writer = asyncio.create_task(self._write(link, sock, link.queue))
         try:
             while link.sock is sock:
@@ -273,8 +360,8 @@ class PeerBridge:
             writer.cancel()
             if link.sock is sock:
                 self._detach(link)
-            log.info("site %d: link to site %d down (%s)", self.site_id, link.peer_id,
-                     link.last_error)
+            self._links_log.info(("down", link.peer_id), "site %d: link to site %d down (%s)",
+                                 self.site_id, link.peer_id, link.last_error)
 
     def _note_epoch(self, link: Link, epoch: int) -> None:
         """A new instance of the peer (or one that does not say, epoch 0): its packets'
@@ -388,6 +475,9 @@ class PeerBridge:
             return
         st = link.stats
         fate = st.on_frame(header.seq, header.send_time_s, now)
+        if fate == "implausible":               # a forged number: would poison the loss
+            self._reject(link, "seq", now)
+            return
         if header.echo_time_s >= 0.0:
             st.on_rtt(now - header.echo_time_s - header.echo_hold_s)
         if fate == "duplicate":

@@ -27,7 +27,8 @@ __all__ = [
 BRIDGE_PROTOCOL_VERSION = 1
 CLOSE_POLICY_VIOLATION = 1008
 MAX_TOKEN_CHARS = 1024
-REFUSAL_REASONS = ("malformed", "protocol", "token", "site", "dialing_rule", "fingerprint")
+REFUSAL_REASONS = ("malformed", "protocol", "token", "site", "dialing_rule", "fingerprint",
+                   "identity", "clock", "replay", "duplicate")   # the last four: identity.py, bridge.py
 
 
 class Refusal(CohapticError):

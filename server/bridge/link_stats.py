@@ -15,7 +15,7 @@ from collections import deque
 
 from ..sorted_window import SortedWindow
 
-__all__ = ["LinkStats", "JITTER_GAIN", "SRTT_GAIN", "DELAY_GAIN", "MAX_SANE_RTT_S",
+__all__ = ["LinkStats", "MAX_FRAME_RATE_HZ", "SEQ_SLACK", "JITTER_GAIN", "SRTT_GAIN", "DELAY_GAIN", "MAX_SANE_RTT_S",
            "RTT_MEDIAN_SAMPLES", "RTT_HISTORY_SAMPLES"]
 
 JITTER_GAIN = 1.0 / 16.0     # RFC 3550 §6.4.1
@@ -25,6 +25,8 @@ MAX_SANE_RTT_S = 10.0        # an echo further back than this is corrupt or from
 RTT_MEDIAN_SAMPLES = 125     # about a second of packets at 125 Hz
 RTT_HISTORY_SAMPLES = 2500   # about 20 s at 125 Hz, for percentiles on demand
 _DUPLICATE_MEMORY = 1024     # sequence numbers remembered to tell duplicates from reordering
+MAX_FRAME_RATE_HZ = 20000.0  # no link sends faster: a jump beyond it is not a loss burst
+SEQ_SLACK = 1024             # ... plus this many, and as far behind as duplicates are known
 
 
 class LinkStats:
@@ -63,8 +65,24 @@ class LinkStats:
         self._history = SortedWindow(RTT_HISTORY_SAMPLES)
 
     # ------------------------------------------------------------------ arrivals
+    def plausible(self, seq: int, arrival_s: float) -> bool:
+        """Whether ``seq`` could follow what arrived: at most :data:`SEQ_SLACK` behind the
+        highest, and ahead by no more than the frames a link could have sent since the
+        last new one (:data:`MAX_FRAME_RATE_HZ`) plus the slack. One forged number far
+        ahead would otherwise count every number skipped as lost, for the rest of the
+        connection (the loss is the RFC 3550 expected-minus-received)."""
+        high = self.highest_seq
+        if high is None or self._last_arrival_s is None:
+            return True
+        ahead_max = SEQ_SLACK + max(0.0, arrival_s - self._last_arrival_s) * MAX_FRAME_RATE_HZ
+        return high - SEQ_SLACK <= seq <= high + ahead_max
+
     def on_frame(self, seq: int, send_time_s: float, arrival_s: float) -> str:
-        """Account one arrival; returns ``"new"``, ``"reordered"`` or ``"duplicate"``."""
+        """Account one arrival; returns ``"new"``, ``"reordered"``, ``"duplicate"`` or
+        ``"implausible"`` (a number no honest sender gives: not counted, see
+        :meth:`plausible`; the bridge refuses its frame as ``peer:seq``)."""
+        if not self.plausible(seq, arrival_s):
+            return "implausible"
         self.last_arrival_s = arrival_s
         self._arrivals.append(arrival_s)
         self._trim(arrival_s)

@@ -34,6 +34,16 @@ class RateLimitedLog:
     def warning(self, key: Hashable, fmt: str, *args: Any) -> bool:
         """Log ``fmt % args`` unless a line of this ``key`` was written within the
         interval; True if it was written."""
+        return self.log(logging.WARNING, key, fmt, *args)
+
+    def info(self, key: Hashable, fmt: str, *args: Any) -> bool:
+        """As :meth:`warning`, at INFO (a link going up or down: a flapping link would
+        otherwise write two lines per flap)."""
+        return self.log(logging.INFO, key, fmt, *args)
+
+    def log(self, level: int, key: Hashable, fmt: str, *args: Any) -> bool:
+        """Log ``fmt % args`` at ``level`` unless a line of this ``key`` was written
+        within the interval; True if it was written."""
         now = self.clock()
         state = self._last.get(key)
         if state is not None and now - state[0] < self.interval_s:
@@ -47,6 +57,6 @@ class RateLimitedLog:
         if len(self._last) >= _MAX_KEYS and key not in self._last:
             self._last.clear()                # a flood of distinct keys: start afresh
         self._last[key] = [now, 0]
-        self.logger.warning(fmt, *args)
+        self.logger.log(level, fmt, *args)
         self.written += 1
         return True

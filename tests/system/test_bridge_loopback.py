@@ -26,6 +26,8 @@ from cohaptic.bridge.bridge import HORIZON_SLEW_S_PER_S
 from cohaptic.bridge.emulation import MAX_TIMER_LEAD_S
 from cohaptic.bridge.frames import encode_packet_frame
 from cohaptic.bridge.handshake import encode_hello
+from cohaptic.bridge.identity import sign_hello
+from cohaptic.security.site_secrets import link_secret
 from cohaptic.engine import load_session
 from cohaptic.engine.packet import PeerPacket
 from cohaptic.engine.environment import SiteVE
@@ -209,7 +211,8 @@ async def _raw_hello(port: int, **over) -> tuple[Any, dict]:
     ws = await websockets.connect(f"ws://127.0.0.1:{port}/ws/peer")
     msg = json.loads(encode_hello(1, SESSION.fingerprint(), TOKEN, "three-user"))
     msg.update(over)
-    await ws.send(json.dumps(msg))
+    signed, _ = sign_hello(json.dumps(msg), link_secret(1, 2, TOKEN), 2)   # as site 1 would
+    await ws.send(signed)
     reply = json.loads(await ws.recv())
     return ws, reply
 
