@@ -1,7 +1,8 @@
 """Who delays a site's peer links, from its command line: the site itself
 (``--emulate-links``, optionally each link's round trip, jitter and loss given with
 ``--link-rtt``/``--link-jitter-s``/``--link-loss``), the kernel (``--netem-links``: netem
-already delays the packets, as the compose entrypoint arranges), or nobody.
+already delays the packets, as the compose entrypoint arranges; ``--kernel-links``: a
+``cohaptic netpath`` delayer does), or nobody.
 
 The per-link flags let the compose entrypoint fall back to application-level emulation
 with the very delays it would have given netem (half the round trip each way, the
@@ -34,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--netem-links", action="store_true",
                    help="the kernel (netem) already delays the peer links; shown as "
                         "emulation 'netem' in /api/peers (set by docker/netem-entrypoint.sh)")
+    p.add_argument("--kernel-links", action="store_true",
+                   help="a kernel-path delayer (cohaptic netpath delay, NFQUEUE) already "
+                        "delays the peer links; shown as emulation 'kernel' in /api/peers")
 
 
 def _seconds(text: str, what: str) -> float:
@@ -58,16 +62,17 @@ def link_shaping(args: argparse.Namespace, session: Any,
     """(per-peer (outgoing, incoming) impairments overriding the session's, who else
     shapes the links) for the bridge; a clear error for any inconsistent flag."""
     overrides = bool(args.link_rtt) or args.link_jitter_s is not None or args.link_loss is not None
-    if args.netem_links and args.emulate_links:
-        raise CohapticError("--netem-links and --emulate-links exclude each other: either the "
-                            "kernel or the site delays the links, not both")
+    kernel_links = getattr(args, "kernel_links", False)
+    if sum(map(bool, (args.netem_links, kernel_links, args.emulate_links))) > 1:
+        raise CohapticError("--netem-links, --kernel-links and --emulate-links exclude each "
+                            "other: either the kernel or the site delays the links, not both")
     if overrides and not args.emulate_links:
         raise CohapticError("--link-rtt/--link-jitter-s/--link-loss need --emulate-links "
                             "(they set the application-level link emulation)")
     if overrides and args.link_profile is not None:
         raise CohapticError("--link-rtt/--link-jitter-s/--link-loss and --link-profile "
                             "exclude each other")
-    shaped_by = "netem" if args.netem_links else None
+    shaped_by = "netem" if args.netem_links else ("kernel" if kernel_links else None)
     if not overrides:
         return {}, shaped_by
     from ..bridge.emulation import LinkImpairment, impairment_for
