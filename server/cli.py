@@ -21,8 +21,13 @@ COMMANDS = {
     "analyze": "cohaptic.commands.analyze",
     "optimize": "cohaptic.commands.optimize",
     "sweep": "cohaptic.commands.sweep",
+    "schedule": "cohaptic.commands.schedule",
     "compose": "cohaptic.commands.compose",
     "certs": "cohaptic.commands.certs",
+    "tokens": "cohaptic.commands.tokens",
+    "mirror": "cohaptic.commands.mirror",
+    "probe": "cohaptic.commands.probe",
+    "report": "cohaptic.commands.report",
     "netpath": "cohaptic.commands.netpath",
 }
 
