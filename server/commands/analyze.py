@@ -38,6 +38,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--band-rad-s", type=float, default=10.0,
                    help="upper end of the frequency band the measures average over (rad/s)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--users", metavar="FILE|arm-range", default=None,
+                   help="also the worst spectral radius over a set of hands (arm-range: mass "
+                        "0.1-1 kg, damping 0-10 N*s/m, stiffness 0-300 N/m; docs/analysis.md)")
     p.add_argument("--plots", metavar="DIR", default=None,
                    help="write Bode-style PNGs of h, g_i, d_i (Figs 6.1-6.3) into DIR")
     p.set_defaults(func=run)
@@ -119,7 +122,13 @@ def run(args: argparse.Namespace) -> int:
     if args.forcing_site is not None and args.forcing_site not in session.site_ids:
         raise CohapticError(f"--forcing-site: site {args.forcing_site} does not exist")
     band = Band(hi_rad_s=args.band_rad_s)
+    hands = None
+    if args.users is not None:
+        from ..analysis.robust import parse_hand_set
+
+        hands = parse_hand_set(args.users)
     result = evaluate(session, forcing_site=args.forcing_site, band=band)
+    result.update(margin_result(session, args.forcing_site, hands))
     if args.plots:
         from ..analysis.plots import plot_responses
 
@@ -129,7 +138,37 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(result, indent=2))
     else:
         print(format_result(session.name, result))
+        print(format_margins(result))
     return 0
+
+
+def margin_result(session: Any, forcing_site: int | None, hands: Any = None) -> dict[str, Any]:
+    """``{"delay_margin": {check: …}}`` and, given a hand set, ``{"hands": …}``."""
+    from ..analysis.margins import delay_margins
+
+    out: dict[str, Any] = {"delay_margin": {
+        c: m.as_dict() for c, m in delay_margins(session, forcing_site=forcing_site).items()}}
+    if hands is not None:
+        from ..analysis.robust import worst_over_hands
+
+        out["hands"] = worst_over_hands(session, hands, forcing_site=forcing_site)
+    return out
+
+
+def format_margins(result: dict[str, Any]) -> str:
+    """The delay margins (and the hand set's worst radius) as lines under the table."""
+    from ..analysis.margins import DelayMargin
+
+    m = {c: DelayMargin(**v) for c, v in result["delay_margin"].items()}
+    lines = [f"stable round trips (design {m['thesis'].design_rtt_ms:g} ms): "
+             f"{m['thesis'].text()} (forcing user / no user), "
+             f"{m['all_users'].text()} (every user coupled as well)"]
+    h = result.get("hands")
+    if h:
+        lines.append(f"hands {h['hands']} ({h['points']} points): worst radius "
+                     f"{h['forcing_user']['radius']:.4f} forcing user, "
+                     f"{h['all_users']['radius']:.4f} every user coupled")
+    return "\n".join(lines)
 
 
 def format_result(name: str, result: dict[str, Any]) -> str:
