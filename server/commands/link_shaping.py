@@ -18,7 +18,32 @@ from typing import Any
 from ..engine.errors import CohapticError
 from .peer_args import parse_peer_items
 
-__all__ = ["add_arguments", "parse_link_rtts", "link_shaping"]
+__all__ = ["add_arguments", "parse_link_rtts", "link_shaping", "link_profile_arg",
+           "named_profile", "NAMED_PROFILES"]
+
+# the bridge's named profiles (cohaptic.bridge.NETWORK_PROFILES, thesis Table 2.1), spelled
+# out so that the CLI loads without importing the bridge
+NAMED_PROFILES = ("bristol", "amsterdam", "north-carolina", "lan")
+
+
+def _is_profile_file(text: str) -> bool:
+    return text.endswith(".toml") or "/" in text
+
+
+def link_profile_arg(text: str) -> str:
+    """``--link-profile``'s argparse type: a named profile or a profile file
+    (``cohaptic probe --out``), else argparse's one-line refusal."""
+    if text in NAMED_PROFILES or _is_profile_file(text):
+        return text
+    raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from "
+                                     f"{', '.join(NAMED_PROFILES)}, or a profile FILE.toml "
+                                     "written by cohaptic probe)")
+
+
+def named_profile(value: str | None) -> str | None:
+    """The named profile the bridge applies itself (None for a profile file, whose
+    impairments :func:`link_shaping` returns)."""
+    return None if value is None or _is_profile_file(value) else value
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -73,6 +98,8 @@ def link_shaping(args: argparse.Namespace, session: Any,
         raise CohapticError("--link-rtt/--link-jitter-s/--link-loss and --link-profile "
                             "exclude each other")
     shaped_by = "netem" if args.netem_links else ("kernel" if kernel_links else None)
+    if args.link_profile is not None and named_profile(args.link_profile) is None:
+        return _file_profile(args.link_profile, session, site_id), shaped_by
     if not overrides:
         return {}, shaped_by
     from ..bridge.emulation import LinkImpairment, impairment_for
@@ -94,3 +121,42 @@ def link_shaping(args: argparse.Namespace, session: Any,
 
     return {peer: (direction(site_id, peer, peer), direction(peer, site_id, peer))
             for peer in session.peers(site_id)}, shaped_by
+
+
+def _file_profile(path: str, session: Any,
+                  site_id: int) -> dict[int, tuple[Any, Any]]:
+    """Every link's two directions from a profile file: half its round trip each way,
+    its jitter and its loss."""
+    from ..bridge.emulation import LinkImpairment
+    from ..netpath.profile import load_path_profile
+
+    profile = load_path_profile(path)          # PathProfileError: one line naming the file
+    one_way = LinkImpairment(profile.rtt_s / 2.0, profile.jitter_rms_s, profile.loss)
+    return {peer: (one_way, one_way) for peer in session.peers(site_id)}
+
+
+def add_profile_file_argument(p: argparse.ArgumentParser) -> None:
+    """``--link-profile FILE`` for ``simulate`` and ``optimize``: a measured path's round trip
+    (and, for the simulator, its jitter and loss) in place of ``--rtt-ms``."""
+    p.add_argument("--link-profile", default=None, metavar="FILE.toml",
+                   help="a measured path (cohaptic probe --out): its round trip on every link "
+                        "(and its jitter and loss where the command models them); excludes --rtt-ms")
+
+
+def take_profile_file(args: argparse.Namespace, *, channel: bool) -> None:
+    """Fill ``args.rtt_ms`` (and with ``channel`` ``args.jitter_ms``/``args.loss`` where not
+    given) from ``--link-profile FILE``; a clear error if both it and ``--rtt-ms`` are given."""
+    if getattr(args, "link_profile", None) is None:
+        return
+    if args.rtt_ms is not None:
+        raise CohapticError("--link-profile and --rtt-ms exclude each other (the profile "
+                            "holds the round trip)")
+    from ..netpath.profile import load_path_profile
+
+    profile = load_path_profile(args.link_profile)
+    args.rtt_ms = profile.rtt_s * 1e3
+    if channel:
+        if getattr(args, "jitter_ms", None) is None:
+            args.jitter_ms = profile.jitter_rms_s * 1e3
+        if getattr(args, "loss", None) is None and profile.loss > 0.0:
+            args.loss = profile.loss

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from ..engine.errors import CohapticError
+from . import link_shaping
 from .analyze import add_system_arguments, build_session, format_result
 
 __all__ = ["register", "parse_bound"]
@@ -32,6 +33,7 @@ def register(subparsers: Any) -> None:
     add_system_arguments(p)
     p.add_argument("--rtt-ms", type=float, default=None,
                    help="round-trip delay on every link in ms (half each way)")
+    link_shaping.add_profile_file_argument(p)
     p.add_argument("--global", dest="global_search", action="store_true",
                    help="differential evolution over the bounds, then SLSQP (slower)")
     p.add_argument("--site", type=int, default=None,
@@ -82,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         raise CohapticError(f"--delta must be in (0, 1], got {args.delta}")
     if args.maxiter < 1:
         raise CohapticError(f"--maxiter must be >= 1, got {args.maxiter}")
+    link_shaping.take_profile_file(args, channel=False)
     if args.rtt_ms is not None and not (math.isfinite(args.rtt_ms) and args.rtt_ms > 0):
         raise CohapticError(f"--rtt-ms must be > 0, got {args.rtt_ms}")
     session = build_session(args, scheme_alone=True)

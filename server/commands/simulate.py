@@ -11,6 +11,7 @@ from typing import Any
 
 from ..engine.errors import CohapticError, SessionError
 from ..jsonsafe import finite_or_none
+from . import link_shaping
 
 __all__ = ["register", "simulate"]
 
@@ -27,6 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scheme", choices=SCHEMES, help="override the session's scheme")
     p.add_argument("--rtt-ms", type=float, help="the same round trip on every link (ms)")
     p.add_argument("--jitter-ms", type=float, help="delay jitter, standard deviation (ms)")
+    link_shaping.add_profile_file_argument(p)
     p.add_argument("--loss", type=float, help="packet loss probability in [0, 1)")
     p.add_argument("--loss-model", choices=("bernoulli", "gilbert"), default=None,
                    help="independent losses or Gilbert-Elliott bursts (default bernoulli)")
@@ -55,6 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _apply_overrides(session, args: argparse.Namespace):
+    link_shaping.take_profile_file(args, channel=True)
     if args.scheme:
         session = session.with_scheme(args.scheme)
     if args.rtt_ms is not None:

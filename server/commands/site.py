@@ -32,9 +32,7 @@ __all__ = ["register", "parse_peers", "parse_device"]
 
 log = logging.getLogger("cohaptic.site")
 
-# the bridge's named profiles (cohaptic.bridge.NETWORK_PROFILES, thesis Table 2.1), spelled
-# out so that the CLI loads without importing the bridge
-LINK_PROFILES = ("bristol", "amsterdam", "north-carolina", "lan")
+LINK_PROFILES = link_shaping.NAMED_PROFILES
 
 
 def register(subparsers: Any) -> None:
@@ -62,9 +60,11 @@ def register(subparsers: Any) -> None:
                    help="file whose first line is the session token (default: a random token, printed)")
     p.add_argument("--emulate-links", action="store_true",
                    help="apply the session's delay/jitter/loss to outgoing peer packets in the application")
-    p.add_argument("--link-profile", default=None, choices=LINK_PROFILES, metavar="NAME",
+    p.add_argument("--link-profile", default=None, type=link_shaping.link_profile_arg,
+                   metavar="NAME|FILE",
                    help="with --emulate-links: every link gets this network profile's delay "
-                        f"and jitter (thesis Table 2.1) instead of the session's ({', '.join(LINK_PROFILES)})")
+                        f"and jitter (thesis Table 2.1: {', '.join(LINK_PROFILES)}), or a "
+                        "measured path's (a FILE.toml from cohaptic probe), instead of the session's")
     link_shaping.add_arguments(p)
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO for the haptic loop")
     p.add_argument("--realtime-bridge", action="store_true",
@@ -224,7 +224,8 @@ def run(args: argparse.Namespace) -> int:
     ctx.peer_cert_required = tls is not None and tls.ca is not None
     ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
     ctx.bridge = _make_bridge(runtime, peers, token, args.emulate_links,
-                              args.link_profile, ctx.session_control.apply_remote,
+                              link_shaping.named_profile(args.link_profile),
+                              ctx.session_control.apply_remote,
                               shaping, client_context(tls) if tls else None)
     if not args.no_viewer:
         ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control,

@@ -102,3 +102,5 @@ def load_path_profile(path: str | Path) -> PathProfile:
                            table.get("packet_rate_hz", 125.0))
     except KeyError as exc:
         raise PathProfileError(f"network profile {p}: [profile] needs {exc.args[0]}") from None
+    except PathProfileError as exc:
+        raise PathProfileError(f"network profile {p}: {exc}") from None

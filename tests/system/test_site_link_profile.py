@@ -49,3 +49,18 @@ def test_a_profile_without_emulated_links_is_a_one_line_error(tmp_path):
 def test_an_unknown_profile_is_refused_by_name(tmp_path):
     out = _site_cli(tmp_path, "--emulate-links", "--link-profile", "mars")
     assert out.returncode == 2 and "invalid choice: 'mars'" in out.stderr, out.stderr
+
+
+def test_a_measured_profile_file_sets_every_emulated_link(tmp_path):
+    from cohaptic.netpath.profile import PathProfile, write_path_profile
+
+    path = write_path_profile(tmp_path / "measured.toml", PathProfile("lab", 0.1862, 0.0004))
+    nobody = f"ws://127.0.0.1:{free_port()}"
+    with site_process(tmp_path, session=SESSION, site=1, device="sim", peers={2: nobody},
+                      extra_args=["--emulate-links", "--link-profile", str(path)]) as site:
+        (link,) = site.get("/api/peers")
+        assert abs(link["emulated_rtt_ms"] - 186.2) < 1e-6, link
+    (tmp_path / "broken.toml").write_text("[profile]\nrtt_s = -1\njitter_rms_s = 0\n")
+    out = _site_cli(tmp_path, "--emulate-links", "--link-profile", "broken.toml")
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "broken.toml" in out.stderr and "rtt_s" in out.stderr
