@@ -23,11 +23,12 @@ from typing import Any, Callable, Mapping
 
 from ..engine.backoff import backoff_delay_s
 from ..engine.errors import CohapticError, PacketError
-from ..engine.limits import limits_for, packet_violation
+from ..engine.limits import limits_for, packet_violation, scaled_limits
 from ..engine.packet import PACKET_SIZE, PeerPacket
 from ..engine.session import Session
 from ..security.site_secrets import SiteSecrets, link_secret
 from .announcements import AnnouncementFlood
+from .datagram import FLAG_HEARS, DatagramError
 from .emulation import LinkEmulator, LinkImpairment, impairment_for
 from .frames import MAX_CONTROL_BYTES, MAX_ECHO_HOLD_S, PACKET_FRAME_SIZE, decode_packet_frame, \
     encode_packet_frame
@@ -41,6 +42,9 @@ from .log_limit import RateLimitedLog
 from .protocols import BridgeRuntime
 from .sockets import CLOSE_MESSAGE_TOO_BIG, ClientSocket, Closed, ServerSocket, Socket
 from .status import metrics_row, peer_row
+from .transport_choice import TRANSPORTS
+from .transports import Transports
+from .udp_link import UdpLink
 
 __all__ = ["PeerBridge", "BridgeConfigError", "GarbageMeter", "backoff_delay_s", "peer_url",
            "next_horizon_s", "HORIZON_SLEW_S_PER_S", "MIN_RTT_SAMPLES"]
@@ -57,6 +61,7 @@ STILL_SENDING_S = 1.0           # a linked peer that sent a frame this recently 
 DUPLICATE_REDIAL_S = 10.0       # a dialer refused as a duplicate tries again this rarely
 SEND_QUEUE_FRAMES = 512         # per link; a full queue drops (and counts) the frame
 CLOSE_NORMAL, CLOSE_GOING_AWAY = 1000, 1001
+HOSTILE_RANGE_FACTOR = 10.0     # a packet beyond 10x the limits counts toward closing the link
 
 
 class BridgeConfigError(CohapticError, ValueError):
@@ -81,10 +86,13 @@ class PeerBridge:
                  on_session_change: Callable[[Session], Any] | None = None,
                  seed: int | None = None, ssl_context: Any = None,
                  site_secrets: SiteSecrets | None = None,
-                 certificate_names: bool = False) -> None:
+                 certificate_names: bool = False, transport: str = "ws",
+                 udp_host: str = "127.0.0.1", udp_port: int = 0) -> None:
         """``site_secrets``: this site's pair keys (``--site-secrets``): the hello proves
         the site with them, not with the token. ``certificate_names``: over TLS with the
-        session CA, the peer's certificate must name the site it claims (both ends)."""
+        session CA, the peer's certificate must name the site it claims (both ends).
+        ``transport``: ``auto``, ``udp`` or ``ws`` (docs/bridge.md, transports), with the
+        datagram port on ``udp_host:udp_port`` (0: any free port) unless ``ws``."""
         if not token:
             raise BridgeConfigError("the peer token must not be empty")
         self.runtime = runtime
@@ -147,6 +155,15 @@ class PeerBridge:
                                         f"session: cohaptic tokens --sites N)")
         self._replays = ReplayGuard()
         self._duplicate_of: set[int] = set()     # peers that refused us as a duplicate
+        self._hostile_limits = scaled_limits(self._limits, HOSTILE_RANGE_FACTOR)
+        if transport not in TRANSPORTS:
+            raise BridgeConfigError(f"transport {transport!r}: choose one of "
+                                    f"{', '.join(TRANSPORTS)}")
+        try:
+            self.transports = Transports(self.site_id, transport, udp_host, udp_port,
+                                         self._count_udp)
+        except DatagramError as exc:
+            raise BridgeConfigError(exc.strerror) from None
 
     def link_secret(self, peer_id: int) -> bytes:
         """The secret this site shares with ``peer_id`` alone: its pair key
@@ -158,6 +175,7 @@ class PeerBridge:
     async def start(self) -> None:
         """Take the runtime's outgoing packets and start dialing the higher-id peers."""
         self._stopping = False
+        self.transports.start()
         self.runtime.set_outgoing_handler(self._on_outgoing)
         for link in self._links.values():
             if link.url is not None:
@@ -176,6 +194,7 @@ class PeerBridge:
                 await link.sock.close(CLOSE_GOING_AWAY, "site stopping")
         await asyncio.gather(*self._tasks, *self._serving, return_exceptions=True)
         self._tasks.clear()
+        self.transports.close()
 
     @property
     def fingerprint(self) -> str:
@@ -203,6 +222,7 @@ class PeerBridge:
                                      self._replays)
                 self._check_certificate(hello.site_id, certificate_name)
                 self._check_duplicate(self._links[hello.site_id], hello.epoch)
+                theirs = self.transports.their_offer(msg, hello.site_id)
             except Refusal as r:
                 self._count(None, f"refused_{r.reason}")
                 self._warn.warning(("refused", r.reason), "site %d refused a peer: %s",
@@ -225,13 +245,23 @@ class PeerBridge:
                 return
             if on_hello is not None:
                 on_hello()
+            extra, my_nonce = self.transports.offer() if theirs is not None else (None, None)
             try:
                 await sock.send(sign_accept(encode_accept(self.site_id, self.fingerprint,
-                                                          self.epoch),
+                                                          self.epoch, extra),
                                             self.link_secret(hello.site_id), hello.site_id, nonce))
             except Closed:
                 return
-            await self._serve(self._links[hello.site_id], sock, hello.epoch)
+            udp = None
+            host = getattr(getattr(websocket, "client", None), "host", None)
+            if theirs is not None and my_nonce is not None and host:
+                udp = self.transports.path(
+                    hello.site_id, secret=self.link_secret(hello.site_id), dialer=hello.site_id,
+                    acceptor=self.site_id, my_nonce=my_nonce, theirs=theirs,
+                    peer_addr=(host, theirs.port),
+                    packet_period_s=self.runtime.session.packet_period_s(self.site_id,
+                                                                         hello.site_id))
+            await self._serve(self._links[hello.site_id], sock, hello.epoch, udp)
         finally:
             if task is not None:
                 self._serving.discard(task)
@@ -291,15 +321,17 @@ class PeerBridge:
     async def _dial_handshake(self, link: Link, sock: ClientSocket) -> bool:
         """Say hello, check the answer, serve the link; True if it was established."""
         key = self.link_secret(link.peer_id)
+        extra, my_nonce = self.transports.offer()
         try:
             hello, nonce = sign_hello(encode_hello(self.site_id, self.fingerprint, self.token,
-                                                   self.runtime.session.name, self.epoch),
+                                                   self.runtime.session.name, self.epoch, extra),
                                       key, link.peer_id)
             await sock.send(hello)
             reply = await asyncio.wait_for(sock.recv(), HANDSHAKE_TIMEOUT_S)
             msg = parse_control(reply, MAX_CONTROL_BYTES)
             epoch = check_accept(msg, expected_site=link.peer_id, fingerprint=self.fingerprint)
             verify_accept(msg, key, self.site_id, nonce)
+            theirs = self.transports.their_offer(msg, link.peer_id)
             if self.certificate_names and link.url is not None and link.url.startswith("wss://"):
                 from ..security.tls import peer_certificate_name
                 self._check_certificate(link.peer_id,
@@ -329,17 +361,32 @@ class PeerBridge:
             self._duplicate_of.discard(link.peer_id)
             log.warning("site %d: site %d took this process as site %d now",
                         self.site_id, link.peer_id, self.site_id)
-        await self._serve(link, sock, epoch)
+        await self._serve(link, sock, epoch, await self._dial_path(link, theirs, my_nonce))
         return True
 
+    async def _dial_path(self, link: Link, theirs: Any, my_nonce: bytes | None) -> UdpLink | None:
+        """The dialer's datagram path: to its URL's host at the port the acceptor offered."""
+        if theirs is None or my_nonce is None or link.url is None:
+            return None
+        from urllib.parse import urlsplit
+
+        addr = await self.transports.resolve(urlsplit(link.url).hostname or "", theirs.port)
+        if addr is None:
+            return None
+        return self.transports.path(
+            link.peer_id, secret=self.link_secret(link.peer_id), dialer=self.site_id,
+            acceptor=link.peer_id, my_nonce=my_nonce, theirs=theirs, peer_addr=addr,
+            packet_period_s=self.runtime.session.packet_period_s(self.site_id, link.peer_id))
+
     # ------------------------------------------------------------------ an open link
-    async def _serve(self, link: Link, sock: Socket, epoch: int = 0) -> None:
+    async def _serve(self, link: Link, sock: Socket, epoch: int = 0,
+                     udp: UdpLink | None = None) -> None:
         self._note_epoch(link, epoch)
         old = link.sock
         if old is not None:
             link.close_request = (CLOSE_NORMAL, "replaced by a newer connection")
             await old.close(CLOSE_NORMAL, "replaced by a newer connection")
-        self._attach(link, sock)
+        self._attach(link, sock, udp)
         self._links_log.info(("up", link.peer_id), "site %d: link to site %d up",
                              self.site_id, link.peer_id)
         writer = asyncio.create_task(self._write(link, sock, link.queue))
@@ -377,9 +424,16 @@ class PeerBridge:
         if exc.code == CLOSE_MESSAGE_TOO_BIG:
             self._count(link, "oversized")
 
-    def _attach(self, link: Link, sock: Socket) -> None:
+    def _attach(self, link: Link, sock: Socket, udp: UdpLink | None = None) -> None:
         if link.emulator is not None:
             link.emulator.close()
+        if link.udp is not None:
+            link.udp.close()
+        link.udp = udp
+        link.ws_reason = ("this site runs --transport ws" if self.transports.mode == "ws"
+                          else f"site {link.peer_id} offers no datagrams")
+        if udp is not None:
+            self.transports.open(udp, lambda data, now_s: self._on_datagram(link, udp, data, now_s))
         link.sock = sock
         link.stats = LinkStats()
         link.queue = asyncio.Queue(SEND_QUEUE_FRAMES)
@@ -389,7 +443,7 @@ class PeerBridge:
         link.connected_since_s = time.monotonic()
         link.connects += 1
         link.last_error = None
-        link.emulator = (LinkEmulator(link.outgoing, link.enqueue,
+        link.emulator = (LinkEmulator(link.outgoing, lambda frame: self._send_frame(link, frame),
                                       rng=random.Random(self._rng.random()))
                          if link.outgoing is not None else None)
 
@@ -398,6 +452,9 @@ class PeerBridge:
         link.queue = None
         if link.emulator is not None:
             link.emulator.close()
+        if link.udp is not None:
+            link.udp.close()
+            link.udp = None
 
     @staticmethod
     async def _write(link: Link, sock: Socket, queue: asyncio.Queue[bytes | str] | None) -> None:
@@ -430,17 +487,37 @@ class PeerBridge:
             echo_t = link.echo_send_s if hold <= MAX_ECHO_HOLD_S else -1.0
             hold = hold if echo_t >= 0.0 else 0.0
         link.seq += 1
-        frame = encode_packet_frame(link.seq, now, echo_t, hold, data, self.epoch)
+        udp = link.udp
+        frame = encode_packet_frame(link.seq, now, echo_t, hold, data, self.epoch,
+                                    udp.flags(now) if udp is not None else 0)
         if link.emulator is not None:
             link.emulator.submit(frame)
         else:
-            link.enqueue(frame)
+            self._send_frame(link, frame)
+
+    def _send_frame(self, link: Link, frame: bytes) -> None:
+        """One packet frame out, as a datagram when the link's choice says so (at
+        release, past the emulator), else on the websocket."""
+        udp = link.udp
+        if udp is not None:
+            now = time.monotonic()
+            if udp.choice.current(now) == "udp":
+                if udp.send_frame(frame, now):
+                    link.tx_frames += 1
+                else:
+                    link.tx_udp_failed += 1
+                return
+        link.enqueue(frame)
 
     # ------------------------------------------------------------------ incoming
     def _count(self, link: Link | None, reason: str) -> None:
         self.runtime.rejected[f"peer:{reason}"] += 1
         if link is not None:
             link.rejected[reason] += 1
+
+    def _count_udp(self, reason: str, n: int = 1) -> None:
+        """A datagram dropped before it could be told whose it was (strangers, kernel)."""
+        self.runtime.rejected[f"peer:{reason}"] += n
 
     def _reject(self, link: Link, reason: str, now_s: float) -> None:
         self._count(link, reason)
@@ -458,6 +535,23 @@ class PeerBridge:
         if len(data) > PACKET_FRAME_SIZE:
             self._reject(link, "oversized", now)
             return
+        self._on_packet_frame(link, data, now)
+
+    def _on_datagram(self, link: Link, udp: UdpLink, data: bytes, now: float) -> None:
+        """A datagram read from the peer's socket: opened, then checked as a frame.
+        Its own refusals (``udp_*``) never count toward closing the link."""
+        if link.udp is not udp:
+            return
+        kind, value = udp.receive(data, now)
+        if kind == "reject":
+            assert isinstance(value, str)
+            self._count(link, value)
+        elif kind == "frame":
+            assert isinstance(value, bytes)
+            self._on_packet_frame(link, value, now)
+
+    def _on_packet_frame(self, link: Link, data: bytes, now: float) -> None:
+        """A binary frame from either transport: checked, measured, delivered."""
         try:
             header, payload = decode_packet_frame(data)
             packet = PeerPacket.from_bytes(payload)
@@ -470,8 +564,15 @@ class PeerBridge:
         if header.epoch != link.peer_epoch:     # not from the instance that shook hands
             self._reject(link, "epoch", now)
             return
+        if link.udp is not None:
+            link.udp.choice.on_peer_flag(bool(header.flags & FLAG_HEARS))
         if packet_violation(packet, self._limits) is not None:
-            self._reject(link, "range", now)     # a valid format, an impossible state
+            # refused; hostile (toward closing the link) only far beyond the limits: an
+            # honest peer's diverged copy is the guard's and recovery's business
+            if packet_violation(packet, self._hostile_limits) is not None:
+                self._reject(link, "range", now)
+            else:
+                self._count(link, "range")
             return
         st = link.stats
         fate = st.on_frame(header.seq, header.send_time_s, now)
@@ -556,8 +657,21 @@ class PeerBridge:
                     link.last_error = "idle: no frame for %.1f s" % (now - since)
                     await link.sock.close(CLOSE_GOING_AWAY, "idle")
                     continue
+                if link.udp is not None:
+                    self._keep_datagrams(link, link.udp, now)
                 if not stall.holding(now):
                     self._update_horizon(link, stall.step_dt_s(dt))
+
+    def _keep_datagrams(self, link: Link, udp: UdpLink, now: float) -> None:
+        """A probe when nothing went out by datagram for a probe period (so ``auto``
+        finds the path again), and a line when the transport changes."""
+        if udp.probe_due(now):
+            udp.send_probe(now)
+        before = udp.choice.switches
+        now_on = udp.choice.current(now)
+        if udp.choice.switches != before:
+            self._links_log.info(("transport", link.peer_id), "site %d: link to site %d on %s (%s)",
+                                 self.site_id, link.peer_id, now_on, udp.choice.reason(now))
 
     def _update_horizon(self, link: Link, dt_s: float) -> None:
         """Delay-aware prediction: the horizon follows the measured one-way delay."""
@@ -587,5 +701,7 @@ class PeerBridge:
     def metrics(self) -> dict[str, Any]:
         """Bridge counters for ``GET /api/metrics``: per peer, what was sent, dropped,
         emulated and rejected; and how often this process's event loop stalled."""
-        return {"event_loop_stalls": self.stalls,
+        ep = self.transports.endpoint
+        return {"event_loop_stalls": self.stalls, "transport": self.transports.mode,
+                "udp": ep.stats() if ep is not None else None,
                 "peers": {str(pid): metrics_row(link) for pid, link in self._links.items()}}

@@ -39,12 +39,14 @@ class FrameHeader:
     echo_time_s: float
     echo_hold_s: float
     epoch: int = 0
+    flags: int = 0              # FLAG_HEARS (datagram.py): the sender hears our datagrams
 
 
 def encode_packet_frame(seq: int, send_time_s: float, echo_time_s: float, echo_hold_s: float,
-                        packet: bytes, epoch: int = 0) -> bytes:
+                        packet: bytes, epoch: int = 0, flags: int = 0) -> bytes:
     """The binary frame for one peer packet (``packet`` is ``PeerPacket.to_bytes()``)."""
-    return _HEADER.pack(KIND_PACKET, FRAME_VERSION, 0, seq & 0xFFFFFFFF, epoch & 0xFFFFFFFF,
+    return _HEADER.pack(KIND_PACKET, FRAME_VERSION, flags & 0xFFFF, seq & 0xFFFFFFFF,
+                        epoch & 0xFFFFFFFF,
                         send_time_s, echo_time_s, echo_hold_s) + packet
 
 
@@ -52,7 +54,7 @@ def decode_packet_frame(data: bytes) -> tuple[FrameHeader, bytes]:
     """Split and check a frame's header; the payload is validated by ``PeerPacket``."""
     if len(data) != PACKET_FRAME_SIZE:
         raise PacketError("size", f"expected a {PACKET_FRAME_SIZE}-byte frame, got {len(data)}")
-    kind, version, _reserved, seq, epoch, t, echo_t, hold = _HEADER.unpack_from(data)
+    kind, version, flags, seq, epoch, t, echo_t, hold = _HEADER.unpack_from(data)
     if kind != KIND_PACKET:
         raise PacketError("kind", f"unknown frame kind {kind}")
     if version != FRAME_VERSION:
@@ -61,4 +63,4 @@ def decode_packet_frame(data: bytes) -> tuple[FrameHeader, bytes]:
         raise PacketError("non_finite", "a frame timestamp is NaN or infinite")
     if not 0.0 <= hold <= MAX_ECHO_HOLD_S:
         raise PacketError("range", f"echo hold {hold!r} s is outside [0, {MAX_ECHO_HOLD_S:g}]")
-    return FrameHeader(seq, t, echo_t, hold, epoch), data[HEADER_SIZE:]
+    return FrameHeader(seq, t, echo_t, hold, epoch, flags), data[HEADER_SIZE:]

@@ -28,7 +28,8 @@ BRIDGE_PROTOCOL_VERSION = 1
 CLOSE_POLICY_VIOLATION = 1008
 MAX_TOKEN_CHARS = 1024
 REFUSAL_REASONS = ("malformed", "protocol", "token", "site", "dialing_rule", "fingerprint",
-                   "identity", "clock", "replay", "duplicate")   # the last four: identity.py, bridge.py
+                   "identity", "clock", "replay", "duplicate",   # these four: identity.py, bridge.py
+                   "transport")                                   # transport_choice.py
 
 
 class Refusal(CohapticError):
@@ -58,17 +59,18 @@ def tokens_match(given: str, expected: str) -> bool:
 
 
 def encode_hello(site_id: int, fingerprint: str, token: str, session_name: str = "",
-                 epoch: int = 0) -> str:
-    """The dialer's ``hello`` text frame."""
+                 epoch: int = 0, extra: dict[str, Any] | None = None) -> str:
+    """The dialer's ``hello`` text frame (``extra``: more fields, e.g. the datagram offer)."""
     return json.dumps({"type": "hello", "protocol": BRIDGE_PROTOCOL_VERSION, "site": site_id,
                        "session": fingerprint, "token": token, "name": session_name,
-                       "epoch": epoch})
+                       "epoch": epoch, **(extra or {})})
 
 
-def encode_accept(site_id: int, fingerprint: str, epoch: int = 0) -> str:
-    """The accepting site's ``accept`` text frame."""
+def encode_accept(site_id: int, fingerprint: str, epoch: int = 0,
+                  extra: dict[str, Any] | None = None) -> str:
+    """The accepting site's ``accept`` text frame (``extra`` as in :func:`encode_hello`)."""
     return json.dumps({"type": "accept", "protocol": BRIDGE_PROTOCOL_VERSION, "site": site_id,
-                       "session": fingerprint, "epoch": epoch})
+                       "session": fingerprint, "epoch": epoch, **(extra or {})})
 
 
 def encode_refuse(reason: str, detail: str) -> str:

@@ -15,6 +15,7 @@ from .emulation import LinkEmulator, LinkImpairment
 from .horizon import HorizonController
 from .link_stats import LinkStats
 from .sockets import Socket
+from .udp_link import UdpLink
 
 __all__ = ["GARBAGE_LIMIT", "GARBAGE_LEAK_PER_S", "GarbageMeter", "Link"]
 
@@ -66,6 +67,9 @@ class Link:
         self.tx_frames = self.tx_unconnected = self.tx_queue_full = 0
         self.peer_epoch: int | None = None      # the peer instance's id from the handshake
         self.epoch_changes = 0
+        self.udp: UdpLink | None = None          # this connection's datagram path, if any
+        self.ws_reason = "not connected"         # why the websocket carries packets without one
+        self.tx_udp_failed = 0                   # frames the datagram socket did not take
 
     @property
     def connected(self) -> bool:

@@ -9,11 +9,21 @@ from typing import Any
 
 from .link import Link
 
-__all__ = ["peer_row", "metrics_row"]
+__all__ = ["peer_row", "metrics_row", "transport_of"]
 
 
 def _emulated_rtt_ms(link: Link) -> float | None:
     return link.emulated_rtt_s * 1e3 if link.emulated_rtt_s is not None else None
+
+
+def transport_of(link: Link, now_s: float) -> tuple[str | None, str]:
+    """What carries ``link``'s outgoing packets now (``udp``, ``ws``, None: not
+    connected) and why."""
+    if not link.connected:
+        return None, "not connected"
+    if link.udp is None:
+        return "ws", link.ws_reason
+    return link.udp.choice.current(now_s), link.udp.choice.reason(now_s)
 
 
 def peer_row(link: Link, *, site_id: int, configured_delay_s: float,
@@ -24,6 +34,7 @@ def peer_row(link: Link, *, site_id: int, configured_delay_s: float,
     ``shaped_by`` (e.g. ``"netem"``, the kernel) or None (the network alone)."""
     pid = link.peer_id
     s = link.stats.summary(now_s) if link.connected else None
+    transport, transport_reason = transport_of(link, now_s)
 
     def ms(key: str) -> float | None:
         v = s.get(key) if s else None
@@ -47,6 +58,8 @@ def peer_row(link: Link, *, site_id: int, configured_delay_s: float,
         "emulator": link.emulator.stats() if link.emulator else None,
         "tx_frames": link.tx_frames, "tx_dropped": link.tx_unconnected + link.tx_queue_full,
         "rejected": dict(link.rejected),
+        "transport": transport, "transport_reason": transport_reason,
+        "udp": link.udp.stats() if link.udp is not None else None,
     }
 
 
@@ -56,7 +69,9 @@ def metrics_row(link: Link) -> dict[str, Any]:
     return {
         "connected": link.connected, "connects": link.connects,
         "tx_frames": link.tx_frames, "tx_unconnected": link.tx_unconnected,
-        "tx_queue_full": link.tx_queue_full, "rejected": dict(link.rejected),
+        "tx_queue_full": link.tx_queue_full, "tx_udp_failed": link.tx_udp_failed,
+        "rejected": dict(link.rejected),
+        "udp": link.udp.stats() if link.udp is not None else None,
         "emulation": link.emulator.stats() if link.emulator else None,
         "emulated_rtt_ms": _emulated_rtt_ms(link),
         "rtt_recent_ms": {k: (v * 1e3 if k != "n" else v) for k, v in

@@ -10,6 +10,7 @@ why they are what they are: ``defaults.py``; reasoning in ``docs/reliability.md`
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -19,7 +20,8 @@ from .packet import PeerPacket
 from .session import Session
 from .vec import Vec3
 
-__all__ = ["Limits", "limits_for", "packet_violation", "in_box", "clamp_into"]
+__all__ = ["Limits", "limits_for", "packet_violation", "in_box", "clamp_into", "clamp_packet",
+           "scaled_limits"]
 
 
 @dataclass(frozen=True)
@@ -79,3 +81,45 @@ def packet_violation(p: PeerPacket, limits: Limits) -> str | None:
         if _norm(f) > fmax:
             return f"{name} {_norm(f):.3g} N exceeds {fmax:g} N"
     return None
+
+
+def scaled_limits(limits: Limits, factor: float) -> Limits:
+    """``limits`` grown ``factor`` times: the workspace about its centre, the speed and the
+    force. What lies beyond ``scaled_limits(limits, 10)`` no honest site sends, however
+    far its copy has diverged; between the two a packet is refused but not hostile."""
+    lo, hi = limits.workspace_min_m, limits.workspace_max_m
+    c = [0.5 * (lo[a] + hi[a]) for a in range(3)]
+    h = [0.5 * (hi[a] - lo[a]) * factor for a in range(3)]
+    return Limits((c[0] - h[0], c[1] - h[1], c[2] - h[2]), (c[0] + h[0], c[1] + h[1], c[2] + h[2]),
+                  limits.max_speed_m_per_s * factor, limits.max_force_n * factor)
+
+
+def _capped(v: Sequence[float], vmax: float) -> tuple[float, float, float]:
+    """``v`` scaled down to a norm just under ``vmax`` (zero if not finite)."""
+    if not all(math.isfinite(x) for x in v):
+        return (0.0, 0.0, 0.0)
+    n = _norm(v)
+    if n <= vmax:
+        return (v[0], v[1], v[2])
+    s = vmax / n * (1.0 - 1e-9)
+    return (v[0] * s, v[1] * s, v[2] * s)
+
+
+def clamp_packet(p: PeerPacket, limits: Limits) -> PeerPacket:
+    """``p`` itself when :func:`packet_violation` finds nothing; else the nearest packet
+    that passes (positions into their boxes, speeds and forces scaled to their maxima),
+    so that a sender whose copy diverged still sends what its peers take, and the
+    receivers' guard and recovery, not a refusal, deal with the divergence."""
+    if packet_violation(p, limits) is None:
+        return p
+    lo, hi = limits.workspace_min_m, limits.workspace_max_m
+    span = [hi[a] - lo[a] for a in range(3)]
+    wide_lo = [lo[a] - span[a] for a in range(3)]
+    wide_hi = [hi[a] + span[a] for a in range(3)]
+    vmax, fmax = limits.max_speed_m_per_s, limits.max_force_n
+    cp, hp = clamp_into(p.copy_pos, lo, hi), clamp_into(p.hip_pos, wide_lo, wide_hi)
+    return dataclasses.replace(
+        p, copy_pos=(cp[0], cp[1], cp[2]), hip_pos=(hp[0], hp[1], hp[2]),
+        copy_vel=_capped(p.copy_vel, vmax), hip_vel=_capped(p.hip_vel, vmax),
+        interaction_force=_capped(p.interaction_force, fmax),
+        user_force=_capped(p.user_force, fmax))

@@ -30,6 +30,7 @@ from .passivity import PassivityConfig
 __all__ = [
     "SCHEMES",
     "TOPOLOGIES",
+    "TRANSPORTS",
     "INTERACTIONS",
     "PRESETS",
     "BoxConfig",
@@ -208,6 +209,7 @@ class Session:
     box: BoxConfig = field(default_factory=BoxConfig)
     wall: WallConfig = field(default_factory=WallConfig)
     description: str = ""
+    transport: str = "auto"     # [network] transport: peer packets by udp, ws or auto (bridge.md)
     # Beyond the thesis (docs/beyond.md); the defaults leave its scheme exactly as it is.
     passivity: PassivityConfig = field(default_factory=PassivityConfig)
     deadband: DeadbandConfig = field(default_factory=DeadbandConfig)
@@ -360,7 +362,7 @@ class Session:
 _TOP_KEYS = {
     "name", "description", "scheme", "topology", "hub", "control_period_s", "interaction",
     "feedback_gain", "feedforward_gain", "contact_impulse_samples", "planar",
-    "box", "wall", "sites", "links", "passivity", "deadband", "force_predictor",
+    "box", "wall", "sites", "links", "passivity", "deadband", "force_predictor", "network",
 }
 _SITE_KEYS = {"id", "name", "hand_mass_kg", "local_stiffness_n_per_m", "local_damping_n_s_per_m",
               "max_force_n", "hand_stiffness_n_per_m", "hand_damping_n_s_per_m"}
@@ -478,6 +480,23 @@ def _parse_site(k: int, table: Any) -> SiteConfig:
     )
 
 
+TRANSPORTS = ("auto", "udp", "ws")
+
+
+def _parse_network(doc: Mapping[str, Any]) -> str:
+    """``[network] transport``: how this session's sites carry peer packets by default
+    (a site's ``--transport`` or ``$COHAPTIC_TRANSPORT`` overrides it; not agreed)."""
+    net_t = doc.get("network", {})
+    if not isinstance(net_t, dict):
+        raise SessionError("network", "must be a table")
+    _reject_unknown("network.", net_t, {"transport"})
+    transport = net_t.get("transport", "auto")
+    if transport not in TRANSPORTS:
+        raise SessionError("network.transport", f"unknown transport {transport!r}; "
+                           f"choose one of {', '.join(TRANSPORTS)}")
+    return transport
+
+
 def parse_session(doc: Mapping[str, Any], *, default_name: str = "session") -> Session:
     """Build and validate a :class:`Session` from a parsed TOML document."""
     _reject_unknown("", doc, _TOP_KEYS)
@@ -537,6 +556,7 @@ def parse_session(doc: Mapping[str, Any], *, default_name: str = "session") -> S
         wall=wall,
         sites=sites,
         links=links,
+        transport=_parse_network(doc),
         **_parse_extensions(doc),
     )
     return _validated(session)
@@ -611,6 +631,9 @@ def _validated(s: Session) -> Session:
         raise SessionError("sites", f"duplicate site id in {ids}")
     if not MIN_SITES <= len(ids) <= MAX_SITES:
         raise SessionError("sites", f"a session has {MIN_SITES} to {MAX_SITES} sites, got {len(ids)}")
+    if s.transport not in TRANSPORTS:
+        raise SessionError("network.transport", f"unknown transport {s.transport!r}; "
+                           f"choose one of {', '.join(TRANSPORTS)}")
     if s.hub is not None and s.hub not in ids:
         raise SessionError("hub", f"site {s.hub} does not exist")
     if s.force_predictor not in FORCE_PREDICTORS:
@@ -695,6 +718,8 @@ def _session_to_doc(s: Session) -> dict[str, Any]:
     }
     if s.hub is not None:
         doc["hub"] = s.hub
+    if s.transport != "auto":
+        doc["network"] = {"transport": s.transport}
     doc.update(_extension_doc(s))
     for ln in s.links:
         t: dict[str, Any] = {

@@ -21,6 +21,7 @@ from typing import Any
 
 from ...devices.force_safety import RAMP_S, STALE_AFTER_S
 from ...engine.errors import PacketError
+from ...engine.limits import clamp_packet
 from ...engine.packet import PeerPacket
 from ...engine.session import Session
 from ...engine.environment import SiteVE
@@ -198,8 +199,8 @@ class HapticLoop:
         src = hip.source(now)
         hip.set_hip(site, src)
         ch = self.channel
-        for dest, pkt in site.step():
-            ch.post(ipc.PeerPacketOut(dest, pkt.to_bytes()))
+        for dest, pkt in site.step():       # inside what the peers take (limits.clamp_packet)
+            ch.post(ipc.PeerPacketOut(dest, clamp_packet(pkt, site.limits).to_bytes()))
         hip.advance(src, site.user_force, site.time_s, self._shared_box())
         f = hip.device_output(site.user_force, now)
         if f is not None:
