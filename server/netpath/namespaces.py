@@ -5,11 +5,12 @@ Site k lives in namespace ``chp-<tag>-k`` with address ``10.213.X.k/24`` on a ve
 whose other end joins a bridge in this namespace (address ``.254``, so this process
 reaches every site's API). In each site's namespace, iptables queues the packets to each
 peer (``OUTPUT -d PEER -j NFQUEUE``) to one delayer process (``cohaptic netpath delay``)
-holding them that direction's one-way delay; loss is a kernel rule before the queue
-(``-m statistic --mode random``), changeable while running (``set_loss``). Everything is
-named with the run's tag (the creating pid and a counter), so ``sweep`` removes what a
-killed run left and nothing of a live one; ``close`` (the context manager's exit) removes
-this run's, whatever failed.
+holding them that direction's one-way delay. Loss is a kernel rule at the receiver
+(``INPUT -m statistic --mode random -j DROP``: dropped in OUTPUT, a packet would fail its
+sender's ``send`` with EPERM, which no network does), changeable while running
+(``set_loss``). Everything is named with the run's tag (the creating pid and a counter),
+so ``sweep`` removes what a killed run left and nothing of a live one; ``close`` (the
+context manager's exit) removes this run's, whatever failed.
 """
 
 from __future__ import annotations
@@ -86,15 +87,8 @@ def sweep() -> list[str]:
     """Delete the ``chp-`` namespaces (their processes killed) and links whose creating
     process is gone; returns their names. A live run's are left alone."""
     gone: list[str] = []
-    listing = _run("ip", "netns", "list", check=False).stdout.split("\n")
-    for line in listing:
-        name = line.split(" ")[0].strip()
-        m = _NS_RE.match(name)
-        if not m or _pid_alive(int(m.group(1), 16)):
-            continue
-        _kill_namespace_processes(name)
-        _run("ip", "netns", "del", name, check=False)
-        gone.append(name)
+    # Links first: deleting a veth's host end takes its namespace end with it at once,
+    # where a deleted namespace would free its veth later, in the kernel's own time.
     for line in _run("ip", "-o", "link", "show", check=False).stdout.split("\n"):
         parts = line.split(":")
         if len(parts) < 2:
@@ -104,6 +98,14 @@ def sweep() -> list[str]:
         if m and not _pid_alive(int(m.group(1), 16)):
             _run("ip", "link", "del", name, check=False)
             gone.append(name)
+    for line in _run("ip", "netns", "list", check=False).stdout.split("\n"):
+        name = line.split(" ")[0].strip()
+        m = _NS_RE.match(name)
+        if not m or _pid_alive(int(m.group(1), 16)):
+            continue
+        _kill_namespace_processes(name)
+        _run("ip", "netns", "del", name, check=False)
+        gone.append(name)
     return gone
 
 
@@ -270,7 +272,7 @@ class SiteNet:
 
     def _rules(self, site: int) -> None:
         self._ipt(site, "-N", _LOSS_CHAIN)
-        self._ipt(site, "-A", "OUTPUT", "-j", _LOSS_CHAIN)
+        self._ipt(site, "-A", "INPUT", "-j", _LOSS_CHAIN)
         for peer, _ in self._peers_delayed(site):
             self._ipt(site, "-A", "OUTPUT", "-d", f"{self.addr(peer)}/32", "-j", "NFQUEUE",
                       "--queue-num", str(peer))
@@ -282,7 +284,7 @@ class SiteNet:
             return
         for peer in self.sites:
             if peer != site:
-                self._ipt(site, "-A", _LOSS_CHAIN, "-d", f"{self.addr(peer)}/32", "-m", "statistic",
+                self._ipt(site, "-A", _LOSS_CHAIN, "-s", f"{self.addr(peer)}/32", "-m", "statistic",
                           "--mode", "random", "--probability", f"{loss:.6f}", "-j", "DROP")
 
     def set_loss(self, loss: float) -> None:
@@ -323,8 +325,8 @@ class SiteNet:
         for s in self.sites:
             _kill_namespace_processes(self.ns(s))
         for s in self.sites:
-            _run("ip", "netns", "del", self.ns(s), check=False)
             _run("ip", "link", "del", f"{PREFIX}{self.tag}v{s}", check=False)
+            _run("ip", "netns", "del", self.ns(s), check=False)
         _run("ip", "link", "del", self.bridge, check=False)
         import json
 
