@@ -30,9 +30,15 @@ from .measures import DEFAULT_BAND, Band
 from .optimize import (Design, Goals, OptimizationResult, _bounds_array, _FEASIBILITY_TOL,
                        _Problem, _slsqp, default_design, objective_of)
 
-__all__ = ["Hand", "HandSet", "ARM_RANGE", "hand_set", "parse_hand_set", "with_hand",
+__all__ = ["DEFAULT_MARGIN_MS", "Hand", "HandSet", "ARM_RANGE", "hand_set", "parse_hand_set", "with_hand",
            "delay_shifts", "Condition", "conditions", "robust_radii", "worst_over_hands",
            "free_design", "FREE_BOUNDS", "GOAL_METHODS", "robust_optimize"]
+
+
+# The default delay margin: at least the 35 ms a websocket added to a 176 ms path (issue
+# "The thesis's transport") and two standard deviations of the round trip under 15 ms of
+# jitter each way (2·√2·15 = 42 ms), rounded up to the 16 ms grid.
+DEFAULT_MARGIN_MS = 48.0
 
 
 @dataclass(frozen=True)
