@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from ..engine.session import Session
-from .model import LinearModel, build_model, environment_impedance
+from .model import LinearModel, build_model, disturbance_site, environment_impedance
 
 __all__ = [
     "Band",
@@ -76,6 +76,8 @@ def frequency_response(model: LinearModel, omegas: np.ndarray) -> np.ndarray:
     ~120): ``(zI − Ã)X − B̃·u = B̃_w w`` and ``Y − C_y X − D_y u = D_y,w w``, with u the
     received signals z^{-n}·Y plus the exogenous inputs. Solved for all Ω at once.
     """
+    if model.lifted:        # mixed packet periods: no per-link z^-n structure to use
+        return frequency_response_dense(model, omegas)
     z = np.exp(1j * np.asarray(omegas, float) * model.period_s)
     ids = model.session.site_ids
     blocks = model.blocks
@@ -164,10 +166,11 @@ def responses(session: Session, environment: str = "free", *, forcing_site: int 
     om = band.omegas() if omegas is None else np.asarray(omegas, float)
     m_user, m_none = models if models is not None else (
         build_model(session, environment=environment, coupled=[u], hand_force_at=u),
-        build_model(session, environment=environment, coupled=[], disturbance_at=u),
+        build_model(session, environment=environment, coupled=[],
+                    disturbance_at=disturbance_site(session, u)),
     )
     gu = frequency_response(m_user, om)[:, :, m_user.input_index("f_hand", u)]
-    gd = frequency_response(m_none, om)[:, :, m_none.input_index("f_dist", u)]
+    gd = frequency_response(m_none, om)[:, :, m_none.input_index("f_dist", disturbance_site(session, u))]
     ids = session.site_ids
     h_id, g_id = ideal_responses(session, environment, u, om)
     return Responses(

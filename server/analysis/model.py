@@ -18,6 +18,7 @@ import numpy as np
 
 from ..engine.errors import SessionError
 from ..engine.session import Session
+from .multirate import LiftedLink, common_ticks, lift
 
 __all__ = [
     "ENVIRONMENTS",
@@ -30,12 +31,15 @@ __all__ = [
     "delay_packets",
     "packet_ratio",
     "build_model",
+    "disturbance_site",
+    "mixed_periods",
+    "relayed_users",
     "step_response",
 ]
 
 Environment = Literal["free", "contact"]
 ENVIRONMENTS: tuple[str, ...] = ("free", "contact")
-MODELLED_SCHEMES: tuple[str, ...] = ("distributed", "predictive", "ff-predictive")
+MODELLED_SCHEMES: tuple[str, ...] = ("distributed", "predictive", "ff-predictive", "centralized")
 
 # Indices of the hand states in a site's fast state [x_h, v_h, f_d, x_o, v_o].
 _XH, _VH, _FD = 0, 1, 2
@@ -155,11 +159,29 @@ def _copy_force_row(session: Session, site: int, states: list[str], inputs: list
         fu[ix((j, "v_o"))] += b
         fx[xo] -= k
         fx[vo] -= b
+    for j in relayed_users(session, site, coupled):   # leaf j's hand through the hub
+        hub = session.relay_via
+        g = session.gains(site, hub)
+        k, b = kfb * g.user_stiffness_n_per_m, kfb * g.user_damping_n_s_per_m
+        fu[ix((hub, f"x_h@{j}"))] += k
+        fu[ix((hub, f"v_h@{j}"))] += b
+        fx[xo] -= k
+        fx[vo] -= b
+        if session.uses_feedforward:
+            fu[ix((hub, f"f_ff@{j}"))] += kff
     fx[xo] -= kw
     fx[vo] -= bw
     if "f_dist" in inputs:
         fu[ix("f_dist")] += 1.0
     return fx, fu
+
+
+def relayed_users(session: Session, leaf: int, coupled: frozenset[int]) -> list[int]:
+    """The coupled users whose hands reach ``leaf`` through the star's hub (Fig 8.1)."""
+    hub = session.relay_via
+    if hub is None or leaf == hub:
+        return []
+    return [j for j in session.site_ids if j not in (leaf, hub) and j in coupled]
 
 
 def _mass_damper_zoh(mass_kg: float, damping: float, period_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -175,9 +197,9 @@ def _mass_damper_zoh(mass_kg: float, damping: float, period_s: float) -> tuple[n
     return a, b
 
 
-def _prediction_maps(session: Session, n: int, environment: str) -> tuple[np.ndarray, np.ndarray]:
-    """(P, q) with x̃[k+n] = P·[x_o; v_o] + q·f (eq 5.5) at the packet period."""
-    tt = session.links[0].packet_period_s
+def _prediction_maps(session: Session, n: int, environment: str,
+                     tt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(P, q) with x̃[k+n] = P·[x_o; v_o] + q·f (eq 5.5) at the packet period ``tt``."""
     ad, bd = _mass_damper_zoh(session.box.mass_kg, predictor_damping(session, environment), tt)
     p = np.linalg.matrix_power(ad, n)
     q = sum((np.linalg.matrix_power(ad, m) @ bd for m in range(n)), np.zeros(2))
@@ -187,30 +209,23 @@ def _prediction_maps(session: Session, n: int, environment: str) -> tuple[np.nda
 def site_block(session: Session, site: int, *, environment: str, coupled: frozenset[int],
                exogenous: Iterable[str] = ()) -> SiteBlock:
     """Site ``site``'s fast subsystem at Tc, downsampled to Tt (eq A.5–A.9)."""
+    if session.scheme == "centralized":
+        return _centralized_block(session, site, environment=environment, coupled=coupled,
+                                  exogenous=exogenous)
     kw, bw = environment_impedance(session, environment)
     has_hand = site in coupled
     states = (["x_h", "v_h", "f_d"] if has_hand else []) + ["x_o", "v_o"]
     inputs: list[object] = []
     for j in session.peers(site):
-        inputs += [(j, s) for s in _signals(session, j, coupled)]
+        inputs += [(j, s) for s in _signals(session, j, coupled, site)]
     inputs += [e for e in exogenous if e != "f_hand" or has_hand]
     ns, nu = len(states), len(inputs)
     tc = session.control_period_s
     A, B = np.eye(ns), np.zeros((ns, nu))
     if has_hand:
         me = session.site(site)
-        mh, k, b = me.hand_mass_kg, me.local_stiffness_n_per_m, me.local_damping_n_s_per_m
-        A[_XH, _VH] = tc
-        A[_XH, _FD] = tc**2 / (2 * mh)
-        A[_VH, _FD] = tc / mh
-        # the arm toward the intent (x = 0): -k_h x_h - b_h v_h, applied within the tick
-        # as the simulator's impedance user does; unstated = the thesis's pure mass
-        kh, bh = me.hand_stiffness_n_per_m or 0.0, me.hand_damping_n_s_per_m or 0.0
-        A[_XH, _XH] -= tc**2 / (2 * mh) * kh
-        A[_XH, _VH] -= tc**2 / (2 * mh) * bh
-        A[_VH, _XH] -= tc / mh * kh
-        A[_VH, _VH] -= tc / mh * bh
-        A[_FD, :] = 0.0   # f_d <- f_h + k(x_o - x_h) + b(v_o - v_h)  (eq A.6-A.7)
+        k, b = me.local_stiffness_n_per_m, me.local_damping_n_s_per_m
+        _hand_fast(A, me, tc)
         A[_FD, _XH], A[_FD, _VH] = -k, -b
         A[_FD, states.index("x_o")], A[_FD, states.index("v_o")] = k, b
         if "f_hand" in inputs:
@@ -223,23 +238,133 @@ def site_block(session: Session, site: int, *, environment: str, coupled: frozen
     A[vo, :] += tc / mo * fx
     B[xo, :] += tc**2 / (2 * mo) * fu
     B[vo, :] += tc / mo * fu
-    n_fast = packet_ratio(session)
-    Ad, Bd = np.eye(ns), np.zeros((ns, nu))
-    for _ in range(n_fast):        # eq 3.2: A^N and sum_{m<N} A^m B
-        Bd = A @ Bd + B
-        Ad = A @ Ad
-    block = SiteBlock(site, states, inputs, A, B, Ad, Bd)
+    block = _downsampled(session, site, states, inputs, A, B)
     for j in session.peers(site):
         block.sent[j] = _sent_map(session, block, j, fx, fu, environment, coupled)
     return block
 
 
-def _signals(session: Session, site: int, coupled: frozenset[int]) -> list[str]:
-    """What ``site`` puts in its packets: hand state (if coupled), copy state, f_ff."""
+def _hand_fast(A: np.ndarray, me, tc: float) -> None:
+    """The hand's rows at Tc: ZOH of the mass under f_d, the force of one tick earlier."""
+    mh = me.hand_mass_kg
+    A[_XH, _VH] = tc
+    A[_XH, _FD] = tc**2 / (2 * mh)
+    A[_VH, _FD] = tc / mh
+    # the arm toward the intent (x = 0): -k_h x_h - b_h v_h, applied within the tick
+    # as the simulator's impedance user does; unstated = the thesis's pure mass
+    kh, bh = me.hand_stiffness_n_per_m or 0.0, me.hand_damping_n_s_per_m or 0.0
+    A[_XH, _XH] -= tc**2 / (2 * mh) * kh
+    A[_XH, _VH] -= tc**2 / (2 * mh) * bh
+    A[_VH, _XH] -= tc / mh * kh
+    A[_VH, _VH] -= tc / mh * bh
+    A[_FD, :] = 0.0   # f_d <- f_h + (rendered force)  (eq A.6-A.7)
+
+
+def _centralized_block(session: Session, site: int, *, environment: str,
+                       coupled: frozenset[int], exogenous: Iterable[str] = ()) -> SiteBlock:
+    """A site under ``centralized`` (Ch 3.1.1): the hub's box, a client's hand and view.
+
+    The hub couples each client's delayed hand to its one box through that client's
+    k_jj, b_jj (no copy couplers, no feedback mix) and sends back the box state and the
+    reaction ``f_u`` the client renders. A client has no box: its ``x_o, v_o`` show the
+    hub's box as received (set each tick from the held packet), its hand renders ``f_u``.
+    """
+    kw, bw = environment_impedance(session, environment)
+    hub, tc, mo = session.hub_id, session.control_period_s, session.box.mass_kg
+    has_hand = site in coupled
+    states = (["x_h", "v_h", "f_d"] if has_hand else []) + ["x_o", "v_o"]
+    inputs: list[object] = []
+    for j in session.peers(site):
+        inputs += [(j, s) for s in _central_signals(session, j, coupled, site)]
+    inputs += [e for e in exogenous if e != "f_hand" or has_hand]
+    if site != hub:
+        inputs = [e for e in inputs if e != "f_dist"]
+    sx, ix = states.index, inputs.index
+    xo, vo = sx("x_o"), sx("v_o")
+    A, B = np.eye(len(states)), np.zeros((len(states), len(inputs)))
+    if has_hand:
+        _hand_fast(A, session.site(site), tc)
+        if "f_hand" in inputs:
+            B[_FD, ix("f_hand")] = 1.0
+    fx, fu = np.zeros(len(states)), np.zeros(len(inputs))
+    if site == hub:
+        me = session.site(site)
+        if has_hand:
+            k, b = me.local_stiffness_n_per_m, me.local_damping_n_s_per_m
+            A[_FD, _XH], A[_FD, _VH], A[_FD, xo], A[_FD, vo] = -k, -b, k, b
+            fx[[_XH, _VH, xo, vo]] += [k, b, -k, -b]
+        for j in session.peers(site):
+            if j in coupled:
+                c = session.site(j)
+                k, b = c.local_stiffness_n_per_m, c.local_damping_n_s_per_m
+                fu[ix((j, "x_h"))] += k
+                fu[ix((j, "v_h"))] += b
+                fx[xo] -= k
+                fx[vo] -= b
+        fx[xo] -= kw
+        fx[vo] -= bw
+        if "f_dist" in inputs:
+            fu[ix("f_dist")] += 1.0
+        A[xo, vo] += tc
+        A[xo, :] += tc**2 / (2 * mo) * fx
+        A[vo, :] += tc / mo * fx
+        B[xo, :] += tc**2 / (2 * mo) * fu
+        B[vo, :] += tc / mo * fu
+    else:
+        A[xo, :] = A[vo, :] = 0.0       # the view: the hub's box as held
+        B[xo, ix((hub, "x_o"))] = B[vo, ix((hub, "v_o"))] = 1.0
+        if has_hand:
+            B[_FD, ix((hub, "f_u"))] = 1.0
+    block = _downsampled(session, site, states, inputs, A, B)
+    for j in session.peers(site):
+        names = _central_signals(session, site, coupled, j)
+        cy, dy = np.zeros((len(names), len(states))), np.zeros((len(names), len(inputs)))
+        for r, name in enumerate(names):
+            if name == "f_u":             # -(k_jj(x̄_hj - x_o) + b_jj(v̄_hj - v_o))
+                c = session.site(j)
+                k, b = c.local_stiffness_n_per_m, c.local_damping_n_s_per_m
+                dy[r, ix((j, "x_h"))], dy[r, ix((j, "v_h"))] = -k, -b
+                cy[r, xo], cy[r, vo] = k, b
+            else:
+                cy[r, sx(name)] = 1.0
+        block.sent[j] = (names, cy, dy)
+    return block
+
+
+def _central_signals(session: Session, site: int, coupled: frozenset[int], dest: int) -> list[str]:
+    """Centralized packets: a client sends its hand; the hub its box and the reaction."""
+    if site == session.hub_id:
+        return ["x_o", "v_o"] + (["f_u"] if dest in coupled else [])
+    return ["x_h", "v_h"] if site in coupled else []
+
+
+def _downsampled(session: Session, site: int, states: list[str], inputs: list[object],
+                 A: np.ndarray, B: np.ndarray) -> SiteBlock:
+    """The block with eq 3.2's A^N and Σ_{m<N} A^m B; with mixed packet periods the
+    lifted model (:mod:`.multirate`) steps the fast matrices itself, so N = 1 here."""
+    n_fast = packet_ratio(session) if not mixed_periods(session) else 1
+    Ad, Bd = np.eye(len(states)), np.zeros((len(states), len(inputs)))
+    for _ in range(n_fast):        # eq 3.2: A^N and sum_{m<N} A^m B
+        Bd = A @ Bd + B
+        Ad = A @ Ad
+    return SiteBlock(site, states, inputs, A, B, Ad, Bd)
+
+
+def mixed_periods(session: Session) -> bool:
+    """True when the links do not all share one packet period."""
+    return len({round(ln.packet_period_s, 12) for ln in session.links}) > 1
+
+
+def _signals(session: Session, site: int, coupled: frozenset[int], dest: int) -> list[str]:
+    """What ``site`` puts in its packets to ``dest``: hand state (if coupled), copy
+    state, f_ff; a relaying hub adds the other leaves' hands (``x_h@j``…)."""
     out = ["x_h", "v_h"] if site in coupled else []
     out += ["x_o", "v_o"]
     if session.uses_feedforward and site in coupled:
         out.append("f_ff")
+    if session.relay_via == site:
+        for j in relayed_users(session, dest, coupled):
+            out += [f"x_h@{j}", f"v_h@{j}"] + ([f"f_ff@{j}"] if session.uses_feedforward else [])
     return out
 
 
@@ -253,21 +378,29 @@ def _sent_map(session: Session, block: SiteBlock, peer: int, fx: np.ndarray, fu:
     contains (eq 5.2). Feedforward (§5.2.2):
     f_ff = k_ii(x_h − x_o) + b_ii(v_h − v_o), the local interaction force.
     """
-    names = _signals(session, block.site, coupled)
+    names = _signals(session, block.site, coupled, peer)
     sx = block.states.index
     ns, nu = len(block.states), len(block.inputs)
     cy, dy = np.zeros((len(names), ns)), np.zeros((len(names), nu))
+    horizon_s = session.one_way_delay_s(block.site, peer)
     for r, name in enumerate(names):
-        if name == "f_ff":
+        if "@" in name:               # a relayed hand: as held, ahead by the hub's horizon
+            sig, j = name.split("@")
+            dy[r, block.inputs.index((int(j), sig))] = 1.0
+            if sig == "x_h" and session.hand_predictor != "none":
+                dy[r, block.inputs.index((int(j), "v_h"))] += horizon_s
+        elif name == "f_ff":
             me = session.site(block.site)
             k, b = me.local_stiffness_n_per_m, me.local_damping_n_s_per_m
             cy[r, sx("x_h")], cy[r, sx("v_h")] = k, b
             cy[r, sx("x_o")], cy[r, sx("v_o")] = -k, -b
         else:
             cy[r, sx(name)] = 1.0
+    if session.hand_predictor != "none" and "x_h" in names:
+        _predict_hand(session, block, names, cy, dy, fx, fu, environment, horizon_s)
     if session.uses_prediction:
         n = delay_packets(session, block.site, peer)
-        p, q = _prediction_maps(session, n, environment)
+        p, q = _prediction_maps(session, n, environment, session.packet_period_s(block.site, peer))
         fx_net = fx.copy()
         # the predictor's own model already has the -b*v term
         fx_net[sx("v_o")] += predictor_damping(session, environment)
@@ -280,6 +413,33 @@ def _sent_map(session: Session, block: SiteBlock, peer: int, fx: np.ndarray, fu:
             cy[r, :] += q[row] * fx_net
             dy[r, :] += q[row] * fu
     return names, cy, dy
+
+
+def _predict_hand(session: Session, block: SiteBlock, names: list[str], cy: np.ndarray,
+                  dy: np.ndarray, fx: np.ndarray, fu: np.ndarray, environment: str,
+                  horizon_s: float) -> None:
+    """The sent hand predicted ``horizon_s`` ahead (Ch 9.2), rows x_h and v_h in place.
+
+    ``velocity``: x_h + τ·v_h at constant velocity. ``coupled``: the hand keeps its
+    offset from the copy, which moves as eq 5.5 predicts it (the copy's mass-damper
+    under the net force held): x_h + (x̃_o − x_o), v_h + (ṽ_o − v_o).
+    """
+    sx = block.states.index
+    rh, rv = names.index("x_h"), names.index("v_h")
+    if session.hand_predictor == "velocity":
+        cy[rh, sx("v_h")] += horizon_s
+        return
+    b = predictor_damping(session, environment)
+    p, q = _mass_damper_zoh(session.box.mass_kg, b, horizon_s)
+    fx_net = fx.copy()
+    fx_net[sx("v_o")] += b
+    xo, vo = sx("x_o"), sx("v_o")
+    for r, row, own in ((rh, 0, xo), (rv, 1, vo)):
+        cy[r, xo] += p[row, 0]
+        cy[r, vo] += p[row, 1]
+        cy[r, own] -= 1.0
+        cy[r, :] += q[row] * fx_net
+        dy[r, :] += q[row] * fu
 
 
 # --------------------------------------------------------------------------- closed loop
@@ -307,6 +467,7 @@ class LinearModel:
     site_offset: dict[int, int]
     slot_offset: dict[tuple[int, int], int]  # (sender, receiver) -> first state of its line
     period_s: float
+    lifted: bool = False                   # mixed periods: lifted over the common period
 
     def output_index(self, name: str, site: int) -> int:
         """Row of output ``name`` of ``site`` in C."""
@@ -339,11 +500,17 @@ def build_model(session: Session, *, environment: str = "free",
             raise SessionError(label, f"site {site} does not exist")
     if hand_force_at is not None and hand_force_at not in cset:
         raise SessionError("hand_force_at", f"user {hand_force_at} must be coupled to push")
+    if (disturbance_at is not None and session.scheme == "centralized"
+            and disturbance_at != session.hub_id):
+        raise SessionError("disturbance_at", f"the centralized scheme has one box, at hub "
+                           f"{session.hub_id}: disturb it there (disturbance_site)")
     blocks: dict[int, SiteBlock] = {}
     for i in ids:
         exo = (["f_hand"] if i == hand_force_at else []) + (["f_dist"] if i == disturbance_at else [])
         blocks[i] = site_block(session, i, environment=environment, coupled=cset, exogenous=exo)
     links = [(i, j, delay_packets(session, i, j)) for i in ids for j in session.peers(i)]
+    if mixed_periods(session):
+        return _lifted_model(session, environment, cset, blocks, links)
     delays = {(i, j): n for i, j, n in links}
     site_offset, off = {}, 0
     for i in ids:
@@ -378,6 +545,30 @@ def build_model(session: Session, *, environment: str = "free",
         C[r, site_offset[i] + blocks[i].states.index(name)] = 1.0
     return LinearModel(session, environment, cset, blocks, links, A, B, C, inputs, outputs,
                        site_offset, slot_offset, session.links[0].packet_period_s)
+
+
+def disturbance_site(session: Session, site: int) -> int:
+    """Where f3's disturbance on ``site``'s copy acts: that copy, or under
+    ``centralized`` the one box there is, the hub's."""
+    return session.hub_id if session.scheme == "centralized" else site
+
+
+def _lifted_model(session: Session, environment: str, cset: frozenset[int],
+                  blocks: dict[int, SiteBlock], links: list[tuple[int, int, int]]) -> LinearModel:
+    """The closed loop with mixed packet periods, lifted over their common period."""
+    ids, tc = session.site_ids, session.control_period_s
+    lifted = [LiftedLink(i, j, n, round(session.packet_period_s(i, j) / tc),
+                         tuple(blocks[i].sent[j][0])) for i, j, n in links]
+    inputs = [(e, i) for i in ids for e in blocks[i].inputs if isinstance(e, str)]
+    A, B, site_offset, slot_offset = lift(ids, blocks, lifted, inputs)
+    outputs = [(name, i) for i in ids for name in ("x_h", "v_h", "x_o", "v_o")
+               if name in blocks[i].states]
+    C = np.zeros((len(outputs), A.shape[0]))
+    for r, (name, i) in enumerate(outputs):
+        C[r, site_offset[i] + blocks[i].states.index(name)] = 1.0
+    period = common_ticks([ln.ticks for ln in lifted]) * tc
+    return LinearModel(session, environment, cset, blocks, links, A, B, C, inputs, outputs,
+                       site_offset, slot_offset, period, lifted=True)
 
 
 def _input_map(blk: SiteBlock, blocks: dict[int, SiteBlock], slot_offset: dict, links: list,

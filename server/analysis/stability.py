@@ -17,7 +17,7 @@ import numpy as np
 
 from ..engine.session import Session
 from ._blas import one_blas_thread
-from .model import ENVIRONMENTS, LinearModel, build_model, environment_impedance
+from .model import ENVIRONMENTS, LinearModel, build_model, disturbance_site, environment_impedance
 
 __all__ = ["CONFIGURATIONS", "DEFAULT_DELTA", "spectral_radius", "spectral_radii",
            "is_stable", "configuration_models"]
@@ -48,7 +48,7 @@ def configuration_models(session: Session, environment: str,
         "forcing_user": build_model(session, environment=environment, coupled=[u],
                                     hand_force_at=u),
         "no_user": build_model(session, environment=environment, coupled=[],
-                               disturbance_at=u),
+                               disturbance_at=disturbance_site(session, u)),
     }
 
 

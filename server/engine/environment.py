@@ -33,7 +33,7 @@ from .integrator import zoh_step
 from .deadband import DeadbandSender
 from .force_predictor import ForceTrend, predict_coupled, predict_ramp
 from .limits import clamp_into, in_box, limits_for, packet_violation
-from .packet import PeerPacket
+from .packet import PeerPacket, RelayedHand
 from .passivity import SitePassivity
 from .peer import PeerLink
 from .predictor import predict
@@ -208,6 +208,13 @@ class SiteVE:
         self.force_trend = (ForceTrend(min(self.period_ticks.values(), default=8), self.dt)
                             if on and self.predictive and session.force_predictor == "linear"
                             else None)
+        # hands predicted over each link's horizon (None: sent as measured), and a
+        # star's relay: the hub forwards the leaves' hands, a leaf couples them as users
+        self.hand_predictor = session.hand_predictor if session.hand_predictor != "none" else None
+        self.relays = on and session.relay_via == self.site_id
+        self._relayed_contact: dict[int, FaceContact] = (
+            {j: FaceContact() for j in session.site_ids if j not in (self.site_id, session.relay_via)}
+            if on and session.relay_via is not None and session.relay_via != self.site_id else {})
 
     # ------------------------------------------------------------------ inputs
     @property
@@ -350,6 +357,8 @@ class SiteVE:
             sf[0] += f0
             sf[1] += f1
             sf[2] += f2
+        if self._relayed_contact:
+            self._relayed_forces(bp, bv, half, sf)
         # wall (box against the half-space y >= surface)
         depth = self.wall.surface_y_m - (bp[1] - half[1])
         fw = wall_force(depth, bv[1], self.wall.stiffness_n_per_m, self.wall.damping_n_s_per_m)
@@ -381,6 +390,32 @@ class SiteVE:
             nf[2] = fx[2] = 0.0
         if self.force_trend is not None:
             self.force_trend.push(fx)
+
+    def _relayed_forces(self, bp: list[float], bv: list[float], half: Sequence[float],
+                        sf: list[float]) -> None:
+        """The other leaves' users on this leaf's copy, their hands as the hub relayed
+        them, through this site's user gains for the hub (feedback eq 5.6, feedforward)."""
+        hub = self.session.relay_via
+        link = self.links[hub]
+        w = link.weight
+        if w == 0.0 or link.packet is None:
+            return
+        g, tmp, pf = self.gains[hub], self._tmp, self.peer_force[hub]
+        for r in link.packet.relayed:
+            contact = self._relayed_contact.get(r.site_id)
+            if contact is None:
+                continue
+            if self.push:
+                box_face_force(contact, r.hip_pos, r.hip_vel, bp, bv, half,
+                               g.user_stiffness_n_per_m, g.user_damping_n_s_per_m, tmp)
+            else:
+                grasp_force(r.hip_pos, r.hip_vel, bp, bv, self._offset[r.site_id],
+                            g.user_stiffness_n_per_m, g.user_damping_n_s_per_m, tmp)
+            ff = r.interaction_force
+            for a in range(3):
+                f = w * (self.kfb * tmp[a] + self.kff * ff[a])
+                pf[a] += f
+                sf[a] += f
 
     def _runaway_guard(self, bp: list[float], bv: list[float]) -> None:
         """The couplers must never drive the box away: if it moves faster than any hand
@@ -565,14 +600,42 @@ class SiteVE:
             echo_t, hold = link.packet.send_time_s, now - link.arrival_s
         seq = self._seq[dest] = self._seq[dest] + 1
         user_force = _t(self._hub_user_force[dest]) if self.is_hub else (0.0, 0.0, 0.0)
+        hip_pos, hip_vel = _t(self.hip_pos), _t(self.hip_vel)
+        if self.hand_predictor is not None and self.has_box:
+            hip_pos, hip_vel = self._predicted_hand(self.horizon_s[dest])
         return PeerPacket(
             site_id=self.site_id, seq=seq, send_time_s=now,
-            hip_pos=_t(self.hip_pos), hip_vel=_t(self.hip_vel),
+            hip_pos=hip_pos, hip_vel=hip_vel,
             copy_pos=_t(pos), copy_vel=_t(vel),
             interaction_force=_t(self.local_force), contact=self.contact, predicted=predicted,
             user_force=user_force, echo_time_s=echo_t, echo_hold_s=hold,
             **({"energy": self.passivity.report(dest)} if self.passivity is not None else {}),
+            **({"relayed": self._relayed_hands(dest)} if self.relays else {}),
         )
+
+    def _predicted_hand(self, horizon_s: float) -> tuple[Vec3, Vec3]:
+        """This user's hand ``horizon_s`` ahead (Ch 9.2): at constant velocity, or
+        (``coupled``) keeping its offset from the copy, which moves as eq 5.5 predicts."""
+        hp, hv = self.hip_pos, self.hip_vel
+        if self.hand_predictor == "velocity":
+            return (hp[0] + hv[0] * horizon_s, hp[1] + hv[1] * horizon_s,
+                    hp[2] + hv[2] * horizon_s), _t(hv)
+        xo, vo = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        predict(self.box_pos, self.box_vel, self._f_ex, mass_kg=self.mass,
+                damping_n_s_per_m=self._damp, horizon_s=horizon_s, out_pos=xo, out_vel=vo)
+        bp, bv = self.box_pos, self.box_vel
+        return (tuple(hp[a] + xo[a] - bp[a] for a in range(3)),      # type: ignore[return-value]
+                tuple(hv[a] + vo[a] - bv[a] for a in range(3)))
+
+    def _relayed_hands(self, dest: int) -> tuple[RelayedHand, ...]:
+        """The hub's packet to leaf ``dest``: every other leaf's hand as held, ahead by
+        this link's horizon at constant velocity when hands are predicted."""
+        tau = self.horizon_s[dest] if self.hand_predictor is not None else 0.0
+        return tuple(
+            RelayedHand(j, (ln.hip_pos[0] + ln.hip_vel[0] * tau, ln.hip_pos[1] + ln.hip_vel[1] * tau,
+                            ln.hip_pos[2] + ln.hip_vel[2] * tau),
+                        _t(ln.hip_vel), _t(ln.interaction_force))
+            for j, ln in self.links.items() if j != dest)
 
     def _coupler_springs(self) -> tuple[list[float], list[float], list[float]]:
         """Per axis: the stiffness K and damping B of every coupler on the copy now (local

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from .errors import PacketError
 from .vec import Vec3
 
-__all__ = ["PeerPacket", "PROTOCOL_VERSION", "PACKET_SIZE"]
+__all__ = ["PeerPacket", "RelayedHand", "PROTOCOL_VERSION", "PACKET_SIZE"]
 
 PROTOCOL_VERSION = 2
 _MAGIC = b"CHP1"
@@ -28,6 +28,16 @@ _F_CONTACT, _F_PREDICTED = 1, 2
 Energy4 = tuple[float, float, float, float]
 _Z: Vec3 = (0.0, 0.0, 0.0)
 _Z4: Energy4 = (0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class RelayedHand:
+    """A leaf's hand as a star's hub holds it, forwarded to the other leaves (Fig 8.1)."""
+
+    site_id: int
+    hip_pos: Vec3
+    hip_vel: Vec3
+    interaction_force: Vec3 = _Z
 
 
 @dataclass(frozen=True, slots=True)
@@ -46,6 +56,7 @@ class PeerPacket:
     echo_time_s: float = -1.0       # send_time_s of the newest packet from the destination; < 0: none yet
     echo_hold_s: float = 0.0        # how long the sender held that packet before this send
     energy: Energy4 = _Z4           # sender's port energies for this link (passivity.py), J
+    relayed: tuple[RelayedHand, ...] = ()   # a relaying hub: the other leaves' hands (not on the wire)
 
     def to_bytes(self) -> bytes:
         """The packet's fixed-size wire form (``docs/engine.md``)."""

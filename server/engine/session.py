@@ -20,7 +20,7 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
 from . import defaults as D
 from .deadband import RECEIVERS, DeadbandConfig
@@ -31,6 +31,7 @@ __all__ = [
     "SCHEMES",
     "TOPOLOGIES",
     "TRANSPORTS",
+    "HAND_PREDICTORS",
     "INTERACTIONS",
     "PRESETS",
     "BoxConfig",
@@ -43,13 +44,15 @@ __all__ = [
     "load_session",
     "parse_session",
     "session_to_toml",
+    "topology_pairs",
 ]
 
 SCHEMES = ("distributed", "predictive", "ff-predictive", "centralized")
-TOPOLOGIES = ("full", "star")
+TOPOLOGIES = ("full", "star", "ring", "line")
 INTERACTIONS = ("push", "grasp")
 LOSS_MODELS = ("bernoulli", "gilbert")
 FORCE_PREDICTORS = ("constant", "linear", "coupled")
+HAND_PREDICTORS = ("none", "velocity", "coupled")
 PRESETS = ("two-user-no-prediction", "two-user-prediction", "two-user-ff-prediction", "three-user")
 MIN_SITES, MAX_SITES = 2, 8
 
@@ -214,6 +217,8 @@ class Session:
     passivity: PassivityConfig = field(default_factory=PassivityConfig)
     deadband: DeadbandConfig = field(default_factory=DeadbandConfig)
     force_predictor: str = "constant"   # eq 5.5's force over the horizon: held, or "linear"
+    hand_predictor: str = "none"        # the sent hand: as measured, or predicted (Ch 9.2)
+    relay_via: int | None = None        # star: the hub that relays leaves' hands (Fig 8.1)
 
     # ---- lookups
     @property
@@ -363,6 +368,7 @@ _TOP_KEYS = {
     "name", "description", "scheme", "topology", "hub", "control_period_s", "interaction",
     "feedback_gain", "feedforward_gain", "contact_impulse_samples", "planar",
     "box", "wall", "sites", "links", "passivity", "deadband", "force_predictor", "network",
+    "hand_predictor", "relay_via",
 }
 _SITE_KEYS = {"id", "name", "hand_mass_kg", "local_stiffness_n_per_m", "local_damping_n_s_per_m",
               "max_force_n", "hand_stiffness_n_per_m", "hand_damping_n_s_per_m"}
@@ -601,7 +607,15 @@ def _parse_extensions(doc: Mapping[str, Any]) -> dict[str, Any]:
     if fp not in FORCE_PREDICTORS:
         raise SessionError("force_predictor", f"unknown force predictor {fp!r}; "
                            f"choose one of {', '.join(FORCE_PREDICTORS)}")
-    return {"passivity": passivity, "deadband": deadband, "force_predictor": fp}
+    hp = doc.get("hand_predictor", "none")
+    if hp not in HAND_PREDICTORS:
+        raise SessionError("hand_predictor", f"unknown hand predictor {hp!r}; "
+                           f"choose one of {', '.join(HAND_PREDICTORS)}")
+    relay = doc.get("relay_via")
+    if relay is not None and (isinstance(relay, bool) or not isinstance(relay, int)):
+        raise SessionError("relay_via", f"must be a site id, got {relay!r}")
+    return {"passivity": passivity, "deadband": deadband, "force_predictor": fp,
+            "hand_predictor": hp, "relay_via": relay}
 
 
 def _extension_doc(s: Session) -> dict[str, Any]:
@@ -613,6 +627,10 @@ def _extension_doc(s: Session) -> dict[str, Any]:
         doc["deadband"] = dataclasses.asdict(s.deadband)
     if s.force_predictor != "constant":
         doc["force_predictor"] = s.force_predictor
+    if s.hand_predictor != "none":
+        doc["hand_predictor"] = s.hand_predictor
+    if s.relay_via is not None:
+        doc["relay_via"] = s.relay_via
     return doc
 
 
@@ -642,22 +660,70 @@ def _validated(s: Session) -> Session:
     pairs = [frozenset((ln.a, ln.b)) for ln in s.links]
     if len(set(pairs)) != len(pairs):
         raise SessionError("links", "two links join the same pair of sites")
-    if s.topology == "full":
-        need = {frozenset((i, j)) for i in ids for j in ids if i < j}
-    else:
-        need = {frozenset((s.hub_id, j)) for j in ids if j != s.hub_id}
+    _check_reachable(ids, pairs)
+    need = topology_pairs(s.topology, ids, s.hub_id)
     if s.scheme == "centralized":
-        need = {frozenset((s.hub_id, j)) for j in ids if j != s.hub_id}
+        need = topology_pairs("star", ids, s.hub_id)
     missing = need - set(pairs)
     if missing:
-        a, b = sorted(next(iter(missing)))
+        a, b = sorted(min(missing, key=sorted))
         raise SessionError("links", f"{s.topology} topology needs a link between sites {a} and {b}")
-    if s.topology == "star" and s.scheme != "centralized":
+    if s.topology != "full" and s.scheme != "centralized":
         extra = set(pairs) - need
         if extra:
-            a, b = sorted(next(iter(extra)))
-            raise SessionError("links", f"star topology around hub {s.hub_id} has no link {a}-{b}")
+            a, b = sorted(min(extra, key=sorted))
+            where = f"around hub {s.hub_id} " if s.topology == "star" else ""
+            raise SessionError("links", f"{s.topology} topology {where}has no link {a}-{b}")
+    _check_extensions_of_topology(s)
     return s
+
+
+def topology_pairs(topology: str, ids: Sequence[int], hub: int) -> set[frozenset[int]]:
+    """The links a topology has: every pair (``full``), hub to each leaf (``star``),
+    neighbours in session order (``line``) and the last back to the first (``ring``)."""
+    if topology == "full":
+        return {frozenset((i, j)) for i in ids for j in ids if i < j}
+    if topology == "star":
+        return {frozenset((hub, j)) for j in ids if j != hub}
+    chain = {frozenset(p) for p in zip(ids, ids[1:])}
+    if topology == "ring" and len(ids) > 2:
+        chain.add(frozenset((ids[-1], ids[0])))
+    return chain
+
+
+def _check_reachable(ids: Sequence[int], pairs: Sequence[frozenset[int]]) -> None:
+    """Every site joined to the first by some path of links (else one is never heard)."""
+    seen, todo = {ids[0]}, [ids[0]]
+    while todo:
+        i = todo.pop()
+        for p in pairs:
+            if i in p:
+                for j in p - {i}:
+                    if j not in seen:
+                        seen.add(j)
+                        todo.append(j)
+    lost = [i for i in ids if i not in seen]
+    if lost:
+        raise SessionError("links", f"site {lost[0]} is unreachable from site {ids[0]}: "
+                           "no path of links joins them")
+
+
+def _check_extensions_of_topology(s: Session) -> None:
+    """A relay needs a star's hub; the hand predictors need each site's own copy."""
+    if s.relay_via is not None:
+        if s.topology != "star" or s.scheme == "centralized":
+            raise SessionError("relay_via", f"site {s.relay_via} is not a hub: hands relay "
+                               f"through the hub of a star ({s.topology} topology, "
+                               f"{s.scheme} scheme)")
+        if s.relay_via != s.hub_id:
+            raise SessionError("relay_via", f"site {s.relay_via} is not a hub: this star's "
+                               f"hub is site {s.hub_id}")
+    if s.hand_predictor not in HAND_PREDICTORS:
+        raise SessionError("hand_predictor", f"unknown hand predictor {s.hand_predictor!r}; "
+                           f"choose one of {', '.join(HAND_PREDICTORS)}")
+    if s.hand_predictor != "none" and s.scheme == "centralized":
+        raise SessionError("hand_predictor", "the centralized scheme sends hands to the hub "
+                           "unpredicted (choose none)")
 
 
 def load_session(name_or_path: str | Path) -> Session:

@@ -11,6 +11,7 @@ fixes every random draw, so two runs with one seed give identical traces.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import math
 import random
@@ -19,7 +20,7 @@ from typing import Mapping
 
 from .channel import Channel
 from .metrics import WORKSPACE_LIMIT_M, RunMetrics, compute_metrics
-from .packet import PeerPacket
+from .packet import PeerPacket, RelayedHand
 from .scenarios import DEFAULT_DURATION_S, face_contact, make_behaviours
 from .session import Session
 from .environment import SiteVE
@@ -107,6 +108,10 @@ class Simulator:
         }
         # Every site starts from the agreed initial state of the others (delay lines at rest).
         initial = {i: s.initial_packet() for i, s in self.sites.items()}
+        hub = session.relay_via
+        if hub is not None:     # a relaying hub starts out holding every leaf's hand
+            initial[hub] = dataclasses.replace(initial[hub], relayed=tuple(
+                RelayedHand(j, initial[j].hip_pos, initial[j].hip_vel) for j in ids if j != hub))
         for i, s in self.sites.items():
             for j in s.peer_ids:
                 s.links[j].seed(initial[j], 0.0)

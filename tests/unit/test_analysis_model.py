@@ -208,7 +208,8 @@ def test_delay_that_is_not_whole_packets_is_refused():
         build_model(s)
 
 
-def test_unmodelled_scheme_is_refused():
+def test_centralized_disturbance_acts_on_the_hubs_box():
     s = load_session("two-user-prediction").with_scheme("centralized")
-    with pytest.raises(SessionError, match="linear model covers"):
-        build_model(s)
+    assert build_model(s, coupled=[], disturbance_at=s.hub_id).inputs == [("f_dist", s.hub_id)]
+    with pytest.raises(SessionError, match="one box"):
+        build_model(s, coupled=[], disturbance_at=2)

@@ -58,8 +58,8 @@ def test_all_users_configuration_is_optional():
     assert not ok and worst > 1.0
 
 
-def test_links_with_different_packet_periods_are_refused():
+def test_a_delay_off_its_links_packet_period_is_refused():
     doc = load_session("three-user").to_dict()
-    doc["links"][1]["packet_period_s"] = 0.004
-    with pytest.raises(SessionError, match="one packet period"):
+    doc["links"][1]["packet_period_s"] = 0.016      # 1-3 is 40 ms one way: 2.5 packets
+    with pytest.raises(SessionError, match="whole number of packet periods"):
         build_model(parse_session(doc))

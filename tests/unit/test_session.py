@@ -53,7 +53,7 @@ def _bad_link(**fields):
         (lambda: _bad_link(one_way_delay_s=0.0885), "links[0].one_way_delay_s"),
         (lambda: _bad_link(packet_period_s=0.0085), "links[0].packet_period_s"),
         (lambda: _doc(links=[]), "links"),
-        (lambda: _doc(topology="ring"), "topology"),
+        (lambda: _doc(topology="mesh"), "topology"),
         (lambda: _doc(colour="red"), "colour"),
     ],
 )
