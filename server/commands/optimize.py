@@ -51,10 +51,38 @@ def register(subparsers: Any) -> None:
     p.add_argument("--maxiter", type=int, default=100, help="SLSQP iterations per run")
     p.add_argument("--objective", choices=("thesis", "squeeze-aware"), default="thesis",
                    help="eq 6.1 (default), or eq 6.1 plus the squeeze measure (both users coupled)")
+    add_robust_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.add_argument("--out", required=True, metavar="FILE.toml", help="where to write the session")
     p.set_defaults(func=run)
+
+
+def add_robust_arguments(p: argparse.ArgumentParser) -> None:
+    """The robust design's options (docs/analysis.md, robust designs)."""
+    from ..analysis.robust import DEFAULT_MARGIN_MS
+
+    p.add_argument("--delay-margin-ms", type=float, nargs="?", const=DEFAULT_MARGIN_MS,
+                   default=None, metavar="M",
+                   help="stable at every round trip in [RTT-M, RTT+M] on the packet grid "
+                        f"(alone: {DEFAULT_MARGIN_MS:g} ms, what a real path needs)")
+    p.add_argument("--jitter-ms", type=float, default=0.0, metavar="J",
+                   help="per-direction jitter (std): the range's upper end grows by 2*sqrt(2)*J")
+    p.add_argument("--users", metavar="FILE|arm-range", default=None,
+                   help="stable for every hand of this set too (mass, damping, stiffness box)")
+    p.add_argument("--free", default="", metavar="kff,kfb",
+                   help="also design the feedforward and/or feedback gain (eq 5.8)")
+    p.add_argument("--method", choices=("goal", "weighted"), default="goal",
+                   help="goal programming (default) or the weighted sum of Ch 4.2")
+    p.add_argument("--weights", default="1,1,1", metavar="w1,w2,w3",
+                   help="--method weighted: weights of f1, f2, f3 (free + contact)")
+    p.add_argument("--robust-delta", type=float, default=0.999,
+                   help="radius bound at the robust set's conditions other than the nominal")
+
+
+def _robust_wanted(args: argparse.Namespace) -> bool:
+    return (args.delay_margin_ms is not None or args.users is not None or bool(args.free)
+            or args.method != "goal" or args.jitter_ms != 0.0)
 
 
 def parse_bound(text: str) -> tuple[str, tuple[float, float]]:
@@ -94,12 +122,17 @@ def run(args: argparse.Namespace) -> int:
     design = (new_site_design(session, args.site) if args.site is not None
               else default_design(session))
     goals = Goals(f1_free=args.f1_free, f1_contact=args.f1_contact, delta=args.delta)
-    result = optimize_gains(session, design=design, bounds=bounds, goals=goals,
-                            method="global" if args.global_search else "slsqp",
-                            time_budget_s=args.time_budget_s, seed=args.seed,
-                            maxiter=args.maxiter,
-                            progress=not args.no_progress and sys.stderr.isatty(),
-                            objective=args.objective)
+    if _robust_wanted(args):
+        from .robust_args import run_robust
+
+        result = run_robust(args, session, design, bounds, goals)
+    else:
+        result = optimize_gains(session, design=design, bounds=bounds, goals=goals,
+                                method="global" if args.global_search else "slsqp",
+                                time_budget_s=args.time_budget_s, seed=args.seed,
+                                maxiter=args.maxiter,
+                                progress=not args.no_progress and sys.stderr.isatty(),
+                                objective=args.objective)
     best = result.session.replace(
         description=(f"{session.description} Gains by cohaptic optimize ({result.method}): "
                      f"objective {result.objective:.4f}, start {result.start_objective:.4f}.").strip())
