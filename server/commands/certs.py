@@ -2,9 +2,10 @@
 
 ``cohaptic certs --sites 3 --out certs/ --host site2.example.org`` writes ``certs/ca.pem``
 (and the CA's key ``ca.key``, to keep off the sites) and ``certs/siteI.pem`` +
-``certs/siteI.key`` for I = 1..3, valid for 127.0.0.1, localhost and every ``--host``.
-Each site then runs ``cohaptic site --tls-cert certs/siteI.pem --tls-key certs/siteI.key
---tls-ca certs/ca.pem``. See docs/site.md.
+``certs/siteI.key`` for I = 1..3, valid for 127.0.0.1, localhost and every ``--host``, and
+``certs/siteI.secrets`` (the site's pair keys, as ``cohaptic tokens`` writes them). Each
+site then runs ``cohaptic site --tls-cert certs/siteI.pem --tls-key certs/siteI.key
+--tls-ca certs/ca.pem --site-secrets certs/siteI.secrets``. See docs/site.md.
 """
 
 from __future__ import annotations
@@ -37,9 +38,13 @@ def run(args: argparse.Namespace) -> int:
 
     if not 1 <= args.sites <= 64:
         raise CohapticError(f"--sites {args.sites}: must be in [1, 64]")
+    from ..security.site_secrets import write_site_secrets
+
     ca, files = make_session_certificates(args.out, range(1, args.sites + 1), args.host,
                                           valid_days=args.days)
+    secrets = write_site_secrets(args.out, range(1, args.sites + 1))
     print(f"session CA: {ca}  (its key {ca.with_suffix('.key')}: keep it off the sites)")
     for f in files:
-        print(f"  site {f.site_id}: --tls-cert {f.cert} --tls-key {f.key} --tls-ca {ca}")
+        print(f"  site {f.site_id}: --tls-cert {f.cert} --tls-key {f.key} --tls-ca {ca} "
+              f"--site-secrets {secrets[f.site_id]}")
     return 0

@@ -81,6 +81,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--tls-ca", default=None, metavar="F",
                    help="the session CA (ca.pem): wss:// peers and peer clients must have "
                         "certificates it signed")
+    p.add_argument("--site-secrets", default=None, metavar="F",
+                   help="this site's pair keys (siteI.secrets, from cohaptic tokens or certs): "
+                        "the peer hello proves which site this is, not only the token")
+    p.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
+                   help="a host name the API and viewer answer to besides IP addresses and "
+                        "localhost (repeat; other Host headers get 421)")
     p.set_defaults(func=run)
 
 
@@ -149,7 +155,8 @@ def _spin_s() -> float:
 def _make_bridge(runtime: "SiteRuntime", peers: dict[int, str], token: str, emulate: bool,
                  profile: str | None, on_session_change: Any,
                  shaping: tuple[dict[int, Any], str | None] = ({}, None),
-                 ssl_context: Any = None) -> Any:
+                 ssl_context: Any = None, site_secrets: Any = None,
+                 certificate_names: bool = False) -> Any:
     try:
         from ..bridge import PeerBridge
     except ImportError as exc:
@@ -161,13 +168,15 @@ def _make_bridge(runtime: "SiteRuntime", peers: dict[int, str], token: str, emul
     try:
         return PeerBridge(runtime, peers=peers, token=token, emulate_links=emulate,
                           profile=profile, impairments=shaping[0], shaped_by=shaping[1],
-                          on_session_change=on_session_change, ssl_context=ssl_context)
+                          on_session_change=on_session_change, ssl_context=ssl_context,
+                          site_secrets=site_secrets, certificate_names=certificate_names)
     except ValueError as exc:
         raise CohapticError(str(exc)) from None
 
 
 def _make_viewer(runtime: "SiteRuntime", host: str, port: int, control: Any, token: str,
-                 bridge: "PeerBridge | None" = None) -> Any:
+                 bridge: "PeerBridge | None" = None,
+                 allowed_hosts: frozenset[str] = frozenset()) -> Any:
     """The viewer in its own process (:class:`cohaptic.viewer.process.ViewerProcess`);
     this process never imports viser, it only checks that the viewer process can."""
     import importlib.util
@@ -179,7 +188,7 @@ def _make_viewer(runtime: "SiteRuntime", host: str, port: int, control: Any, tok
     from ..viewer.process import ViewerProcess
 
     return ViewerProcess(runtime, host=host, port=port, session_control=control, token=token,
-                         bridge=bridge)
+                         bridge=bridge, allowed_hosts=allowed_hosts)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -189,7 +198,9 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from ..engine import load_session
-    from ..site.api.http_limits import uvicorn_limits
+    from ..site.api.http_limits import SourceLimits, uvicorn_limits
+    from ..security.hosts import normalise_hosts
+    from ..security.site_secrets import load_site_secrets
     from ..site.api.app import SiteContext, create_app
     from ..site.runtime import SiteRuntime
     from ..site.session_control import SessionControl
@@ -209,6 +220,8 @@ def run(args: argparse.Namespace) -> int:
     shaping = link_shaping.link_shaping(args, session, args.site)
     token, generated = load_token(args.token_file)
     tls = TlsFiles.from_args(args.tls_cert, args.tls_key, args.tls_ca)
+    site_secrets = (load_site_secrets(args.site_secrets, args.site)
+                    if args.site_secrets is not None else None)
     if tls is None and any(u.startswith("wss://") for u in peers.values()):
         raise CohapticError("a wss:// --peer needs --tls-cert/--tls-key/--tls-ca (the "
                             "session's certificates: cohaptic certs)")
@@ -222,14 +235,17 @@ def run(args: argparse.Namespace) -> int:
                           spin_s=_spin_s(), device_config=device_config)
     ctx = SiteContext(runtime=runtime, token=token)
     ctx.peer_cert_required = tls is not None and tls.ca is not None
+    ctx.source_limits = SourceLimits()
+    ctx.allowed_hosts = normalise_hosts(args.allowed_host)
     ctx.session_control = SessionControl(runtime, lambda: ctx.bridge)
     ctx.bridge = _make_bridge(runtime, peers, token, args.emulate_links,
                               link_shaping.named_profile(args.link_profile),
                               ctx.session_control.apply_remote,
-                              shaping, client_context(tls) if tls else None)
+                              shaping, client_context(tls) if tls else None,
+                              site_secrets, ctx.peer_cert_required)
     if not args.no_viewer:
         ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control,
-                                  token, ctx.bridge)
+                                  token, ctx.bridge, ctx.allowed_hosts)
     app = create_app(ctx)
 
     print(f"cohaptic site {args.site} of session {session.name!r} ({session.scheme}, "
@@ -247,11 +263,13 @@ def run(args: argparse.Namespace) -> int:
     if generated:
         print(f"  token:  {token}")
     sys.stdout.flush()
+    tls_options = uvicorn_tls_options(tls)
+    limits = uvicorn_limits(runtime.rejected, ctx.source_limits, tls_options.pop("ws", None))
     config = uvicorn.Config(app, host=args.api_host, port=api_port, log_level="warning",
-                            ws_max_size=64 * 1024, lifespan="on", **uvicorn_tls_options(tls),
+                            ws_max_size=64 * 1024, lifespan="on", **tls_options,
                             proxy_headers=False,   # no proxy in front: not parsed per request
                             access_log=False,      # off at log level warning, still paid per request
-                            **uvicorn_limits(runtime.rejected))
+                            **limits)
     server = _server_class(realtime_bridge=args.realtime_bridge)(config)
     _raise_main_priority()           # after the imports: a starting site does not outrank running ones
     if args.realtime_bridge:         # from the start of serving; the processes spawned while

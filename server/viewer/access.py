@@ -24,6 +24,8 @@ import time
 from typing import Any, Iterable
 from urllib.parse import urlsplit
 
+from ..security.hosts import host_allowed
+
 __all__ = ["ViewerAccess", "UNLOCK_HINT", "origin_allowed", "viewer_key"]
 
 log = logging.getLogger("cohaptic.viewer")
@@ -64,8 +66,10 @@ class ViewerAccess:
     """The lock of one viewer: which connected clients are unlocked, and counts."""
 
     def __init__(self, token: str | None, *, key: str | None = None,
-                 allowed_origins: Iterable[str] = ()) -> None:
+                 allowed_origins: Iterable[str] = (),
+                 allowed_hosts: frozenset[str] = frozenset()) -> None:
         self.key = key or viewer_key(token)
+        self.allowed_hosts = allowed_hosts     # --allowed-host (security/hosts.py)
         self._secrets = [s.encode("utf-8") for s in (token, self.key) if s]
         self.allowed_origins = tuple(allowed_origins)
         self._unlocked: set[int] = set()
@@ -142,6 +146,12 @@ class ViewerAccess:
                 return
             origin = request.headers.get("Origin")
             host = request.headers.get("Host")
+            if not host_allowed(host, self.allowed_hosts):     # DNS rebinding
+                self.refuse("viewer:host", f"websocket for host {host!r} (origin {origin!r})")
+                with self._lock:
+                    self._blocked.add(int(conn.client_id))
+                await ws.close(1008, "not this viewer's host name")
+                return
             if not origin_allowed(origin, host, self.allowed_origins):
                 self.refuse("viewer:origin", f"websocket from origin {origin!r} (host {host!r})")
                 with self._lock:

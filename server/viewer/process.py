@@ -50,6 +50,7 @@ class ViewerConfig:
     port: int
     token: str
     update_hz: float
+    allowed_hosts: frozenset[str] = frozenset()     # --allowed-host
 
 
 def _pair() -> tuple[socket.socket, socket.socket]:
@@ -69,8 +70,10 @@ class ViewerProcess:
 
     def __init__(self, runtime: HostRuntime, *, host: str = "127.0.0.1", port: int,
                  session_control: Any, token: str, bridge: LinkStatusSource | None = None,
-                 update_hz: float | None = None) -> None:
+                 update_hz: float | None = None,
+                 allowed_hosts: frozenset[str] = frozenset()) -> None:
         self.runtime = runtime
+        self.allowed_hosts = allowed_hosts
         self.host = host
         self.port = int(port)
         self.control = session_control
@@ -112,7 +115,8 @@ class ViewerProcess:
         config = ViewerConfig(site_id=self.runtime.site_id, session=self.runtime.session,
                               snapshot_name=self.runtime.snapshot_name, host=self.host,
                               port=self.port, token=self.token,
-                              update_hz=float(self.update_hz or 0.0))
+                              update_hz=float(self.update_hz or 0.0),
+                              allowed_hosts=self.allowed_hosts)
         ctx = multiprocessing.get_context("spawn")
         self._process = ctx.Process(target=run_viewer, args=(config, theirs),
                                     name=f"cohaptic-viewer-{self.runtime.site_id}", daemon=True)
@@ -319,7 +323,8 @@ def run_viewer(config: ViewerConfig, sock: socket.socket) -> None:
     runtime = RemoteRuntime(config.site_id, config.session, config.snapshot_name, link)
     kwargs: dict[str, Any] = {"host": config.host, "port": config.port,
                               "session_control": RemoteControl(runtime),
-                              "update_hz": config.update_hz or UPDATE_HZ}
+                              "update_hz": config.update_hz or UPDATE_HZ,
+                              "allowed_hosts": config.allowed_hosts}
     viewer = SiteViewer(runtime, links=runtime.bridge, token=config.token, **kwargs)
     try:
         viewer.start()

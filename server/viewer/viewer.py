@@ -47,7 +47,8 @@ class SiteViewer:
                  session_control: Any = None, links: LinkStatusSource | None = None,
                  update_hz: float = UPDATE_HZ,
                  token: str | None = None, key: str | None = None,
-                 allowed_origins: tuple[str, ...] = (), direct_writes: bool = True) -> None:
+                 allowed_origins: tuple[str, ...] = (), direct_writes: bool = True,
+                 allowed_hosts: frozenset[str] = frozenset()) -> None:
         """``links``: the link table's source (the peer bridge), if the site has peers;
         ``token``: the session token that unlocks a browser tab's controls (so does
         ``key``, default derived from the token: :func:`~cohaptic.viewer.access.viewer_key`);
@@ -62,7 +63,8 @@ class SiteViewer:
         self.update_hz = float(update_hz)
         self._session_control = session_control
         self.links = links
-        self.access = ViewerAccess(token, key=key, allowed_origins=allowed_origins)
+        self.access = ViewerAccess(token, key=key, allowed_origins=allowed_origins,
+                                   allowed_hosts=allowed_hosts)
         self.server: viser.ViserServer | None = None
         self.scene: SceneView | None = None
         self.panel: ControlPanel | None = None

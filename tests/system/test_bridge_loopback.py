@@ -265,6 +265,13 @@ def _packet(site_id: int = 1, seq: int = 1) -> bytes:
                       copy_vel=(0.0, 0.0, 0.0)).to_bytes()
 
 
+def _far_packet(seq: int) -> bytes:
+    """A well-formed packet whose copy is a billion metres away (an impossible state)."""
+    far = (1e9, 0.0, 0.0)
+    return PeerPacket(site_id=1, seq=seq, send_time_s=0.0, hip_pos=far, hip_vel=(0.0, 0.0, 0.0),
+                      copy_pos=far, copy_vel=(0.0, 0.0, 0.0)).to_bytes()
+
+
 def test_garbage_is_counted_by_reason_then_closed_with_1008():
     async def body() -> None:
         ports = dict(zip((1, 2, 3), free_ports(3)))
@@ -284,6 +291,7 @@ def test_garbage_is_counted_by_reason_then_closed_with_1008():
                 (encode_packet_frame(2, math.inf, -1.0, 0.0, _packet(seq=2)), "non_finite"),
                 (encode_packet_frame(3, 1.0, -1.0, 0.0, bytes(nan_packet)), "non_finite"),
                 (encode_packet_frame(4, 1.0, -1.0, 0.0, _packet(site_id=3, seq=4)), "site"),
+                (encode_packet_frame(5, 1.0, -1.0, 0.0, _far_packet(seq=5)), "range"),
                 ('{"type": "shout"}', "control_type"),
                 ("{not json", "malformed"),
             ]

@@ -8,9 +8,11 @@ workspace.
    packets again within 5 s of it answering (before the epoch, as long as it had run);
 2. SIGSTOP a site for 3 s: the others stay stable (their loops as fast as before, their
    boxes in the workspace, their own link engaged) and it rejoins;
-3. a hostile peer with the token, claiming to be site 1, sends copies at 1e9 m to sites
-   2 and 3: refused (``peer:range``), every box stays in the workspace, the mesh
-   re-engages within 5 s of the attack.
+3. a hostile peer with the token, claiming to be site 1 (its hello signed with the key any
+   token holder can make), dials sites 2 and 3 to send copies at 1e9 m: refused as a
+   ``duplicate`` of the live site 1 before a frame is taken, every box stays in the
+   workspace, the mesh is heard throughout (a 1e9 m frame on a link: ``peer:range``,
+   ``test_bridge_loopback.py``).
 
 4. a websocket to site 1's viewer sends the Scheme dropdown's update without unlocking:
    refused, no site's scheme changes (the viewer's own tests: ``test_viewer_lock.py``).
@@ -30,6 +32,8 @@ import websockets
 
 from cohaptic.bridge.frames import encode_packet_frame
 from cohaptic.bridge.handshake import encode_hello
+from cohaptic.bridge.identity import sign_hello
+from cohaptic.security.site_secrets import link_secret
 from cohaptic.engine import load_session
 from cohaptic.engine.limits import limits_for
 from cohaptic.engine.packet import PeerPacket
@@ -158,16 +162,24 @@ def test_a_site_frozen_for_3_s_leaves_the_others_stable_and_rejoins(mesh):
     assert mesh.boxes_inside()
 
 
-async def _attack(port: int, duration_s: float) -> int:
-    """Site 1, as far as the handshake can tell (it has the token and the fingerprint),
-    sending copies a billion metres away at the packet rate; reconnects when closed."""
+async def _attack(port: int, site: int, duration_s: float) -> tuple[int, int]:
+    """Site 1, as far as the token can tell (it has the token, the fingerprint and the
+    token-derived pair key), to send copies a billion metres away at the packet rate;
+    redials when refused or closed. (refused hellos, frames sent)."""
     fp = json.loads(await asyncio.to_thread(_get, port, "/api/session"))["fingerprint"]
-    sent, t0 = 0, time.monotonic()
+    refused, sent, t0 = 0, 0, time.monotonic()
     while time.monotonic() - t0 < duration_s:
         try:
             async with websockets.connect(f"ws://127.0.0.1:{port}/ws/peer") as ws:
-                await ws.send(encode_hello(1, fp, TOKEN, SESSION.name, 12345))
-                assert json.loads(await ws.recv())["type"] == "accept"
+                hello, _ = sign_hello(encode_hello(1, fp, TOKEN, SESSION.name, 12345),
+                                      link_secret(1, site, TOKEN), site)
+                await ws.send(hello)
+                reply = json.loads(await ws.recv())
+                if reply["type"] == "refuse":
+                    assert reply["reason"] == "duplicate", reply
+                    refused += 1
+                    await asyncio.sleep(0.05)
+                    continue
                 while time.monotonic() - t0 < duration_s:
                     sent += 1
                     far = (1e9, 0.0, 0.0)
@@ -178,7 +190,7 @@ async def _attack(port: int, duration_s: float) -> int:
                     await asyncio.sleep(0.008)
         except (websockets.ConnectionClosed, OSError):
             await asyncio.sleep(0.05)
-    return sent
+    return refused, sent
 
 
 def _get(port: int, path: str) -> str:
@@ -187,26 +199,27 @@ def _get(port: int, path: str) -> str:
     return httpx.get(f"http://127.0.0.1:{port}{path}", timeout=10).text
 
 
-def test_a_hostile_peer_sending_1e9_m_moves_no_box_and_the_mesh_re_engages(mesh):
+def test_an_impostor_as_site_1_is_refused_moves_no_box_and_the_mesh_stays(mesh):
     poll(lambda: all(mesh.hears(i, j) for i in IDS for j in IDS if j != i), 20.0, "mesh up")
 
-    async def attack() -> int:
-        jobs = [asyncio.create_task(_attack(mesh.ports[j], 3.0)) for j in (2, 3)]
+    async def attack() -> list[tuple[int, int]]:
+        jobs = [asyncio.create_task(_attack(mesh.ports[j], j, 3.0)) for j in (2, 3)]
         watch_until = time.monotonic() + 3.0
         while time.monotonic() < watch_until:
             await asyncio.to_thread(mesh.boxes_inside)
             await asyncio.sleep(0.1)
-        return sum(await asyncio.gather(*jobs))
+        return list(await asyncio.gather(*jobs))
 
-    sent = asyncio.run(attack())
-    assert sent > 100
+    results = asyncio.run(attack())
+    refused, sent = sum(r for r, _ in results), sum(n for _, n in results)
+    assert refused > 10 and sent == 0                 # never taken: no frame sent
     for j in (2, 3):
-        assert mesh.rejected(j).get("peer:range", 0) > 0
+        assert mesh.rejected(j).get("peer:refused_duplicate", 0) > 0
     back = poll(lambda: mesh.boxes_inside() and all(mesh.hears(i, j) for i in IDS for j in IDS
                                                     if j != i), BACK_S, "the mesh heard again")
     poll(lambda: all(mesh.view(i)[j]["weight"] > 0.0 for i in IDS for j in IDS if j != i),
          BACK_S, "every coupler engaging again")
-    print(f"after the attack ({sent} frames), the mesh was heard again in {back:.2f} s")
+    print(f"the impostor was refused {refused} times; the mesh was heard {back:.2f} s after")
     assert mesh.boxes_inside()
 
 

@@ -28,6 +28,7 @@ from site_helpers import TOKEN, free_port, site_process, start_site, wait_until
 pytestmark = pytest.mark.timeout(240)
 
 SESSION = "two-user-prediction"
+STRANGER = "127.0.0.2"          # another loopback address than the site's own clients
 WORKSPACE = ((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3))
 
 
@@ -167,7 +168,7 @@ def test_a_large_body_is_refused_before_it_is_read_and_without_a_token_first(tmp
     """Defect 7: a 10 MB body was read in full before the token check. The answer now
     comes from the head alone: 401 without the token, 413 with it; no body byte sent."""
     with site_process(tmp_path, session=SESSION, site=1, device="ws") as sp:
-        head = (b"PUT /api/session/gains HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        head = (b"PUT /api/session/gains HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
                 b"Content-Length: 10000000\r\n")
         assert _raw(sp.api_port, head + b"\r\n").startswith(b"HTTP/1.1 401")
         auth = f"Authorization: Bearer {TOKEN}\r\n".encode()
@@ -192,10 +193,11 @@ def test_half_open_connections_are_closed_and_the_api_keeps_answering(tmp_path):
     throughout."""
     with site_process(tmp_path, session=SESSION, site=1, device="ws") as sp:
         socks = []
-        for k in range(300):
-            s = socket.create_connection(("127.0.0.1", sp.api_port), timeout=HEAD_TIMEOUT_S + 10)
+        for k in range(300):                  # from another address than the probes
+            s = socket.create_connection(("127.0.0.1", sp.api_port), timeout=HEAD_TIMEOUT_S + 10,
+                                         source_address=(STRANGER, 0))
             if k % 2:
-                s.sendall(b"GET /api/health HTTP/1.1\r\nHost: x\r\n")   # a head that never ends
+                s.sendall(b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n")   # a head that never ends
             socks.append(s)
         assert sp.get("/api/health")["status"] == "ok"
         t0 = time.monotonic()
@@ -206,7 +208,7 @@ def test_half_open_connections_are_closed_and_the_api_keeps_answering(tmp_path):
         print(f"{closed} of {len(socks)} half-open connections closed after {waited:.1f} s")
         assert closed == len(socks) and waited < HEAD_TIMEOUT_S + 8
         rej = _rejected(sp)
-        assert rej.get("http:head_timeout", 0) + rej.get("http:connection_limit", 0) >= 300
+        assert rej.get("http:head_timeout", 0) + rej.get("http:source_half_open", 0) >= 300
         assert sp.get("/api/health")["status"] == "ok"
 
 
@@ -228,3 +230,275 @@ def test_oversized_websocket_frames_are_counted(tmp_path):
         assert asyncio.run(send_big("/ws/device", _hello())) == 1009
         wait_until(lambda: _rejected(sp).get("peer:oversized", 0) == 1
                    and _rejected(sp).get("device:oversized", 0) == 1, 10, "both counted")
+
+
+# --------------------------------------------------------------------------- who a site is
+def _peer_view(sp, j: int) -> dict:
+    return next(p for p in sp.get("/api/peers") if p["site"] == j)
+
+
+def _heard(sp, j: int) -> bool:
+    """Site ``sp`` takes site ``j``'s packets now (its loop's newest is young)."""
+    p = next(p for p in sp.get("/api/state")["peers"] if p["site_id"] == j)
+    return 0.0 <= p["age_s"] < 0.5
+
+
+def _keys(tmp_path) -> tuple[str, dict[int, str]]:
+    """``cohaptic tokens --sites 2``: the token and each site's --site-secrets file."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "keys"
+    subprocess.run([sys.executable, "-m", "cohaptic.cli", "tokens", "--sites", "2", "--out",
+                    str(out)], check=True, capture_output=True, timeout=60)
+    return (out / "token").read_text().strip(), {i: str(out / f"site{i}.secrets") for i in (1, 2)}
+
+
+async def _claim_site_1(port: int, fingerprint: str, token: str, key: bytes, epoch: int) -> dict:
+    """A hello as site 1 signed with ``key``; the acceptor's answer."""
+    from cohaptic.bridge.handshake import encode_hello as peer_hello
+    from cohaptic.bridge.identity import sign_hello
+
+    async with websockets.connect(f"ws://127.0.0.1:{port}/ws/peer") as ws:
+        text, _ = sign_hello(peer_hello(1, fingerprint, token, SESSION, epoch), key, 2)
+        await ws.send(text)
+        return json.loads(await asyncio.wait_for(ws.recv(), 10))
+
+
+def test_an_impostor_with_the_token_but_not_site_1s_secret_is_refused(tmp_path):
+    """Defect: a token holder dialing as site 1 held site 1's link 99.5 % of 10 s. With
+    ``--site-secrets`` the real site 1 (its pair key) is linked, and a process with the
+    token that signs its hello with the only key it can make is refused (``identity``)
+    every time, the real link never replaced."""
+    from cohaptic.security.site_secrets import link_secret
+
+    token, files = _keys(tmp_path)
+    p2 = free_port()
+    s2 = start_site(tmp_path, session=SESSION, site=2, device="sim", api_port=p2, token=token,
+                    extra_args=["--site-secrets", files[2]])
+    s1 = start_site(tmp_path, session=SESSION, site=1, device="sim", token=token,
+                    peers={2: f"ws://127.0.0.1:{p2}"}, extra_args=["--site-secrets", files[1]])
+    try:
+        wait_until(lambda: _heard(s2, 1), 40, "the real site 1 heard (its key is taken)")
+        fp = s2.get("/api/session")["fingerprint"]
+
+        async def attack() -> list[dict]:
+            return [await _claim_site_1(p2, fp, token, link_secret(1, 2, token), 7 + k)
+                    for k in range(20)]
+
+        answers = asyncio.run(attack())
+        print(f"impostor answers: {[a.get('reason') for a in answers][:3]}...; "
+              f"site 2 rejected {_rejected(s2)}")
+        assert all(a["type"] == "refuse" and a["reason"] == "identity" for a in answers)
+        assert _rejected(s2).get("peer:refused_identity", 0) == 20
+        assert _peer_view(s2, 1)["connects"] == 1 and _heard(s2, 1)
+    finally:
+        s1.stop()
+        s2.stop()
+
+
+def test_a_second_process_as_site_1_is_refused_once_and_the_link_stays(tmp_path):
+    """Defect: two processes configured as site 1 took the link from each other 97 times
+    per link in 20 s (199 log lines), never detected. The newer one is now refused as a
+    ``duplicate``, told so in one line, and retries rarely; the first keeps its link."""
+    p2 = free_port()
+    s2 = start_site(tmp_path, session=SESSION, site=2, device="sim", api_port=p2)
+    first = start_site(tmp_path, session=SESSION, site=1, device="sim",
+                       peers={2: f"ws://127.0.0.1:{p2}"})
+    second = None
+    try:
+        wait_until(lambda: _heard(s2, 1), 40, "the first site 1 heard")
+        second = start_site(tmp_path, session=SESSION, site=1, device="sim",
+                            peers={2: f"ws://127.0.0.1:{p2}"})
+        wait_until(lambda: "duplicate" in (_peer_view(second, 2)["last_error"] or ""), 30,
+                   "the second site 1 told it is a duplicate")
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 8.0:                 # the link holds throughout
+            assert _peer_view(s2, 1)["connects"] == 1
+            time.sleep(0.5)
+        told = second.log().count("refused this process")
+        refused = _rejected(s2).get("peer:refused_duplicate", 0)
+        print(f"second site 1: told {told} time(s); site 2 refused it {refused} time(s) "
+              f"in ~10 s; link connects {_peer_view(s2, 1)['connects']}")
+        assert told == 1 and 1 <= refused <= 3
+        assert _heard(s2, 1) and not _peer_view(second, 2)["connected"]
+    finally:
+        for sp in (second, first, s2):
+            if sp is not None:
+                sp.stop()
+
+
+def test_a_forged_sequence_number_does_not_poison_the_loss(tmp_path):
+    """Defect: one frame numbered 2**31 made ``/api/peers`` report ~100 % loss for the rest
+    of the connection. Well-formed frames count; the forged one is refused (``peer:seq``)
+    and the loss stays 0."""
+    from cohaptic.bridge.frames import encode_packet_frame
+    from cohaptic.bridge.handshake import encode_hello as peer_hello
+    from cohaptic.bridge.identity import sign_hello
+    from cohaptic.engine.packet import PeerPacket
+    from cohaptic.security.site_secrets import link_secret
+
+    with site_process(tmp_path, session=SESSION, site=2, device="sim") as s2:
+        fp = s2.get("/api/session")["fingerprint"]
+
+        def frame(seq: int) -> bytes:
+            pkt = PeerPacket(1, seq, seq * 1e-3, (0.0, 0.05, 0.0), (0.0, 0.0, 0.0),
+                             (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+            return encode_packet_frame(seq, time.monotonic(), -1.0, 0.0, pkt.to_bytes(), 99)
+
+        async def peer() -> None:
+            async with websockets.connect(s2.ws_url("/ws/peer")) as ws:
+                text, _ = sign_hello(peer_hello(1, fp, TOKEN, SESSION, 99),
+                                     link_secret(1, 2, TOKEN), 2)
+                await ws.send(text)
+                assert json.loads(await ws.recv())["type"] == "accept"
+                for seq in [*range(1, 51), 2**31, *range(51, 101)]:
+                    await ws.send(frame(seq))
+                    await asyncio.sleep(0.002)
+                await asyncio.sleep(0.3)
+                view = _peer_view(s2, 1)
+                print(f"after a forged number: loss {view['loss']}, received "
+                      f"{view['received']}, rejected {view['rejected']}")
+                assert view["received"] == 100 and view["loss"] == 0.0
+                assert view["rejected"] == {"seq": 1}
+
+        asyncio.run(peer())
+
+
+# --------------------------------------------------------------------------- what a stranger holds
+_UPGRADE = (b"GET /ws/peer HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+            b"Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+            b"Sec-WebSocket-Version: 13\r\n\r\n")
+
+
+def _fd_budget(want: int) -> int:
+    """Raise this process's open-file limit toward ``want`` + headroom; what it allows."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = want + 256 if hard == resource.RLIM_INFINITY else min(hard, want + 256)
+    if soft < target:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+    return max(0, resource.getrlimit(resource.RLIMIT_NOFILE)[0] - 256)
+
+
+class Stranger:
+    """From 127.0.0.2, over and over: ``n_ws`` websocket upgrades that never say hello and
+    ``n_half`` connections whose request head never ends, all held until the next round
+    (closed with RST, so no TIME_WAIT piles up)."""
+
+    def __init__(self, port: int, n_ws: int, n_half: int) -> None:
+        import threading
+
+        self.port, self.n_ws, self.n_half = port, n_ws, n_half
+        self.rounds = self.opened = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _open(self, head: bytes) -> socket.socket | None:
+        import struct
+
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        try:
+            s.bind((STRANGER, 0))
+            s.settimeout(2.0)
+            s.connect(("127.0.0.1", self.port))
+            s.sendall(head)
+            self.opened += 1
+            return s
+        except OSError:
+            s.close()
+            return None
+
+    def _run(self) -> None:
+        held: list[socket.socket] = []
+        while not self.stop.is_set():
+            fresh = [self._open(_UPGRADE) for _ in range(self.n_ws)]
+            fresh += [self._open(b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+                      for _ in range(self.n_half)]
+            for s in held:
+                s.close()
+            held = [s for s in fresh if s is not None]
+            self.rounds += 1
+            self.stop.wait(1.0)
+        for s in held:
+            s.close()
+
+    def __enter__(self) -> "Stranger":
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join(30)
+
+
+def _probe(port: int) -> bool:
+    """``/api/health`` over a fresh connection (as a monitor would), generous timeout."""
+    import httpx
+
+    try:
+        return httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=10.0).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+def test_a_stranger_holding_connections_locks_out_no_probe_and_no_peer(tmp_path):
+    """Defect: with 300 idle sockets held ``/api/health`` answered 0 of 5 probes, and a
+    restarted site 1 rejoined only 20.8 s later, after the attack. A stranger at
+    127.0.0.2 now keeps 500 websockets without a hello and 1000 half-open connections
+    coming; it holds at most its per-source quota, every probe is answered, and the
+    restarted site 1 is heard again while the attack goes on."""
+    n_ws, n_half = 500, 1000
+    budget = _fd_budget(n_ws + n_half)
+    scale = min(1.0, budget / (n_ws + n_half))
+    n_ws, n_half = int(n_ws * scale), int(n_half * scale)
+    p1, p2 = free_port(), free_port()
+    s2 = start_site(tmp_path, session=SESSION, site=2, device="sim", api_port=p2)
+    s1 = start_site(tmp_path, session=SESSION, site=1, device="sim", api_port=p1,
+                    peers={2: f"ws://127.0.0.1:{p2}"})
+    try:
+        wait_until(lambda: _heard(s2, 1), 40, "site 1 heard before the attack")
+        assert _probe(p2)                                     # well-formed: answered
+        with Stranger(p2, n_ws, n_half) as stranger:
+            wait_until(lambda: stranger.rounds >= 2, 60, "two rounds of the attack")
+            answered = [_probe(p2) for _ in range(5)]
+            os.killpg(s1.proc.pid, 9)                         # site 1 crashes ...
+            s1.proc.wait(10)
+            s1.client.close()
+            wait_until(lambda: not _heard(s2, 1), 10, "site 1 silent")
+            s1 = start_site(tmp_path, session=SESSION, site=1, device="sim", api_port=p1,
+                            peers={2: f"ws://127.0.0.1:{p2}"})   # ... and is back
+            t0 = time.monotonic()
+            wait_until(lambda: _heard(s2, 1), 30, "the restarted site 1 heard during the attack")
+            heard_s = time.monotonic() - t0
+            answered += [_probe(p2) for _ in range(5)]
+            rounds = stranger.rounds
+        rej = _rejected(s2)
+        refused = sum(v for k, v in rej.items() if k.startswith("http:source"))
+        print(f"stranger: {rounds} rounds of {n_ws} websockets + {n_half} half-open from "
+              f"{STRANGER}; probes answered {sum(answered)}/{len(answered)}; restarted site 1 "
+              f"heard {heard_s:.2f} s after it answered; refused per source {refused}; {rej}")
+        assert all(answered)
+        assert refused >= n_ws + n_half                       # the quota did the work
+    finally:
+        s1.stop()
+        s2.stop()
+
+
+def test_a_host_that_is_not_the_sites_is_refused(tmp_path):
+    """Defect: a DNS-rebinding request (``Host`` equal to the attacker's ``Origin``) was
+    served. The site's own names are answered, ``--allowed-host`` names too, any other
+    gets 421 (counted ``http:host``); ``/ws/peer`` is not asked (peers dial by any name)."""
+    import httpx
+
+    with site_process(tmp_path, session=SESSION, site=1, device="ws",
+                      extra_args=["--allowed-host", "site1.example"]) as sp:
+        url = f"{sp.base_url}/api/state"
+        for host in (f"127.0.0.1:{sp.api_port}", f"localhost:{sp.api_port}", "site1.example"):
+            assert httpx.get(url, headers={"Host": host}, timeout=10).status_code == 200
+        evil = f"evil.example:{sp.api_port}"
+        r = httpx.get(url, headers={"Host": evil, "Origin": f"http://{evil}"}, timeout=10)
+        assert r.status_code == 421 and "box_pos" not in r.text
+        assert _rejected(sp).get("http:host", 0) == 1

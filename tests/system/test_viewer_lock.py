@@ -142,6 +142,33 @@ def test_a_foreign_origin_is_closed_before_it_is_served(running):
     assert viewer.access.counts["viewer:origin"] == 1
 
 
+def test_a_rebinding_host_is_closed_before_it_is_served(running):
+    """DNS rebinding: the attacker's name resolves to 127.0.0.1, so its page's Origin and
+    the Host it sends agree (the Origin check passes). The Host is not the viewer's: the
+    websocket is closed before any scene is sent; the viewer's own Host is served."""
+    from cohaptic.viewer.headless import connect_as_viewer
+
+    rt, viewer = running
+    evil = f"evil.example:{viewer.port}"
+
+    async def scenario() -> None:
+        async with RawGuiClient(viewer.port, origin=f"http://127.0.0.1:{viewer.port}") as c:
+            await c.element("Scheme")                # well-formed: served
+        ws = await connect_as_viewer(f"ws://{evil}", host="127.0.0.1", port=viewer.port,
+                                     origin=f"http://{evil}")
+        got = []
+        try:
+            while True:
+                got.append(await asyncio.wait_for(ws.recv(), 15.0))
+        except Exception:
+            pass
+        assert ws.close_code == 1008 and "host" in (ws.close_reason or "")
+        assert not any(isinstance(m, bytes) and b"Scheme" in m for m in got)
+
+    asyncio.run(scenario())
+    assert viewer.access.counts["viewer:host"] == 1
+
+
 
 
 # --------------------------------------------------------------------------- a real site

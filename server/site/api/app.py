@@ -34,12 +34,44 @@ class SiteApp(FastAPI):
     must be its ``__call__`` (a middleware added to FastAPI runs inside three of them)."""
 
     front: Any = None
+    allowed_hosts: frozenset[str] = frozenset()
+    rejected: Any = None
 
     async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] in ("http", "websocket") and not _host_ok(scope, self.allowed_hosts):
+            await _misdirected(scope, send, self.rejected)
+            return
         if self.front is None:
             await super().__call__(scope, receive, send)
         else:
             await self.front(scope, receive, send)
+
+
+def _host_ok(scope: Any, allowed: frozenset[str]) -> bool:
+    """The request's Host is this site's (:mod:`cohaptic.security.hosts`). ``/ws/peer``
+    is not asked: peers dial by any name, and their hello proves them before anything."""
+    if scope["path"] == "/ws/peer":
+        return True
+    from ...security.hosts import host_allowed
+    for name, value in scope["headers"]:
+        if name == b"host":
+            return host_allowed(value.decode("latin-1"), allowed)
+    return True
+
+
+async def _misdirected(scope: Any, send: Any, rejected: Any) -> None:
+    """421 for HTTP; a refused upgrade (403) for a websocket. Counted ``http:host``."""
+    if rejected is not None:
+        rejected["http:host"] += 1
+    if scope["type"] == "websocket":
+        await send({"type": "websocket.close", "code": 1008, "reason": "not this site's host"})
+        return
+    body = b'{"detail": "this site does not answer to that Host name (--allowed-host)"}'
+    await send({"type": "http.response.start", "status": 421,
+                "headers": [(b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close")]})
+    await send({"type": "http.response.body", "body": body})
 
 
 def _preload_request_modules() -> None:
@@ -112,6 +144,7 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Sit
                   lifespan=lifespan)
     from .fast_reads import FastReads
     app.front = FastReads(functools.partial(FastAPI.__call__, app), ctx=ctx)
+    app.allowed_hosts, app.rejected = ctx.allowed_hosts, ctx.runtime.rejected
     app.state.ctx = ctx
     from .http_limits import BodyGuard          # token and size before any body is read
     app.add_middleware(BodyGuard, token=lambda: ctx.token, rejected=ctx.runtime.rejected)
@@ -137,7 +170,12 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Sit
                 await websocket.close(code=1008, reason="tls: a client certificate from the "
                                                         "session CA is required")
                 return
-        await ctx.bridge.handle_incoming(websocket)
+        from ...security.tls import client_certificate_name
+        client = websocket.scope.get("client")
+        limits = ctx.source_limits
+        await ctx.bridge.handle_incoming(
+            websocket, certificate_name=client_certificate_name(websocket.scope),
+            on_hello=(lambda: limits.authenticated(client)) if limits is not None else None)
 
     if static_dir is not None and (static_dir / "index.html").is_file():
         from fastapi.staticfiles import StaticFiles

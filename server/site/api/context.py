@@ -15,6 +15,7 @@ from ..runtime import SiteRuntime
 
 if TYPE_CHECKING:
     from ...bridge.bridge import PeerBridge
+    from .http_limits import SourceLimits
     from ..session_control import SessionControl
     from .lag_probe import LagProbe
 
@@ -46,3 +47,5 @@ class SiteContext:
     peer_cert_required: bool = False                 # --tls-ca: peers must show a CA certificate
     device_busy: bool = False                        # one device connection at a time
     fast_reads: int = 0                              # reads answered by the fast read path
+    source_limits: SourceLimits | None = None        # what one address holds unauthenticated
+    allowed_hosts: frozenset[str] = frozenset()      # --allowed-host names (security/hosts.py)

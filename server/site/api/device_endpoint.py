@@ -133,6 +133,8 @@ async def device_websocket(websocket: WebSocket) -> None:
         rt.rejected["device:token"] += 1
         await websocket.close(code=CLOSE_POLICY_VIOLATION, reason="wrong token")
         return
+    if ctx.source_limits is not None:     # a device now: no longer a stranger's connection
+        ctx.source_limits.authenticated(websocket.scope.get("client"))
     if rt.device != "ws":
         await websocket.close(code=CLOSE_POLICY_VIOLATION,
                               reason=f"this site runs --device {rt.device}, not ws")

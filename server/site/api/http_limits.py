@@ -3,8 +3,9 @@
 Measured on the first version: 500 half-open connections stayed open indefinitely, and a
 10 MB body was read in full before its token was checked. So the HTTP server (uvicorn's
 httptools protocol, subclassed) closes a connection whose request head has not arrived
-within :data:`HEAD_TIMEOUT_S` and refuses connections beyond :data:`MAX_CONNECTIONS`;
-and :class:`BodyGuard` checks the token of a write request and its declared size before
+within :data:`HEAD_TIMEOUT_S`; :class:`SourceLimits` bounds what one client address may
+hold before it authenticates (a peer past its hello, a device past its hello no longer
+count); and :class:`BodyGuard` checks the token of a write request and its declared size before
 one byte of the body is read, caps the body as it streams (413) and its arrival time
 (408). JSON integers too large for a float are refused with 422, naming the field.
 Everything refused is counted in the site's ``rejected`` counters (``http:<reason>``).
@@ -20,12 +21,16 @@ from typing import Any, Awaitable, Callable, MutableMapping
 from ...security.tokens import bearer_token, token_matches
 
 __all__ = ["HEAD_TIMEOUT_S", "BODY_TIMEOUT_S", "MAX_CONNECTIONS", "MAX_BODY_BYTES",
-           "MAX_JSON_INT", "BodyGuard", "guarded_protocol", "uvicorn_limits", "huge_number_path"]
+           "MAX_JSON_INT", "MAX_PER_SOURCE", "MAX_HALF_OPEN_PER_SOURCE", "SourceLimits",
+           "BodyGuard", "guarded_protocol", "guarded_ws_protocol", "uvicorn_limits",
+           "huge_number_path"]
 
 HEAD_TIMEOUT_S = 5.0          # a request head must arrive within this of the connection (or of
                               # the previous response, on a kept-alive one)
 BODY_TIMEOUT_S = 10.0         # ... and its body within this
-MAX_CONNECTIONS = 256         # open HTTP + websocket connections; beyond: closed at once
+MAX_CONNECTIONS = 256         # unauthenticated connections from all addresses; beyond: closed
+MAX_PER_SOURCE = 48           # ... from one client address
+MAX_HALF_OPEN_PER_SOURCE = 16 # ... of which still without a complete request head
 MAX_BODY_BYTES = 64 * 1024    # a session is ~2 KB, a gain change ~100 B
 MAX_JSON_INT = 10**18         # no SI quantity of this project needs a bigger integer
 WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
@@ -33,6 +38,77 @@ WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 Scope = MutableMapping[str, Any]
 Receive = Callable[[], Awaitable[MutableMapping[str, Any]]]
 Send = Callable[[MutableMapping[str, Any]], Awaitable[None]]
+
+
+Client = tuple[str, int]
+
+
+class SourceLimits:
+    """The connections each client address holds before it authenticates.
+
+    A connection is admitted (:meth:`admit`) when the address holds fewer than
+    ``per_source`` unauthenticated connections, fewer than ``half_open`` of them without
+    a complete request head, and all addresses fewer than ``total``. A websocket whose
+    hello proved the token (a peer, a device) stops counting (:meth:`authenticated`), so
+    a stranger holding everything it may still leaves room for every site, device and
+    probe from another address. Pure bookkeeping: the protocols call it on the loop.
+    """
+
+    def __init__(self, *, per_source: int = MAX_PER_SOURCE,
+                 half_open: int = MAX_HALF_OPEN_PER_SOURCE, total: int = MAX_CONNECTIONS) -> None:
+        self.per_source, self.half_open_max, self.total_max = per_source, half_open, total
+        self._open: dict[str, set[int]] = {}        # address -> ports, unauthenticated
+        self._half: dict[str, set[int]] = {}        # address -> ports, no request head yet
+        self.total = 0
+
+    def admit(self, client: Client | None) -> str | None:
+        """Register a new connection; None if admitted, else why not (a counter name)."""
+        if client is None:
+            return None
+        host, port = client[0], client[1]
+        opened = self._open.get(host, ())
+        if self.total >= self.total_max:
+            return "connection_limit"
+        if len(opened) >= self.per_source:
+            return "source_limit"
+        if len(self._half.get(host, ())) >= self.half_open_max:
+            return "source_half_open"
+        self._open.setdefault(host, set()).add(port)
+        self._half.setdefault(host, set()).add(port)
+        self.total += 1
+        return None
+
+    def head_complete(self, client: Client | None) -> None:
+        """The connection's request head arrived: it is no longer half-open."""
+        if client is not None:
+            self._drop(self._half, client)
+
+    def authenticated(self, client: Any) -> None:
+        """The connection proved the token (a hello): it no longer counts at all."""
+        if client is not None and len(client) >= 2:
+            self.release((client[0], client[1]))
+
+    def release(self, client: Client | None) -> None:
+        """The connection is gone (or authenticated); safe to call twice."""
+        if client is None:
+            return
+        self._drop(self._half, client)
+        if self._drop(self._open, client):
+            self.total -= 1
+
+    def held(self, host: str) -> tuple[int, int]:
+        """(unauthenticated, half-open) connections of ``host`` now."""
+        return len(self._open.get(host, ())), len(self._half.get(host, ()))
+
+    @staticmethod
+    def _drop(table: dict[str, set[int]], client: Client) -> bool:
+        ports = table.get(client[0])
+        if ports is None or client[1] not in ports:
+            return False
+        ports.discard(client[1])
+        if not ports:
+            del table[client[0]]
+        return True
 
 
 def huge_number_path(doc: Any, path: str = "body") -> str | None:
@@ -146,22 +222,31 @@ async def _reply(send: Send, status: int, detail: Any, headers: dict[str, str] |
     await send({"type": "http.response.body", "body": body})
 
 
-def guarded_protocol(rejected: Counter, *, head_timeout_s: float = HEAD_TIMEOUT_S,
-                     max_connections: int = MAX_CONNECTIONS) -> type:
-    """uvicorn's httptools protocol with a request-head timeout and a connection limit,
-    counting into ``rejected`` (``http:head_timeout``, ``http:connection_limit``)."""
+def guarded_protocol(rejected: Counter, limits: SourceLimits | None = None, *,
+                     head_timeout_s: float = HEAD_TIMEOUT_S) -> type:
+    """uvicorn's httptools protocol with a request-head timeout and the per-source limits,
+    counting into ``rejected`` (``http:head_timeout``, ``http:connection_limit``,
+    ``http:source_limit``, ``http:source_half_open``)."""
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    limits = limits if limits is not None else SourceLimits()
 
     class GuardedHttpToolsProtocol(HttpToolsProtocol):
         _head_timer: asyncio.TimerHandle | None = None
+        _upgraded = False
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
-            if len(self.connections) > max_connections:
-                rejected["http:connection_limit"] += 1
-                transport.close()
+            refused = limits.admit(self.client)
+            if refused is not None:
+                rejected[f"http:{refused}"] += 1
+                transport.abort()             # no FIN handshake to wait on: gone at once
                 return
             self._arm()
+
+        def handle_websocket_upgrade(self) -> None:
+            self._upgraded = True             # the websocket protocol releases it
+            super().handle_websocket_upgrade()
 
         def _arm(self) -> None:
             if self._head_timer is None:
@@ -187,15 +272,40 @@ def guarded_protocol(rejected: Counter, *, head_timeout_s: float = HEAD_TIMEOUT_
 
         def on_headers_complete(self) -> None:
             self._disarm()
+            limits.head_complete(self.client)
             super().on_headers_complete()
 
         def connection_lost(self, exc: Exception | None) -> None:
             self._disarm()
+            if not self._upgraded:
+                limits.release(self.client)
             super().connection_lost(exc)
 
     return GuardedHttpToolsProtocol
 
 
-def uvicorn_limits(rejected: Counter) -> dict[str, Any]:
-    """Keyword arguments for ``uvicorn.Config``: the guarded protocol, a short keep-alive."""
-    return {"http": guarded_protocol(rejected), "timeout_keep_alive": int(HEAD_TIMEOUT_S)}
+def guarded_ws_protocol(limits: SourceLimits, base: type | None = None) -> type:
+    """uvicorn's websocket protocol (or ``base``) releasing the connection's place in
+    ``limits`` when it closes (the HTTP protocol hands the connection over on upgrade)."""
+    if base is None:
+        from uvicorn.protocols.websockets.auto import AutoWebSocketsProtocol
+        base = AutoWebSocketsProtocol
+    parent: Any = base
+
+    class GuardedWebSocketProtocol(parent):   # type: ignore[misc, valid-type]
+        def connection_lost(self, exc: Exception | None) -> None:
+            limits.release(getattr(self, "client", None))
+            super().connection_lost(exc)
+
+    return GuardedWebSocketProtocol
+
+
+def uvicorn_limits(rejected: Counter, limits: SourceLimits | None = None,
+                   ws_base: type | None = None) -> dict[str, Any]:
+    """Keyword arguments for ``uvicorn.Config``: the guarded HTTP and websocket protocols
+    sharing ``limits``, and a short keep-alive. ``ws_base``: the websocket protocol to
+    guard (the TLS one, when the site asks for client certificates)."""
+    limits = limits if limits is not None else SourceLimits()
+    return {"http": guarded_protocol(rejected, limits),
+            "ws": guarded_ws_protocol(limits, ws_base),
+            "timeout_keep_alive": int(HEAD_TIMEOUT_S)}
