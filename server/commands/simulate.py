@@ -51,6 +51,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--engine", choices=("fast", "reference"), default="fast",
                    help="the compiled fast engine (default) or the reference Python engine; "
                         "both give the same answer")
+    p.add_argument("--drift", metavar="RTT_MS,...|TIME_S:RTT_MS,...",
+                   help="every link's round trip drifts: ramps through RTTs spread over the run "
+                        "(80,480,80), or through explicit points (0:80,30:80,30:480 steps at 30 s)")
+    p.add_argument("--follow", metavar="SCHEDULE.toml|auto",
+                   help="with --drift: follow a gain schedule (cohaptic schedule), or 'auto': the "
+                        "session's design where the model calls it stable, the backstop elsewhere")
     p.add_argument("--out", type=Path, help="directory for trace.csv, summary.json and PNG plots")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
@@ -149,6 +155,8 @@ def run(args: argparse.Namespace) -> int:
     from ..engine.session import load_session
 
     session = _apply_overrides(load_session(args.session), args)
+    if args.drift is not None or args.follow is not None:
+        return _run_drift(session, args)
     summary, results = _simulate(session, args.scenario, engine=args.engine,
                                  duration_s=args.duration_s, seed=args.seed, users=args.users,
                                  repeat=args.repeat)
@@ -168,6 +176,47 @@ def run(args: argparse.Namespace) -> int:
         _print_human(summary)
     else:
         _print_batch(summary)
+    return 0
+
+
+def _run_drift(session, args: argparse.Namespace) -> int:
+    """``--drift`` (and ``--follow``): a run whose round trip drifts (reference engine)."""
+    from ..analysis.schedule_follow import run_drift
+    from ..analysis.schedule_table import load_schedule
+    from ..engine.drift import DriftProfile
+
+    if args.drift is None:
+        raise CohapticError("--follow needs --drift (the schedule follows a drifting round trip)")
+    if args.repeat != 1:
+        raise CohapticError("--drift runs one seed at a time (no --repeat)")
+    duration = 90.0 if args.duration_s is None else args.duration_s
+    profile = DriftProfile.parse(args.drift, duration)
+    schedule, mode = None, "fixed"
+    if args.follow is not None:
+        mode = "schedule"
+        schedule = None if args.follow == "auto" else load_schedule(args.follow)
+    elif session.passivity.enabled:
+        mode = "backstop"
+        session = session.replace(force_predictor="coupled")
+    result = run_drift(session, args.scenario, profile, mode=mode, schedule=schedule,
+                       duration_s=duration, seed=args.seed, user_model=args.users)
+    summary = finite_or_none({**result.summary, "switch_log": result.switch_log})
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
+    if args.json:
+        print(json.dumps(summary, allow_nan=False))
+        return 0
+    s = summary
+    verdict = "stable" if s["stable"] else f"UNSTABLE ({s['stability_reason']})"
+    print(f"{s['session']} / {s['scenario']} / drift {args.drift} / {mode}: {verdict}")
+    print(f"  copy discrepancy: rms {1e3 * (s['rms_discrepancy_m'] or 0):.3f} mm, "
+          f"peak {1e3 * (s['peak_discrepancy_m'] or 0):.3f} mm; user force rms "
+          f"{s['rms_user_force_n'] or 0:.3f} N; guard trips {s['guard_trips']}")
+    print(f"  switches {s['switches']}, backstop engaged {100 * (s['backstop_fraction'] or 0):.0f} % "
+          f"of the run")
+    for e in result.switch_log:
+        print(f"    {e['t_s']:7.2f} s  {e['reason']}")
     return 0
 
 

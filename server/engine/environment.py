@@ -254,8 +254,9 @@ class SiteVE:
 
     def apply_session(self, new: Session) -> None:
         """Swap in a new scheme and gains live, keeping every state (no jolt: the forces
-        change, the positions do not). Masses, periods, sites and topology must not
-        change, nor the move to or from ``centralized`` (who owns the box)."""
+        change, the positions do not), and engage or release the passivity backstop
+        (its observers start from zero energy). Masses, periods, sites and topology must
+        not change, nor the move to or from ``centralized`` (who owns the box)."""
         old = self.session
         if (new.site_ids != old.site_ids or new.box != old.box
                 or new.control_period_s != old.control_period_s
@@ -271,6 +272,9 @@ class SiteVE:
         if not self.centralized:
             for j in self.peer_ids:
                 self.gains[j] = new.gains(self.site_id, j)
+            if new.passivity != old.passivity:     # the backstop engaged or released
+                self.passivity = (SitePassivity(new.passivity, self.peer_ids, self.dt)
+                                  if new.passivity.enabled else None)
 
     # ------------------------------------------------------------------ the tick
     def step(self) -> list[tuple[int, PeerPacket]]:
