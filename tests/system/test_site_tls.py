@@ -147,11 +147,26 @@ def test_peer_clients_need_a_session_certificate_and_devices_use_wss(tmp_path):
     try:
         _https(s2, ca)
 
-        def context(cert_dir: Path | None) -> ssl.SSLContext:
+        def context(cert_dir: Path | None, as_site: int = 1) -> ssl.SSLContext:
             ctx = ssl.create_default_context(cafile=str(ca))
             if cert_dir is not None:
-                ctx.load_cert_chain(str(cert_dir / "site1.pem"), str(cert_dir / "site1.key"))
+                ctx.load_cert_chain(str(cert_dir / f"site{as_site}.pem"),
+                                    str(cert_dir / f"site{as_site}.key"))
             return ctx
+
+        async def hello_as_site_1(cert_site: int) -> dict:
+            """A signed hello claiming site 1 over a session certificate of ``cert_site``."""
+            from cohaptic.bridge.handshake import encode_hello
+            from cohaptic.bridge.identity import sign_hello
+            from cohaptic.security.site_secrets import link_secret
+
+            fp = s2.get("/api/session")["fingerprint"]
+            async with websockets.connect(f"wss://127.0.0.1:{port}/ws/peer",
+                                          ssl=context(certs, cert_site), open_timeout=10) as ws:
+                text, _ = sign_hello(encode_hello(1, fp, TOKEN, SESSION, 5),
+                                     link_secret(1, 2, TOKEN), 2)
+                await ws.send(text)
+                return json.loads(await asyncio.wait_for(ws.recv(), 10))
 
         async def scenario() -> tuple[str, tuple[int | None, str], dict]:
             url = f"wss://127.0.0.1:{port}"
@@ -162,6 +177,11 @@ def test_peer_clients_need_a_session_certificate_and_devices_use_wss(tmp_path):
                                               open_timeout=10) as ws:
                     await ws.recv()
             foreign_error = explain_tls_error(info.value, over_tls=True) or repr(info.value)
+            # the session's certificate of site 1 is taken; site 2's, claiming site 1, is not
+            assert (await hello_as_site_1(1))["type"] == "accept"
+            wrong = await hello_as_site_1(2)
+            assert wrong["type"] == "refuse" and wrong["reason"] == "identity", wrong
+            assert "'site 2'" in wrong["detail"]
             # no client certificate: TLS is fine, but /ws/peer refuses it
             async with websockets.connect(url + "/ws/peer", ssl=context(None),
                                           open_timeout=10) as ws:
