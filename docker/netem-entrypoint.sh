@@ -8,7 +8,9 @@
 # peer once. Each peer's interface is found by asking the kernel how it routes to the
 # peer's address (`ip route get`), never by its name: docker does not keep eth0/eth1 in
 # network order. Where netem cannot be had (COHAPTIC_NETEM=auto on a kernel without it)
-# the site is told to emulate the same links itself (--emulate-links --link-rtt ...).
+# the same delays are given to the kernel-path delayer (`cohaptic netpath delay`: iptables
+# queues each peer's packets to it, NFQUEUE, and it holds them), and where that cannot
+# run either, the site is told to emulate the links itself (--emulate-links --link-rtt ...).
 #
 # Only packets *to the peer* are delayed (a prio qdisc, one band per peer, a u32 filter
 # on the destination address): the host's browser and API calls, which docker may route
@@ -21,7 +23,9 @@
 #   COHAPTIC_NETEM_RATE_BIT_S    rate limit of each direction, bit/s; 0 = none         [0]
 #   COHAPTIC_NETEM               who delays the links                               [auto]
 #                                  netem: the kernel, or fail saying why
-#                                  auto:  netem where it works, else the site itself
+#                                  kernel: the kernel-path delayer, or fail saying why
+#                                  auto:  netem where it works, else the kernel-path
+#                                         delayer, else the site itself
 #                                  app:   the site itself (--emulate-links --link-rtt ...)
 #                                  off:   nobody (sites on real, distinct networks)
 #   COHAPTIC_RUN_AS              user the command runs as once shaping is done; empty
@@ -48,6 +52,17 @@ has_cap() {
 }
 # awk does the arithmetic (bash has only integers); %g keeps tc's numbers short (88, 0.34).
 calc() { awk -v x="$1" "BEGIN { printf \"${3:-%g}\", ($2) }"; }  # X EXPR [FORMAT]
+# A peer's IPv4 address: the host as given, or resolved; the error names the peer.
+peer_addr() {  # PEER HOST
+  local addr
+  if [[ $2 =~ ^[0-9]+\.[0-9]+\.[0-9]+\.[0-9]+$ ]]; then
+    echo "$2"
+    return
+  fi
+  addr=$(getent ahostsv4 "$2" | awk 'NR == 1 { print $1 }') || true
+  [[ -n $addr ]] || die "peer $1: cannot resolve '$2' to an IPv4 address"
+  echo "$addr"
+}
 
 # ---------------------------------------------------------------- the command's arguments
 site="" token_file="" peers=()
@@ -75,8 +90,8 @@ fi
 # ---------------------------------------------------------------- shaping
 mode=${COHAPTIC_NETEM:-auto}
 case $mode in
-  auto | netem | app | off) ;;
-  *) die "COHAPTIC_NETEM must be auto, netem, app or off, got '$mode'" ;;
+  auto | netem | kernel | app | off) ;;
+  *) die "COHAPTIC_NETEM must be auto, netem, kernel, app or off, got '$mode'" ;;
 esac
 # Only a `cohaptic site` command can be told who shapes its links (--netem-links,
 # --emulate-links --link-rtt ...); any other command runs as given.
@@ -84,6 +99,7 @@ is_site=0
 [[ ${2:-} == site ]] && is_site=1
 
 no_netem=""  # why netem cannot shape the links here (auto mode); empty: it can
+no_kernel=""  # why the kernel-path delayer cannot (auto mode); empty: it can or was not tried
 
 # Runs tc; turns the kernel's terse refusals into what to do about them. In auto mode a
 # refusal meaning "no netem here" is kept in no_netem and the call returns 1.
@@ -132,7 +148,8 @@ else
     id_of+=("$peer") host_of+=("${host%:*}") rtt_of+=("$rtt_s")
   done
 
-  if [[ $mode != app ]]; then
+  [[ $mode == kernel ]] && no_netem="COHAPTIC_NETEM=kernel"
+  if [[ $mode == auto || $mode == netem ]]; then
     for tool in tc ip; do
       command -v $tool >/dev/null && continue
       why="$tool not found on PATH: the image needs iproute2"
@@ -141,7 +158,7 @@ else
     done
   fi
 
-  if [[ $mode != app && -z $no_netem ]]; then
+  if [[ ( $mode == auto || $mode == netem ) && -z $no_netem ]]; then
     # Impairments shared by every link, appended to each link's delay.
     extra=()
     [[ $(calc "$jitter_s" 'x > 0') == 1 ]] && extra+=("$(calc "$jitter_s" 'x * 1000')ms" distribution normal)
@@ -152,12 +169,7 @@ else
     dev_of=() addr_of=() delay_of=() label_of=()
     for ((k = 0; k < ${#id_of[@]}; k++)); do
       peer=${id_of[k]} host=${host_of[k]} rtt_s=${rtt_of[k]}
-      if [[ $host =~ ^[0-9]+\.[0-9]+\.[0-9]+\.[0-9]+$ ]]; then
-        addr=$host
-      else
-        addr=$(getent ahostsv4 "$host" | awk 'NR == 1 { print $1 }') || true
-        [[ -n $addr ]] || die "peer $peer: cannot resolve '$host' to an IPv4 address"
-      fi
+      addr=$(peer_addr "$peer" "$host")
       route=$(ip -o route get "$addr" 2>&1) || die "peer $peer: no route to $addr: $route"
       [[ $route != local* ]] || die "peer $peer: $addr is this container's own address"
       dev=$(awk '{ for (i = 1; i < NF; i++) if ($i == "dev") { print $(i + 1); exit } }' <<<"$route")
@@ -193,6 +205,66 @@ else
       for line in "${shaped[@]}"; do say "$line"; done
       [[ $is_site == 1 ]] && set -- "$@" --netem-links
     fi
+  fi
+
+  if [[ -n $no_netem && $mode != app ]]; then
+    # The kernel-path delayer: one process holding each peer's packets (its own NFQUEUE,
+    # numbered by the peer's id) half the round trip; loss dropped on arrival from each
+    # peer (iptables statistic), so that the other end's delayer delays what survives.
+    if ! command -v iptables >/dev/null; then
+      no_kernel="iptables not found on PATH"
+    elif ! command -v cohaptic >/dev/null; then
+      no_kernel="cohaptic not found on PATH"
+    else
+      qargs=()
+      for ((k = 0; k < ${#id_of[@]}; k++)); do
+        qargs+=(--queue "${id_of[k]}" --delay-ms "$(calc "${rtt_of[k]}" 'x * 500')")
+      done
+      netpath_log=$(mktemp /tmp/cohaptic-netpath.XXXXXX)
+      cohaptic netpath delay "${qargs[@]}" --jitter-ms "$(calc "$jitter_s" 'x * 1000')" \
+        </dev/null >"$netpath_log" 2>&1 &
+      netpath_pid=$!
+      for _ in $(seq 1 300); do
+        grep -q 'cohaptic netpath: ready' "$netpath_log" && break
+        kill -0 "$netpath_pid" 2>/dev/null || break
+        sleep 0.1
+      done
+      if ! grep -q 'cohaptic netpath: ready' "$netpath_log"; then
+        no_kernel="the delayer did not start: $(tail -1 "$netpath_log" | cut -c1-300)"
+        kill "$netpath_pid" 2>/dev/null || true
+      else
+        kernel_lines=()
+        for ((k = 0; k < ${#id_of[@]}; k++)); do
+          peer=${id_of[k]}
+          addr=$(peer_addr "$peer" "${host_of[k]}")
+          out=$(iptables -w -A OUTPUT -d "$addr/32" -j NFQUEUE --queue-num "$peer" 2>&1) ||
+            { no_kernel="iptables refused the NFQUEUE rule: $out"; break; }
+          if [[ $(calc "$loss" 'x > 0') == 1 ]]; then
+            out=$(iptables -w -A INPUT -s "$addr/32" -m statistic --mode random \
+                  --probability "$loss" -j DROP 2>&1) ||
+              { no_kernel="iptables refused the loss rule: $out"; break; }
+          fi
+          kernel_lines+=("site $site -> site $peer ($addr): kernel-path delay $(calc "${rtt_of[k]}" 'x * 500') ms, half of the ${rtt_of[k]} s round trip")
+        done
+        if [[ -n $no_kernel ]]; then  # take back what was set before the refusal
+          for ((k = 0; k < ${#id_of[@]}; k++)); do
+            addr=$(peer_addr "${id_of[k]}" "${host_of[k]}")
+            iptables -w -D OUTPUT -d "$addr/32" -j NFQUEUE --queue-num "${id_of[k]}" 2>/dev/null || true
+            iptables -w -D INPUT -s "$addr/32" -m statistic --mode random --probability "$loss" -j DROP 2>/dev/null || true
+          done
+          kill "$netpath_pid" 2>/dev/null || true
+        else
+          for line in "${kernel_lines[@]}"; do say "$line"; done
+          say "$(grep -m1 'cohaptic netpath: ready' "$netpath_log")"
+          [[ $(calc "$jitter_s" 'x > 0') == 1 ]] && say "jitter $jitter_s s (normal, no reordering); loss $loss"
+          [[ $(calc "$rate_bit_s" 'x > 0') == 1 ]] && say "COHAPTIC_NETEM_RATE_BIT_S is not emulated by the kernel-path delayer"
+          [[ $is_site == 1 ]] && set -- "$@" --kernel-links
+        fi
+      fi
+    fi
+    [[ -z $no_kernel || $mode != kernel ]] || die "COHAPTIC_NETEM=kernel: $no_kernel"
+    [[ -z $no_kernel ]] && no_netem=""   # shaped: no application fallback
+    [[ -n $no_kernel ]] && no_netem="$no_netem; no kernel-path delayer ($no_kernel)"
   fi
 
   if [[ $mode == app || -n $no_netem ]]; then

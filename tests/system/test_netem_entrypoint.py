@@ -250,7 +250,7 @@ def test_a_peer_without_a_route_is_named(box):
     ("COHAPTIC_NETEM_LOSS", "1.5", "probability"),
     ("COHAPTIC_NETEM_JITTER_S", "-0.001", "must be a number >= 0"),
     ("COHAPTIC_NETEM_RATE_BIT_S", "fast", "must be a number >= 0"),
-    ("COHAPTIC_NETEM", "on", "auto, netem, app or off"),
+    ("COHAPTIC_NETEM", "on", "auto, netem, kernel, app or off"),
 ])
 def test_bad_settings_name_the_variable(box, var, value, words):
     command, env = compose_site("site1", box)

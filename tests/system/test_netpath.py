@@ -182,3 +182,37 @@ def _site_has_option(flag: str) -> bool:
 
 def _logs(tmp: Path) -> str:
     return "\n".join(p.read_text(errors="replace")[-3000:] for p in sorted(tmp.glob("site-*.log")))
+
+
+def test_the_compose_entrypoint_delays_each_peer_in_the_kernel_path(tmp_path):
+    """COHAPTIC_NETEM=kernel: the entrypoint starts the delayer, queues the packets to the
+    peer, and tells the site (--kernel-links); a 60 ms link's packets take 30 ms one way."""
+    entrypoint = Path(__file__).resolve().parents[2] / "docker" / "netem-entrypoint.sh"
+    argv_file = tmp_path / "argv"
+    with SiteNet([1, 2]) as net:
+        fake_site = tmp_path / "fake-site"
+        fake_site.write_text(
+            "#!/bin/sh\n"
+            f'echo "$@" > {argv_file}\n'
+            f"exec {sys.executable} -m cohaptic.netpath.stream send --host {net.addr(2)} "
+            f"--port {PORT} --count 150\n")
+        fake_site.chmod(0o755)
+        out = tmp_path / "rx.json"
+        rx = net.popen(2, [sys.executable, "-m", "cohaptic.netpath.stream", "recv", "--port",
+                           str(PORT), "--idle-s", "1.5", "--out", str(out)],
+                       stdout=subprocess.PIPE, text=True)
+        assert rx.stdout is not None and "listening" in rx.stdout.readline()
+        env = dict(os.environ, COHAPTIC_NETEM="kernel", COHAPTIC_LINK_1_2_RTT_S="0.060",
+                   PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+        ep = net.popen(1, ["bash", str(entrypoint), str(fake_site), "site", "--site", "1",
+                           "--peer", f"2=ws://{net.addr(2)}:8000"],
+                       env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        said, _ = ep.communicate(timeout=90)
+        rx.wait(60)
+        assert ep.returncode == 0, said
+        assert "kernel-path delay 30 ms" in said, said
+        assert "NFQUEUE --queue-num 2" in net.rules(1)
+    assert argv_file.read_text().split()[-1] == "--kernel-links"
+    one_way_ms = [d * 1e3 for d in json.loads(out.read_text())["one_way_s"]]
+    assert len(one_way_ms) >= 145
+    assert abs(statistics.median(one_way_ms) - 30.0) <= 5.0, statistics.median(one_way_ms)
