@@ -22,12 +22,14 @@ WORKDIR /opt/cohaptic
 COPY pyproject.toml ./
 
 # iproute2: tc and ip for the netem entrypoint (setpriv comes with the base's util-linux);
+# iptables and libnetfilter-queue1: the kernel-path delayer where the kernel has no netem;
 # skipped when the base already has them. Unpinned on purpose: the base's Debian release
 # fixes the version. The user the sites run as (COHAPTIC_RUN_AS).
 # hadolint ignore=DL3008
-RUN if ! command -v tc >/dev/null || ! command -v ip >/dev/null; then \
+RUN if ! command -v tc >/dev/null || ! command -v ip >/dev/null || ! command -v iptables >/dev/null \
+       || ! ldconfig -p | grep -q libnetfilter_queue.so.1; then \
       apt-get update \
-      && apt-get install -y --no-install-recommends iproute2 \
+      && apt-get install -y --no-install-recommends iproute2 iptables libnetfilter-queue1 \
       && rm -rf /var/lib/apt/lists/*; \
     fi \
  && useradd --create-home --uid 10001 --user-group cohaptic \
@@ -39,8 +41,11 @@ RUN if ! command -v tc >/dev/null || ! command -v ip >/dev/null; then \
 # Editable, so the code finds its static assets beside it as in a checkout. The
 # dependencies above come from pyproject.toml alone, so a source edit does not reinstall
 # them. out/ is where a site writes (recordings), the one place the site's user may write.
+# The kernel-path delayer's netfilterqueue comes as a wheel in docker/wheels/ when the
+# context has one (docker/compose-test.sh builds it on the host: the image needs no gcc).
 COPY . .
-RUN pip install --no-deps -e . \
+RUN if ls docker/wheels/*.whl >/dev/null 2>&1; then pip install --no-deps docker/wheels/*.whl; fi \
+ && pip install --no-deps -e . \
  && chmod 755 docker/netem-entrypoint.sh \
  && mkdir -p out \
  && chown cohaptic:cohaptic out

@@ -6,7 +6,8 @@
 # Each pair of linked sites has a network of its own (link12, link13, link23)
 # with fixed addresses, and each site's entrypoint (docker/netem-entrypoint.sh) delays
 # its packets to each peer by half that link's round trip: with `tc netem` where the
-# kernel has it, else in the site itself (COHAPTIC_NETEM=auto). Round trips of the
+# kernel has it, else with the kernel-path delayer (NFQUEUE), else in the site itself
+# (COHAPTIC_NETEM=auto). Round trips of the
 # three-user session: 176 ms for 1-2, 80 ms for 1-3, 112 ms for 2-3.
 #
 #   mkdir -p docker/secrets && (umask 022; python3 -c 'import secrets; print(secrets.token_urlsafe(32))' > docker/secrets/token.txt)
@@ -35,7 +36,8 @@ x-site: &site
     COHAPTIC_NETEM_JITTER_S: ${COHAPTIC_NETEM_JITTER_S:-0}
     COHAPTIC_NETEM_LOSS: ${COHAPTIC_NETEM_LOSS:-0}
     COHAPTIC_NETEM_RATE_BIT_S: ${COHAPTIC_NETEM_RATE_BIT_S:-0}
-    # Who delays the links: auto (netem, else the site itself), netem, app or off.
+    # Who delays the links: auto (netem, else the kernel-path delayer, else the site
+    # itself), netem, kernel, app or off; /api/peers shows it as each link's emulation.
     COHAPTIC_NETEM: ${COHAPTIC_NETEM:-auto}
   healthcheck:
     test: ["CMD", "python", "-c", "import json, sys, urllib.request as u; r = json.load(u.urlopen('http://127.0.0.1:8000/api/health', timeout=3)); sys.exit(r.get('status') != 'ok')"]
