@@ -28,6 +28,8 @@ from cohaptic.engine.scenarios import DEFAULT_DURATION_S, SCENARIOS
 from cohaptic.bridge.frames import encode_packet_frame
 from cohaptic.engine.packet import PACKET_SIZE
 from cohaptic.bridge.handshake import encode_hello
+from cohaptic.bridge.identity import sign_hello
+from cohaptic.security.site_secrets import link_secret
 from site_helpers import TOKEN, SiteProcess, free_port, start_site, wait_healthy
 
 pytestmark = pytest.mark.timeout(240)
@@ -222,15 +224,22 @@ def test_wrong_token_fingerprint_and_garbage_are_refused(mesh):
     other = SESSION.with_scheme("distributed").fingerprint()
     reply, code = asyncio.run(_try_peer(port, dict(good, session=other), []))
     assert reply["reason"] == "fingerprint" and other in reply["detail"] and code == 1008
-    # an impostor with the right credentials sending garbage: counted, then closed
+    # an impostor with the token claiming site 1, to send garbage: its hello unsigned is
+    # refused (identity); signed with the key any token holder can make, it is refused as
+    # a duplicate of the live site 1; no frame of it is read (garbage on a link:
+    # test_bridge_loopback.py)
+    poll(mesh.all_connected, 20.0, "the mesh before the impostor")
     garbage = [b"\x01" * 10] * 6 + [encode_packet_frame(1, 1.0, -1.0, 0.0, b"\x00" * PACKET_SIZE)] * 6
     reply, code = asyncio.run(_try_peer(port, good, garbage))
-    assert reply["type"] == "accept" and code == 1008
+    assert reply["reason"] == "identity" and code == 1008
+    signed = json.loads(sign_hello(json.dumps(good), link_secret(1, 3, TOKEN), 3)[0])
+    reply, code = asyncio.run(_try_peer(port, signed, garbage))
+    assert reply["reason"] == "duplicate" and code == 1008
     after = mesh.sites[3].get("/api/metrics")["rejected"]
     gained = {k: after.get(k, 0) - before.get(k, 0) for k in after}
     assert gained["peer:refused_token"] == 1 and gained["peer:refused_fingerprint"] == 1
-    assert gained["peer:size"] >= 6 and gained["peer:magic"] >= 5
-    # the impostor replaced site 1's link for a moment; site 1 redials and all is well
+    assert gained["peer:refused_identity"] == 1 and gained["peer:refused_duplicate"] == 1
+    assert gained.get("peer:size", 0) == 0 and gained.get("peer:magic", 0) == 0
     poll(mesh.all_connected, 20.0, "the mesh after the impostor")
     assert mesh.sites[3].get("/api/health")["status"] == "ok"
 
