@@ -189,7 +189,7 @@ def test_garbage_meter_leaks():
     assert not any(g.bad(1.5 * k) for k in range(1000))  # a slow trickle is only counted
 
 
-def test_peer_url():
+def test_a_peer_address_gets_the_peer_path_and_a_non_websocket_scheme_is_refused():
     assert peer_url("ws://127.0.0.1:8002") == "ws://127.0.0.1:8002/ws/peer"
     assert peer_url("ws://h:1/ws/peer/") == "ws://h:1/ws/peer"
     with pytest.raises(BridgeConfigError):
@@ -241,7 +241,7 @@ def test_bernoulli_and_gilbert_loss():
     assert statistics.fmean(bursts) == pytest.approx(4.0, rel=0.1)
 
 
-def test_duplicates():
+def test_the_emulator_duplicates_the_asked_fraction_one_period_apart():
     plans = _plans(LinkImpairment(0.01, duplicate=0.2), 20_000)
     dups = [p for p in plans if len(p) == 2]
     assert len(dups) / len(plans) == pytest.approx(0.2, abs=0.01)

@@ -33,7 +33,7 @@ def test_every_message_kind_has_an_example():
 
 
 @pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: type(m).__name__)
-def test_round_trip(msg):
+def test_every_message_decodes_to_what_was_encoded(msg):
     raw = ipc.encode(msg)
     assert raw[0] == msg.TAG
     got = ipc.decode(raw)

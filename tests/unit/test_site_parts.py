@@ -270,19 +270,29 @@ def test_bad_gain_changes_name_their_field(change, field):
 
 
 # ------------------------------------------------------------------ tokens
-def test_tokens(tmp_path):
+def test_a_token_file_gives_its_first_line_and_no_file_a_fresh_random_token(tmp_path):
     f = tmp_path / "t"
     f.write_text("secret-token-1\nignored\n")
     assert load_token(f) == ("secret-token-1", False)
     tok, generated = load_token(None)
     assert generated and len(tok) >= 20 and tok != load_token(None)[0]
+
+
+def test_a_short_or_missing_token_file_is_refused(tmp_path):
+    f = tmp_path / "t"
     f.write_text("short\n")
     with pytest.raises(TokenError):
         load_token(f)
     with pytest.raises(TokenError):
         load_token(tmp_path / "missing")
+
+
+def test_tokens_match_only_the_same_string():
     assert token_matches("abc", "abc") and not token_matches("abc", "abd")
     assert not token_matches("abc", None) and not token_matches("abc", 3)  # type: ignore[arg-type]
+
+
+def test_only_a_non_empty_bearer_header_gives_a_token():
     assert bearer_token("Bearer xyz") == "xyz" and bearer_token("Basic xyz") is None
     assert bearer_token(None) is None and bearer_token("Bearer ") is None
 
