@@ -252,23 +252,29 @@ def test_emulator_releases_in_due_order_and_drops_after_close():
     imp = LinkImpairment(0.010, jitter_s=0.005)
     expected = [p[0] for p in _plans(imp, 30, seed=3)]
 
-    async def run() -> tuple[list[bytes], LinkEmulator]:
+    async def run() -> tuple[list[bytes], LinkEmulator, list[float]]:
         out: list[bytes] = []
+        loop = asyncio.get_running_loop()
         em = LinkEmulator(imp, out.append, rng=random.Random(3))
+        submitted_between = [loop.time()]    # frame k is submitted between entries k and k+1
         for k in range(30):
             em.submit(bytes([k]))          # returns at once: nothing awaited
+            submitted_between.append(loop.time())
         assert out == [] and em.in_flight == 30
         await asyncio.sleep(max(expected) + 0.2)
         em.close()
         em.submit(b"late")
         await asyncio.sleep(0.05)
-        return out, em
+        return out, em, submitted_between
 
-    out, em = asyncio.run(run())
+    out, em, between = asyncio.run(run())
     released = [f[0] for f in out]
     assert sorted(released) == list(range(30)) and released != list(range(30))  # reordered
-    # in order of due time (the submission instants differ by well under a millisecond)
-    assert all(expected[a] <= expected[b] + 1e-3 for a, b in zip(released, released[1:]))
+    # in order of due time: a frame due surely earlier than another leaves first, however
+    # long this process was held between two submissions on a loaded machine
+    earliest = [between[k] + expected[k] for k in range(30)]
+    latest = [between[k + 1] + expected[k] for k in range(30)]
+    assert all(earliest[a] <= latest[b] for a, b in zip(released, released[1:]))
     assert em.released == 30 and em.in_flight == 0
 
 
