@@ -698,6 +698,27 @@ class PeerBridge:
                          shaped_by=self.shaped_by)
                 for pid in self._peer_ids]
 
+    def set_emulation(self, peer_id: int, rtt_s: float, jitter_s: float = 0.0,
+                      loss: float = 0.0) -> dict[str, Any]:
+        """Change the emulated link to ``peer_id`` live (``PUT /api/links/ID/emulation``):
+        this site delays its outgoing half, ``rtt_s / 2``, with ``jitter_s`` and ``loss``
+        (the peer, set the same, delays the other half; ``emulated_rtt_ms`` then shows
+        ``rtt_s``). ``KeyError`` for a site that is not a peer; ``ValueError`` for a bad
+        value, or when this site does not emulate its links."""
+        link = self._links[peer_id]
+        if link.outgoing is None:
+            raise ValueError("this site does not emulate its links (start it with --emulate-links)")
+        old = link.outgoing
+        new = LinkImpairment(rtt_s / 2.0, jitter_s, loss, old.loss_model, old.mean_burst_packets,
+                             old.duplicate)
+        link.outgoing = new
+        link.emulated_rtt_s = rtt_s
+        if link.emulator is not None:
+            link.emulator.retune(new)
+        return {"site": peer_id, "outgoing_one_way_delay_ms": new.one_way_delay_s * 1e3,
+                "jitter_ms": jitter_s * 1e3, "loss": loss,
+                "emulated_rtt_ms": link.emulated_rtt_s * 1e3}
+
     def metrics(self) -> dict[str, Any]:
         """Bridge counters for ``GET /api/metrics``: per peer, what was sent, dropped,
         emulated and rejected; and how often this process's event loop stalled."""

@@ -161,6 +161,13 @@ class LinkEmulator:
         self.released += 1
         self.release(frame)
 
+    def retune(self, impairment: LinkImpairment) -> None:
+        """Impair frames submitted from now on by ``impairment`` (a live change: frames
+        in flight keep their release time, so a shorter delay reorders them)."""
+        self.impairment = impairment
+        self._loss = LossProcess(impairment.loss, impairment.loss_model,
+                                 impairment.mean_burst_packets, self.rng)
+
     def close(self) -> None:
         """Discard everything still in flight (the link went down) and anything later."""
         self._closed = True

@@ -148,9 +148,9 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Sit
     app.state.ctx = ctx
     from .http_limits import BodyGuard          # token and size before any body is read
     app.add_middleware(BodyGuard, token=lambda: ctx.token, rejected=ctx.runtime.rejected)
-    from .routes import health, metrics, recording, session, state
+    from .routes import health, links, metrics, recording, session, state
     from .device_endpoint import device_websocket
-    for module in (health, state, metrics, session, recording):
+    for module in (health, state, metrics, session, recording, links):
         app.include_router(module.router)
     app.add_api_websocket_route("/ws/device", device_websocket)
 
