@@ -87,12 +87,14 @@ class PeerBridge:
                  seed: int | None = None, ssl_context: Any = None,
                  site_secrets: SiteSecrets | None = None,
                  certificate_names: bool = False, transport: str = "ws",
-                 udp_host: str = "127.0.0.1", udp_port: int = 0) -> None:
+                 udp_host: str = "127.0.0.1", udp_port: int = 0,
+                 udp_announce_port: int | None = None) -> None:
         """``site_secrets``: this site's pair keys (``--site-secrets``): the hello proves
         the site with them, not with the token. ``certificate_names``: over TLS with the
         session CA, the peer's certificate must name the site it claims (both ends).
         ``transport``: ``auto``, ``udp`` or ``ws`` (docs/bridge.md, transports), with the
-        datagram port on ``udp_host:udp_port`` (0: any free port) unless ``ws``."""
+        datagram port on ``udp_host:udp_port`` (0: any free port) unless ``ws``, announced to
+        peers as ``udp_announce_port`` when a NAT or port mapping puts it elsewhere."""
         if not token:
             raise BridgeConfigError("the peer token must not be empty")
         self.runtime = runtime
@@ -161,7 +163,7 @@ class PeerBridge:
                                     f"{', '.join(TRANSPORTS)}")
         try:
             self.transports = Transports(self.site_id, transport, udp_host, udp_port,
-                                         self._count_udp)
+                                         self._count_udp, announce_port=udp_announce_port)
         except DatagramError as exc:
             raise BridgeConfigError(exc.strerror) from None
 

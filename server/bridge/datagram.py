@@ -151,7 +151,6 @@ class PeerSocket:
         s = self.sock
         if s is None:
             return
-        now = time.monotonic()
         for _ in range(PEER_READS_PER_WAKE):
             try:
                 data, anc, _flags, _addr = s.recvmsg(MAX_DATAGRAM, _CMSG_SPACE)
@@ -167,7 +166,9 @@ class PeerSocket:
                 self.endpoint.count("udp_unread", d - self.kernel_drops)
                 self.kernel_drops = d
             self.rx += 1
-            self.on_datagram(data, now)
+            # stamped as read, each: a datagram that came in while this loop was preempted
+            # must not take an earlier arrival time (the RTT echo would come out short)
+            self.on_datagram(data, time.monotonic())
 
     def close(self) -> None:
         """Stop reading and close the socket (idempotent)."""
@@ -274,7 +275,7 @@ class DatagramEndpoint:
             if d is not None and d > self.kernel_drops:
                 self.count("udp_unread", d - self.kernel_drops)
                 self.kernel_drops = d
-            self._from_stranger(data, addr, now)
+            self._from_stranger(data, addr, time.monotonic())
 
     def _from_stranger(self, data: bytes, addr: tuple[Any, ...], now_s: float) -> None:
         """A peer whose datagram beat its socket's opening goes to it; anyone else is

@@ -13,11 +13,13 @@ from __future__ import annotations
 import asyncio
 import logging
 import socket
-from typing import Any, Callable
+from types import MappingProxyType
+from typing import Any, Callable, Mapping
 
 from .datagram import DatagramEndpoint, DatagramError
 from .handshake import Refusal
 from .link_keys import derive_link_keys, new_nonce
+from .mirror_path import MirroredSocket, MirrorVia
 from .transport_choice import OfferError, UdpOffer, offer_doc, parse_offer, transport_refusal
 from .udp_link import UdpLink, peer_budget_per_s
 
@@ -30,16 +32,24 @@ class Transports:
     """This site's transport mode and, unless ``ws``, its datagram port."""
 
     def __init__(self, site_id: int, mode: str, host: str, port: int,
-                 count: Callable[[str, int], None]) -> None:
+                 count: Callable[[str, int], None], *, announce_port: int | None = None) -> None:
         self.site_id = site_id
         self.mode = mode
         self.endpoint: DatagramEndpoint | None = (
             DatagramEndpoint(host, port, count) if mode != "ws" else None)   # DatagramError
+        self.announce_port = announce_port       # what peers are told, if not the bound port
 
     @property
     def port(self) -> int | None:
-        """The UDP port peers send to (None under ``ws``)."""
+        """The UDP port this site reads (None under ``ws``)."""
         return self.endpoint.port if self.endpoint is not None else None
+
+    @property
+    def announced_port(self) -> int | None:
+        """The UDP port peers are told to send to (None under ``ws``)."""
+        if self.endpoint is None:
+            return None
+        return self.announce_port if self.announce_port is not None else self.endpoint.port
 
     def start(self) -> None:
         """Read the port on the running event loop."""
@@ -57,7 +67,9 @@ class Transports:
         if self.endpoint is None:
             return None, None
         nonce = new_nonce()
-        return {"udp": offer_doc(UdpOffer(self.endpoint.port, nonce, self.mode))}, nonce
+        port = self.announced_port
+        assert port is not None
+        return {"udp": offer_doc(UdpOffer(port, nonce, self.mode))}, nonce
 
     def their_offer(self, msg: dict[str, Any], peer_id: int) -> UdpOffer | None:
         """The peer's offer when both sides will use datagrams (None: the websocket
@@ -95,13 +107,33 @@ class Transports:
             return None
         return infos[0][4] if infos else None
 
+    # links whose datagrams go through a packet mirror (``--via``): see :meth:`set_vias`
+    vias: Mapping[int, MirrorVia] = MappingProxyType({})
+    session_name: str = ""
+
+    def set_vias(self, vias: Mapping[int, MirrorVia], session_name: str) -> None:
+        """Send the datagrams of the links to these peers through their mirrors (the
+        link id both sites derive names the session)."""
+        self.vias, self.session_name = dict(vias), session_name
+
     def open(self, ul: UdpLink, on_datagram: Callable[[bytes, float], None]) -> str | None:
-        """Open ``ul``'s socket; None, or why it could not be opened."""
+        """Open ``ul``'s socket (through its mirror under ``--via``); None, or why it
+        could not be opened."""
         assert self.endpoint is not None
+        via = self.vias.get(ul.peer_id)
         try:
+            if via is not None:
+                ul.sock = MirroredSocket(via, site_id=self.site_id, peer_id=ul.peer_id,  # type: ignore[assignment]
+                                         session_name=self.session_name, on_datagram=on_datagram)
+                return None
             ul.sock = self.endpoint.open_peer(ul.peer_addr, on_datagram)
         except DatagramError as exc:
             log.warning("site %d: %s", self.site_id, exc.strerror)
             ul.choice.has_path = False
             return exc.strerror
+        except OSError as exc:          # the mirror's address cannot be used
+            log.warning("site %d: datagrams via %s: %s", self.site_id, via.url if via else "?",
+                        exc.strerror or exc)
+            ul.choice.has_path = False
+            return f"mirror unreachable: {exc.strerror or exc}"
         return None

@@ -65,6 +65,9 @@ def register(subparsers: Any) -> None:
                    help="site i serves its API on P + i - 1 (default 8001)")
     p.add_argument("--viewer-port-base", type=int, default=8081, metavar="P",
                    help="site i serves its viewer on P + i - 1 (default 8081)")
+    p.add_argument("--transport", default=None, metavar="auto|udp|ws",
+                   help="how the sites carry peer packets (cohaptic site --transport; default: "
+                        "$COHAPTIC_TRANSPORT, else auto)")
     p.add_argument("--tls", action="store_true",
                    help="TLS between the sites: a session CA and certificates are made, peers "
                         "link over wss:// and the APIs serve https")
@@ -86,15 +89,18 @@ class SiteCommand:
 
 
 def site_commands(token_file: Path, api_base: int, viewer_base: int | None,
-                  certs_dir: Path | None = None) -> list[SiteCommand]:
+                  certs_dir: Path | None = None, transport: str | None = None) -> list[SiteCommand]:
     """The ``cohaptic site`` command lines of the three sites (full mesh, loopback); with
-    ``certs_dir`` (``cohaptic certs`` output) over TLS."""
+    ``certs_dir`` (``cohaptic certs`` output) over TLS; ``transport`` passed on when given
+    (each site's datagrams on the UDP port of its API port's number)."""
     out = []
     for i in SITE_IDS:
         api = api_base + i - 1
         argv = [sys.executable, "-m", "cohaptic.cli", "site", "--session", SESSION,
                 "--site", str(i), "--api-port", str(api), "--device", "sim",
                 "--token-file", str(token_file), "--emulate-links"]
+        if transport is not None:
+            argv += ["--transport", transport]
         if certs_dir is not None:
             argv += ["--tls-cert", str(certs_dir / f"site{i}.pem"),
                      "--tls-key", str(certs_dir / f"site{i}.key"),
@@ -220,6 +226,8 @@ def run(args: argparse.Namespace) -> int:
     if args.duration_s is not None and not args.duration_s > 0:
         raise CohapticError(f"--duration-s must be > 0, got {args.duration_s:g}")
     headless = args.headless or importlib.util.find_spec("cohaptic.viewer") is None
+    if args.transport is not None and args.transport not in ("auto", "udp", "ws"):
+        raise CohapticError(f"--transport {args.transport!r}: choose one of auto, udp, ws")
     for i in SITE_IDS:
         _check_free(args.api_port_base + i - 1, f"API of site {i}")
         if not headless:
@@ -245,7 +253,7 @@ def run(args: argparse.Namespace) -> int:
         certs_dir = workdir / "certs"
         make_session_certificates(certs_dir, SITE_IDS)
     sites = site_commands(token_file, args.api_port_base,
-                          None if headless else args.viewer_port_base, certs_dir)
+                          None if headless else args.viewer_port_base, certs_dir, args.transport)
     sup = ProcessGroupSupervisor()
     code = 0
     try:

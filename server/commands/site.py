@@ -28,7 +28,7 @@ if TYPE_CHECKING:             # imported lazily at run time: the CLI loads witho
     from ..bridge.bridge import PeerBridge
     from ..site.runtime import SiteRuntime
 
-__all__ = ["register", "parse_peers", "parse_device"]
+__all__ = ["register", "parse_peers", "parse_device", "transport_setting", "udp_port_setting"]
 
 log = logging.getLogger("cohaptic.site")
 
@@ -66,6 +66,17 @@ def register(subparsers: Any) -> None:
                         f"and jitter (thesis Table 2.1: {', '.join(LINK_PROFILES)}), or a "
                         "measured path's (a FILE.toml from cohaptic probe), instead of the session's")
     link_shaping.add_arguments(p)
+    p.add_argument("--transport", default=None, metavar="auto|udp|ws",
+                   help="how peer packets travel: udp (datagrams, one per packet; a peer that "
+                        "cannot is refused), ws (the websocket), auto (datagrams while they "
+                        "arrive both ways, else the websocket). Default: $COHAPTIC_TRANSPORT, "
+                        "else the session's [network] transport, else auto")
+    p.add_argument("--udp-port", default=None, metavar="P",
+                   help="the UDP port peers send datagrams to (default: the API port's number; "
+                        "0: any free port)")
+    p.add_argument("--udp-announce-port", default=None, metavar="P",
+                   help="the UDP port peers are told to send to, when a NAT or a container's "
+                        "port mapping puts it elsewhere (default: --udp-port)")
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO for the haptic loop")
     p.add_argument("--realtime-bridge", action="store_true",
                    help="ask for SCHED_FIFO priority 10 (under the loop's 50) for the main "
@@ -135,6 +146,63 @@ def _check_port(host: str, port: int, what: str) -> None:
             raise CohapticError(f"cannot listen on {host}:{port} ({what}): {exc.strerror}") from None
 
 
+TRANSPORTS = ("auto", "udp", "ws")      # cohaptic.engine.session.TRANSPORTS, without the import
+
+
+def transport_setting(flag: str | None, env: Any, session: Any = None) -> str | None:
+    """``--transport``, else ``$COHAPTIC_TRANSPORT``, else the session's ``[network]
+    transport`` (None when no session is given yet); a bad value is a one-line error
+    naming its source."""
+    for value, where in ((flag, "--transport"), (env.get("COHAPTIC_TRANSPORT") or None,
+                                                 "COHAPTIC_TRANSPORT")):
+        if value is not None:
+            if value not in TRANSPORTS:
+                raise CohapticError(f"{where} {value!r}: choose one of {', '.join(TRANSPORTS)}")
+            return str(value)
+    return None if session is None else str(session.transport)
+
+
+def _transport_args(args: argparse.Namespace) -> tuple[str | None, int, int | None]:
+    """The transport settings checked before the slow imports (bad input: one line at
+    once): the mode if the flag or environment gives it, the UDP port, the announced
+    port; the port is checked free here when the mode is known to use it."""
+    mode = transport_setting(args.transport, os.environ)
+    api_port = args.api_port if args.api_port is not None else 8000 + args.site
+    udp_port = udp_port_setting(args.udp_port, api_port)
+    announce = (udp_port_setting(args.udp_announce_port, 0, "--udp-announce-port", 1)
+                if args.udp_announce_port is not None else None)
+    if mode not in (None, "ws"):
+        _check_udp_port(args.api_host, udp_port)
+    return mode, udp_port, announce
+
+
+def udp_port_setting(text: str | None, api_port: int, flag: str = "--udp-port",
+                     lowest: int = 0) -> int:
+    """``--udp-port`` (0: any free port; default: the API port's number, UDP's own space)."""
+    if text is None:
+        return api_port
+    try:
+        port = int(text)
+    except ValueError:
+        raise CohapticError(f"{flag} {text!r} is not a port number") from None
+    if not lowest <= port < 65536:
+        raise CohapticError(f"{flag} {port} is not a valid port ({lowest}..65535"
+                            + ("; 0: any free port)" if lowest == 0 else ")"))
+    return port
+
+
+def _check_udp_port(host: str, port: int) -> None:
+    """A UDP port someone holds (with SO_REUSEPORT or not) is one line at start."""
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise CohapticError(f"cannot listen for datagrams on {host}:{port} (--udp-port): "
+                                f"{exc.strerror}") from None
+
+
 def _spin_s() -> float:
     """The loop's busy-wait before each deadline: ``COHAPTIC_LOOP_SPIN_US`` (a tuning
     knob for benchmarks; by default none, :data:`cohaptic.site.loop.clock.DEFAULT_SPIN_S`)."""
@@ -156,7 +224,8 @@ def _make_bridge(runtime: "SiteRuntime", peers: dict[int, str], token: str, emul
                  profile: str | None, on_session_change: Any,
                  shaping: tuple[dict[int, Any], str | None] = ({}, None),
                  ssl_context: Any = None, site_secrets: Any = None,
-                 certificate_names: bool = False) -> Any:
+                 certificate_names: bool = False,
+                 transport: tuple[str, str, int, int | None] = ("ws", "127.0.0.1", 0, None)) -> Any:
     try:
         from ..bridge import PeerBridge
     except ImportError as exc:
@@ -169,7 +238,9 @@ def _make_bridge(runtime: "SiteRuntime", peers: dict[int, str], token: str, emul
         return PeerBridge(runtime, peers=peers, token=token, emulate_links=emulate,
                           profile=profile, impairments=shaping[0], shaped_by=shaping[1],
                           on_session_change=on_session_change, ssl_context=ssl_context,
-                          site_secrets=site_secrets, certificate_names=certificate_names)
+                          site_secrets=site_secrets, certificate_names=certificate_names,
+                          transport=transport[0], udp_host=transport[1], udp_port=transport[2],
+                          udp_announce_port=transport[3])
     except ValueError as exc:
         raise CohapticError(str(exc)) from None
 
@@ -195,6 +266,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``cohaptic site`` with the parsed ``args``; the exit status."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # kill -USR1 <pid>: dump stacks
+    early_mode, udp_port, announce = _transport_args(args)
     import uvicorn
 
     from ..engine import load_session
@@ -230,6 +302,9 @@ def run(args: argparse.Namespace) -> int:
     _check_port(args.api_host, api_port, "--api-port")
     if not args.no_viewer:
         _check_port(args.viewer_host, viewer_port, "--viewer-port")
+    transport = early_mode or str(session.transport)
+    if early_mode is None and transport != "ws":
+        _check_udp_port(args.api_host, udp_port)
 
     runtime = SiteRuntime(session, args.site, device=device, realtime=args.realtime,
                           spin_s=_spin_s(), device_config=device_config)
@@ -242,7 +317,8 @@ def run(args: argparse.Namespace) -> int:
                               link_shaping.named_profile(args.link_profile),
                               ctx.session_control.apply_remote,
                               shaping, client_context(tls) if tls else None,
-                              site_secrets, ctx.peer_cert_required)
+                              site_secrets, ctx.peer_cert_required,
+                              (transport, args.api_host, udp_port, announce))
     if not args.no_viewer:
         ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control,
                                   token, ctx.bridge, ctx.allowed_hosts)
@@ -260,6 +336,10 @@ def run(args: argparse.Namespace) -> int:
               f"with the token or the viewer key {viewer_key(token)})")
     print(f"  device: {device}; peers: "
           + (", ".join(f"{j}={u}" for j, u in peers.items()) or "none"))
+    if ctx.bridge is not None:
+        port = ctx.bridge.transports.port
+        print(f"  transport: {transport}" + (f" (datagrams on udp {args.api_host}:{port})"
+                                             if port is not None else ""))
     if generated:
         print(f"  token:  {token}")
     sys.stdout.flush()

@@ -211,3 +211,30 @@ def test_ten_times_the_limits_separates_divergence_from_nonsense():
     assert packet_violation(diverged, lim) is not None
     assert packet_violation(diverged, far) is None
     assert packet_violation(_packet(copy_pos=(1e9, 0.0, 0.0)), far) is not None
+
+
+def test_the_cli_knows_the_sessions_transports():
+    from cohaptic.commands import site
+    from cohaptic.engine.session import TRANSPORTS
+
+    assert site.TRANSPORTS == TRANSPORTS
+    assert site.transport_setting(None, {"COHAPTIC_TRANSPORT": "ws"}) == "ws"
+    assert site.transport_setting("udp", {"COHAPTIC_TRANSPORT": "ws"}) == "udp"
+    assert site.transport_setting(None, {}) is None
+
+
+def test_the_session_names_its_transport_outside_the_fingerprint():
+    from cohaptic.engine import parse_session
+    from cohaptic.engine.errors import SessionError
+
+    base = load_session("two-user-prediction")
+    assert base.transport == "auto" and "network" not in base.to_dict()
+    doc = base.to_dict()
+    doc["network"] = {"transport": "udp"}
+    s = parse_session(doc)
+    assert s.transport == "udp" and parse_session(s.to_dict()).transport == "udp"
+    assert s.fingerprint() == base.fingerprint()          # each site chooses; not agreed
+    for bad in ({"transport": "tcp"}, {"transport": "udp", "port": 1}, "udp"):
+        doc["network"] = bad
+        with pytest.raises(SessionError):
+            parse_session(doc)
