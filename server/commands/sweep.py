@@ -6,7 +6,8 @@ and user force, with the session's gains (or, with ``--reoptimize``, gains re-op
 for that delay by SLSQP). Writes ``sweep.csv`` and ``sweep.png`` into ``--out``. The linear
 model needs whole packet periods each way, so every round trip is rounded to a multiple
 of two packet periods (16 ms) and the rounded value is the one reported and simulated;
-below one period each way the analysis columns are empty.
+below one period each way the analysis columns are empty. Each design's delay margin (its
+own gains at its own delay, every user coupled) is printed and shaded on the radius panel.
 
     cohaptic sweep --session two-user-ff-prediction --rtt-ms 0:640:32 \\
         --schemes distributed,predictive,ff-predictive --out out/sweep
@@ -138,8 +139,24 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
             w.writerow(r)
 
 
-def plot(path: Path, rows: list[dict[str, Any]], title: str) -> None:
-    """Four panels against RTT: spectral radius, f2 + f3, RMS discrepancy, user force."""
+def margins(session, schemes: list[str]) -> dict[tuple[str, str], Any]:
+    """(session, scheme) -> the delay margin (every user coupled) of its own gains at its
+    own delay (:mod:`cohaptic.analysis.margins`); schemes the model cannot take are left out."""
+    from ..analysis.margins import delay_margin
+
+    out = {}
+    for scheme in schemes:
+        try:
+            out[(session.name, scheme)] = delay_margin(session.with_scheme(scheme), "all_users")
+        except SessionError:
+            pass
+    return out
+
+
+def plot(path: Path, rows: list[dict[str, Any]], title: str,
+         spans: dict[tuple[str, str], Any] | None = None) -> None:
+    """Four panels against RTT: spectral radius, f2 + f3, RMS discrepancy, user force;
+    ``spans``: each design's delay margin, shaded on the radius panel."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -157,6 +174,9 @@ def plot(path: Path, rows: list[dict[str, Any]], title: str) -> None:
 
         line, = axes[0, 0].plot(x, col("rho_free_forcing"), "-o", ms=3, label=label)
         axes[0, 0].plot(x, col("rho_free_all"), ":", color=line.get_color())
+        m = (spans or {}).get(key)
+        if m is not None and m.min_rtt_ms is not None:
+            axes[0, 0].axvspan(m.min_rtt_ms, m.max_rtt_ms, color=line.get_color(), alpha=0.08)
         f23 = [a + b for a, b in zip(col("f2_free"), col("f3_free"))]
         f23c = [a + b for a, b in zip(col("f2_contact"), col("f3_contact"))]
         axes[0, 1].plot(x, f23, "-o", ms=3, color=line.get_color(), label=f"{label}, free")
@@ -208,9 +228,15 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
+    spans: dict[tuple[str, str], Any] = {}
     passivity = None if args.passivity is None else args.passivity == "on"
     for name in (x.strip() for x in args.session.split(",")):
         session = load_session(name)
+        spans.update(margins(session, schemes or [session.scheme]))
+        for (sname, scheme), m in spans.items():
+            if sname == session.name:
+                print(f"{sname:>24} {scheme:>14} stable (model, every user coupled): {m.text()}",
+                      flush=True)
         rows += sweep_rows(session, schemes or [session.scheme], rtts, scenario=args.scenario,
                            duration_s=args.duration_s, seed=args.seed,
                            reoptimize=args.reoptimize, passivity=passivity, engine=args.engine,
@@ -220,6 +246,6 @@ def run(args: argparse.Namespace) -> int:
              + (", gains re-optimised per delay" if args.reoptimize else ", gains fixed")
              + (f", passivity {args.passivity}" if args.passivity else "")
              + (f", {args.force_predictor} force predictor" if args.force_predictor else ""))
-    plot(out / "sweep.png", rows, title)
+    plot(out / "sweep.png", rows, title, spans)
     print(f"wrote {out / 'sweep.csv'} and {out / 'sweep.png'}")
     return 0
