@@ -36,7 +36,8 @@ G_DT, G_MASS, G_HX, G_HY, G_HZ, G_BOX_B, G_WALL_Y, G_WALL_K, G_WALL_B, G_KFB, G_
     G_REC_FACTOR, G_PASSIVE, G_PAS_CAP, G_PAS_E0, G_DEADBAND, G_DB_FRACTION, G_DB_ADAPTIVE, \
     G_DB_VGAIN, G_DB_FLOOR, G_DB_MAXINT, G_DB_HOLD, G_DB_MAXEXTRAP, G_TREND, G_COUPLED = range(41)
 G_LO, G_HI = 41, 44           # 3 each: the plausible workspace (limits.py)
-N_G = 47
+G_HANDPRED = 47               # the sent hand: 0 as measured, 1 velocity, 2 coupled (Ch 9.2)
+N_G = 48
 # A packet as stored in flight and as held by a receiver.
 P_HIP, P_HIPV, P_COPY, P_COPYV, P_IF, P_UF, P_CONTACT = 0, 3, 6, 9, 12, 15, 18
 P_EN = 19                     # 4: the sender's port energies (passivity.py), J
@@ -473,6 +474,8 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
     tr_len = np.zeros(S, dtype=np.int64)
     fdot = np.zeros(3)
     coupled = glob[G_COUPLED] != 0.0
+    handpred = int(glob[G_HANDPRED])
+    hk = np.zeros(N_P)                      # scratch: the copy predicted for the hand
     ks = np.zeros(3)
     bs = np.zeros(3)
     qs = np.zeros(3)
@@ -831,6 +834,15 @@ def run_kernel(n_ticks, glob, site_f, npeer, link_f, link_i, f_off, f_drop, f_de
                     for a in range(3):
                         pk[P_COPY + a] = box_p[s, a]
                         pk[P_COPYV + a] = box_v[s, a]
+                if handpred != 0 and has_box:           # SiteVE._predicted_hand
+                    tau = link_f[s, p, LF_HORIZON_S]
+                    if handpred == 1:
+                        pk[P_HIP], pk[P_HIP + 1], pk[P_HIP + 2] = hp0 + hv0 * tau, hp1 + hv1 * tau, hp2 + hv2 * tau
+                    else:
+                        _predict(box_p[s], box_v[s], fex, mass, damp, tau, hk)
+                        for a in range(3):
+                            pk[P_HIP + a] = hip_p[s, a] + hk[P_COPY + a] - box_p[s, a]
+                            pk[P_HIPV + a] = hip_v[s, a] + hk[P_COPYV + a] - box_v[s, a]
                 pk[P_CONTACT] = 1.0 if contact[s] else 0.0
                 if passive:                             # SitePassivity.report(dest)
                     sp = s * P + p

@@ -102,6 +102,8 @@ def params_of(sim: Simulator) -> Params:
         g[K.G_PAS_E0] = tdpa[0].config.initial_energy_j
     if getattr(session, "force_predictor", "constant") == "coupled":
         g[K.G_COUPLED] = 1.0
+    g[K.G_HANDPRED] = {"none": 0.0, "velocity": 1.0, "coupled": 2.0}[
+        getattr(session, "hand_predictor", "none")]
     trends = [getattr(sim.sites[i], "force_trend", None) for i in ids]   # force_predictor.py
     if any(t is not None for t in trends):
         if any(t is None or t.dt != sim.dt for t in trends):

@@ -21,7 +21,7 @@ _KNOWN_FIELDS = {
     "Session": {"name", "scheme", "sites", "links", "topology", "hub", "control_period_s",
                 "interaction", "feedback_gain", "feedforward_gain", "contact_impulse_samples",
                 "planar", "box", "wall", "description", "passivity", "deadband",
-                "force_predictor"},
+                "force_predictor", "hand_predictor"},
     "PassivityConfig": {"enabled", "max_damping_n_s_per_m", "initial_energy_j"},
     "DeadbandConfig": {"fraction", "velocity_adaptive", "velocity_gain_s_per_m", "floor_n",
                        "max_interval_s", "receiver", "max_extrapolation_s"},
@@ -51,7 +51,8 @@ _KNOWN_STATE = {
                "deadband",                     # the perceptual deadband (in the kernel)
                "force_trend",                  # the linear force predictor (in the kernel)
                "limits", "range_rejections",   # packet range checks: in the kernel
-               "resync", "_away_since_s"},     # re-synchronisation: in the kernel
+               "resync", "_away_since_s",      # re-synchronisation: in the kernel
+               "hand_predictor"},              # the predicted hand: in the kernel
     "PeerLink": {"remote_id", "packet_period_s", "max_extrapolation_s", "silent_after_s",
                  "fade_s", "packet", "arrival_s", "ramp", "weight", "hip_pos", "hip_vel",
                  "copy_pos", "copy_vel", "interaction_force", "user_force", "received",
