@@ -36,6 +36,7 @@ __all__ = [
     "gains_of",
     "grid_rtts_s",
     "model_check",
+    "OBJECTIVES",
     "session_key",
 ]
 
@@ -254,14 +255,27 @@ def grid_rtts_s(session: Session, lo_ms: float, hi_ms: float, step_ms: float) ->
 Checker = Callable[[Session], tuple[bool, float, float]]
 
 
-def model_check(delta: float = DEFAULT_DELTA) -> Checker:
-    """(stable, worst radius, eq 6.1 objective) of a session by the linear model."""
+OBJECTIVES = ("thesis", "squeeze-aware")
+
+
+def model_check(delta: float = DEFAULT_DELTA, objective: str = "thesis") -> Checker:
+    """(stable, worst radius, objective) of a session by the linear model: eq 6.1, or
+    eq 6.1 plus the squeeze measure free and in contact (``squeeze-aware``, which ranks
+    the published designs as push-together does; docs/beyond.md §4)."""
     from .evaluate import evaluate
+
+    if objective not in OBJECTIVES:
+        raise CohapticError(f"unknown objective {objective!r}; choose one of {', '.join(OBJECTIVES)}")
 
     def check(session: Session) -> tuple[bool, float, float]:
         ok, radius = is_stable(session, delta)
-        objective = objective_of(evaluate(session)) if ok else math.inf
-        return ok, radius, objective
+        if not ok:
+            return ok, radius, math.inf
+        ev = evaluate(session)
+        if objective == "squeeze-aware":
+            from .squeeze import squeeze_measures
+            ev["squeeze"] = squeeze_measures(session)
+        return ok, radius, objective_of(ev)
 
     return check
 
@@ -276,6 +290,7 @@ class _Point:
 def build_schedule(base: Session, candidates: Sequence[Candidate] | Callable[[float], Sequence[Candidate]],
                    rtts_s: Sequence[float], *, delta: float = DEFAULT_DELTA,
                    hysteresis_s: float = DEFAULT_HYSTERESIS_S,
+                   objective: str = "thesis",
                    check: Checker | None = None,
                    evaluate_points: Callable[[list[Callable[[], object]]], list[object]] | None = None,
                    ) -> Schedule:
@@ -292,7 +307,7 @@ def build_schedule(base: Session, candidates: Sequence[Candidate] | Callable[[fl
     """
     if hysteresis_s < 0 or not math.isfinite(hysteresis_s):
         raise CohapticError(f"--hysteresis-ms must be finite and >= 0, got {hysteresis_s * 1e3!r}")
-    check = check or model_check(delta)
+    check = check or model_check(delta, objective)
     rtts = sorted(float(r) for r in rtts_s)
     per_point = [list(candidates(r)) if callable(candidates) else list(candidates) for r in rtts]
     # every candidate is scored at its own point and both neighbours (for edges and holds)

@@ -39,6 +39,9 @@ def register(sub: Any) -> None:
                         "(default: re-optimise every scheme at every delay)")
     p.add_argument("--schemes", default="distributed,predictive,ff-predictive",
                    help="schemes to re-optimise (without --designs)")
+    p.add_argument("--objective", choices=("thesis", "squeeze-aware"), default="thesis",
+                   help="what ranks the stable designs: eq 6.1, or eq 6.1 plus the squeeze "
+                        "measure (docs/beyond.md §4)")
     p.add_argument("--delta", type=float, default=None, help="radius bound δ (default 0.99)")
     p.add_argument("--hysteresis-ms", type=float, default=None,
                    help="how far past a band's edge its design is held (default 16 ms)")
@@ -70,7 +73,7 @@ def _designs(text: str, base) -> list:
 
 
 def reoptimized_candidates(base, schemes: list[str], rtts_s: list[float], *, maxiter: int,
-                           progress: bool = False) -> dict[float, list]:
+                           objective: str = "thesis", progress: bool = False) -> dict[float, list]:
     """Per round trip, one candidate per scheme: SLSQP at that delay, warm-started from
     the neighbouring (shorter) delay's answer (the first from ``base``'s gains)."""
     from ..analysis.optimize import optimize_gains
@@ -86,7 +89,8 @@ def reoptimized_candidates(base, schemes: list[str], rtts_s: list[float], *, max
         for scheme in schemes:
             start = base.with_scheme(scheme)
             for rtt in rtts_s:
-                res = optimize_gains(start.with_rtt(rtt), method="slsqp", maxiter=maxiter)
+                res = optimize_gains(start.with_rtt(rtt), method="slsqp", maxiter=maxiter,
+                                     objective=objective)
                 out[rtt].append(candidate_of(res.session, f"{scheme} @ {rtt * 1e3:g} ms"))
                 start = res.session
                 if bar is not None:
@@ -132,9 +136,10 @@ def run(args: argparse.Namespace) -> int:
         if args.maxiter < 1:
             raise CohapticError(f"--maxiter: must be >= 1, got {args.maxiter}")
         table = reoptimized_candidates(base, schemes, rtts, maxiter=args.maxiter,
-                                       progress=sys.stderr.isatty())
+                                       objective=args.objective, progress=sys.stderr.isatty())
         cands = lambda rtt: table[rtt]
-    schedule = build_schedule(base, cands, rtts, delta=delta, hysteresis_s=hyst)
+    schedule = build_schedule(base, cands, rtts, delta=delta, hysteresis_s=hyst,
+                              objective=args.objective)
     wall = time.perf_counter() - t0
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(schedule_to_toml(schedule))

@@ -181,3 +181,12 @@ def test_bad_command_input_is_one_line_and_exit_2(tmp_path, capsys, argv, messag
     code = main(["schedule", "--session", PRESETS[0], "--out", str(tmp_path / "x.toml"), *argv])
     err = capsys.readouterr().err.strip()
     assert code == 2 and message in err and len(err.splitlines()) == 1
+
+
+def test_the_squeeze_aware_objective_keeps_prediction_where_eq_6_1_prefers_feedforward(base, candidates):
+    grid = grid_rtts_s(base, 128, 192, 32)
+    thesis = build_schedule(base, candidates, grid)
+    squeeze = build_schedule(base, candidates, grid, objective="squeeze-aware")
+    at = 0.160
+    assert thesis.rows[thesis.row_index(at)].design.label == "two-user-ff-prediction"
+    assert squeeze.rows[squeeze.row_index(at)].design.label == "two-user-prediction"
