@@ -38,14 +38,14 @@ RUN if ! command -v tc >/dev/null || ! command -v ip >/dev/null || ! command -v 
  && rm /tmp/requirements.txt
 
 # The project from the source tree (.dockerignore keeps out the venv, git and any secret).
-# Editable, so the code finds its static assets beside it as in a checkout. The
+# Installed as a wheel (static assets and presets are package data). The
 # dependencies above come from pyproject.toml alone, so a source edit does not reinstall
 # them. out/ is where a site writes (recordings), the one place the site's user may write.
 # The kernel-path delayer's netfilterqueue comes as a wheel in docker/wheels/ when the
 # context has one (docker/compose-test.sh builds it on the host: the image needs no gcc).
 COPY . .
 RUN if ls docker/wheels/*.whl >/dev/null 2>&1; then pip install --no-deps docker/wheels/*.whl; fi \
- && pip install --no-deps -e . \
+ && pip install --no-deps . \
  && chmod 755 docker/netem-entrypoint.sh \
  && mkdir -p out \
  && chown cohaptic:cohaptic out
