@@ -187,6 +187,6 @@ def test_the_squeeze_aware_objective_keeps_prediction_where_eq_6_1_prefers_feedf
     grid = grid_rtts_s(base, 128, 192, 32)
     thesis = build_schedule(base, candidates, grid)
     squeeze = build_schedule(base, candidates, grid, objective="squeeze-aware")
-    at = 0.160
+    at = 0.144       # inside the first band (a boundary goes where both designs hold)
     assert thesis.rows[thesis.row_index(at)].design.label == "two-user-ff-prediction"
     assert squeeze.rows[squeeze.row_index(at)].design.label == "two-user-prediction"
