@@ -8,6 +8,7 @@ import argparse
 import asyncio
 import logging
 import math
+import os
 import signal
 import sys
 from typing import Any
@@ -15,6 +16,8 @@ from typing import Any
 from ..engine.errors import CohapticError
 
 __all__ = ["register", "parse_listen"]
+
+MIRROR_NICE = -5
 
 
 def register(subparsers: Any) -> None:
@@ -40,6 +43,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--log-interval-s", type=float, default=10.0, metavar="S",
                    help="one log line per link every S seconds")
     p.add_argument("--seed", type=int, default=None, help="seed of the far-host emulation")
+    p.add_argument("--nice", type=int, default=MIRROR_NICE, metavar="N",
+                   help=f"the mirror's nice value (default {MIRROR_NICE}, the sites' bridges' "
+                        "rung: a mirror standing in for the network must not wait behind them; "
+                        "refused without CAP_SYS_NICE, then it runs at its nice)")
     p.set_defaults(func=run)
 
 
@@ -77,6 +84,13 @@ def run(args: argparse.Namespace) -> int:
     token, _ = load_token(args.token_file)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s",
                         stream=sys.stdout)
+    if not -20 <= args.nice <= 19:
+        raise CohapticError(f"--nice: in -20..19, got {args.nice}")
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, args.nice)
+    except OSError:
+        logging.getLogger("cohaptic.mirror").info("nice %d refused; running at nice %d",
+                                                  args.nice, os.getpriority(os.PRIO_PROCESS, 0))
     mirror = MirrorServer(token, far_host=far_host, seed=args.seed,
                           log_interval_s=args.log_interval_s)
 

@@ -21,7 +21,7 @@ import sys
 from typing import TYPE_CHECKING, Any
 
 from ..engine.errors import CohapticError
-from . import link_shaping
+from . import link_shaping, mirror_via
 from .peer_args import parse_peer_items
 
 if TYPE_CHECKING:             # imported lazily at run time: the CLI loads without them
@@ -77,6 +77,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--udp-announce-port", default=None, metavar="P",
                    help="the UDP port peers are told to send to, when a NAT or a container's "
                         "port mapping puts it elsewhere (default: --udp-port)")
+    mirror_via.add_arguments(p)
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO for the haptic loop")
     p.add_argument("--realtime-bridge", action="store_true",
                    help="ask for SCHED_FIFO priority 10 (under the loop's 50) for the main "
@@ -305,6 +306,7 @@ def run(args: argparse.Namespace) -> int:
     transport = early_mode or str(session.transport)
     if early_mode is None and transport != "ws":
         _check_udp_port(args.api_host, udp_port)
+    vias = mirror_via.parse_vias(args, session, args.site, transport)
 
     runtime = SiteRuntime(session, args.site, device=device, realtime=args.realtime,
                           spin_s=_spin_s(), device_config=device_config)
@@ -319,6 +321,7 @@ def run(args: argparse.Namespace) -> int:
                               shaping, client_context(tls) if tls else None,
                               site_secrets, ctx.peer_cert_required,
                               (transport, args.api_host, udp_port, announce))
+    mirror_via.attach(ctx.bridge, vias, session)
     if not args.no_viewer:
         ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control,
                                   token, ctx.bridge, ctx.allowed_hosts)

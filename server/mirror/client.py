@@ -24,6 +24,7 @@ __all__ = ["Registration", "MirrorUnreachable", "probe", "REGISTER_EVERY_S", "UN
 REGISTER_EVERY_S = 1.0
 UNREACHABLE_S = 3.0
 FIRST_ANSWER_S = 3.0
+ACK_PATIENCE_S = 10.0          # a late ACK still says the mirror is there
 
 
 class MirrorUnreachable(Exception):
@@ -57,7 +58,7 @@ class Registration:
     def hello(self, now_s: float, wall_ns: int | None = None) -> bytes:
         """A fresh hello (new nonce, the wall clock's time)."""
         nonce = secrets.token_bytes(16)
-        self._pending = {n: t for n, t in self._pending.items() if now_s - t < UNREACHABLE_S}
+        self._pending = {n: t for n, t in self._pending.items() if now_s - t < ACK_PATIENCE_S}
         self._pending[nonce[:8]] = now_s
         self.hellos += 1
         return encode_hello(self.token, Hello(self.kind, self.site_id, self.link_id,
