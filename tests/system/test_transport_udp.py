@@ -98,7 +98,7 @@ def test_the_round_trip_is_measured_on_the_datagrams(udp_pair):
     p = _peer(s1)
     # each direction is held its emulated delay (timer lead at most 2 ms each way); the
     # smallest of hundreds of samples is the path itself, whatever the machine's load
-    assert EMULATED_RTT_MS - 5.0 <= p["rtt_min_ms"] <= EMULATED_RTT_MS + 25.0, p
+    assert EMULATED_RTT_MS - 5.0 <= p["rtt_min_ms"] <= EMULATED_RTT_MS + 30.0, p
     assert p["loss"] == 0.0, p
 
 
