@@ -1,10 +1,9 @@
 """Rate-limited warnings: one line per kind of event per interval, with a count.
 
-A site that refuses a peer says so in its log, but an attacker (or a misconfigured peer
-retrying in a loop) can trigger thousands of refusals a second: the first version wrote
-10 000 lines in 20 s. :class:`RateLimitedLog` writes the first of each kind at once, then
-at most one line per ``interval_s`` that says how many were held back in between. The
-counts themselves are always exact in ``runtime.rejected``.
+A peer retrying in a loop, or an attacker, can trigger thousands of refusals a second.
+:class:`RateLimitedLog` writes the first of each kind at once, then at most one line per
+``interval_s`` saying how many were held back; the counts stay exact in
+``runtime.rejected``.
 """
 
 from __future__ import annotations

@@ -1,20 +1,13 @@
 """``cohaptic demo``: the three-user session as three site processes on this machine.
 
-Each site is a real ``cohaptic site`` (its own haptic loop process, REST API, peer bridge
-and, unless ``--headless``, its viewer) with a simulated user acting out the scenarios in
-a loop (``--device sim``) and the thesis's delays applied to its outgoing peer packets in
-the application (``--emulate-links``: 176/80/112 ms round trips, Ch 8). They share a
-random session token kept in a private temporary file. With ``--tls`` the demo makes a
-session CA and site certificates in that directory (``cohaptic certs``) and the sites
-link over ``wss://`` and serve their APIs over https, as sites across the internet would.
-
-Supervision is what this command is about: every child runs in its own process group
-(but in the demo's session: a new session would be a new scheduler autogroup per site,
-and nice values only order tasks within one autogroup, so the loops' nice −10 would not
-put them ahead of the other sites' viewers), so stopping it also stops its loop process; on Ctrl-C, SIGTERM, SIGHUP, a child's death or
-the end of ``--duration-s``, each group gets SIGTERM, then SIGKILL if it has not exited
-within the grace period, and every child is waited for: no orphans. On Linux each child
-also asks the kernel for SIGTERM should the demo itself be killed (PR_SET_PDEATHSIG).
+Each site is a real ``cohaptic site`` with a simulated user (``--device sim``) and the
+thesis's delays applied in the application (``--emulate-links``: 176/80/112 ms, Ch 8),
+sharing a random token in a private temporary file; ``--tls`` links them over ``wss://``
+with a session CA. Supervision is this command's job: each child has its own process group
+inside the demo's session (one scheduler autogroup, so the loops' nice −10 ranks them ahead
+of every viewer); on Ctrl-C, SIGTERM, SIGHUP, a child's death or ``--duration-s`` each group
+gets SIGTERM, then SIGKILL after the grace period, and every child is waited for. Each child
+also asks for SIGTERM should the demo be killed (PR_SET_PDEATHSIG).
 """
 
 from __future__ import annotations

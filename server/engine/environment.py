@@ -1,24 +1,13 @@
 """One site's copy of the virtual environment, stepped at the control period (Ch 3.3, 7.1.2).
 
-Per tick k, in this order (the order of the thesis's discrete model, Appendix A):
-
-1. the device's HIP sample for tick k is set (:meth:`SiteVE.set_hip`), packets that have
-   arrived are offered (:meth:`SiteVE.receive`);
-2. forces are computed from the state at k: the local user through k_ii, b_ii (push or
-   grasp), each remote user j (feedback eq 5.6 through k_ij, b_ij against the *local*
-   copy, and/or feedforward eq 5.7–5.8 from j's transmitted interaction force), each
-   copy–copy coupler ko_ij, bo_ij, the wall and the box's own damping (eq A.8);
-3. packets due at tick k are built from the state at k: under the predictive schemes the
-   copy state predicted one link delay ahead from the net force at k (eq 5.5);
-4. the box is integrated by ZOH (eq A.5), and the force to render on the device is
-   stored; the device applies it over the next period, which is the thesis's one-sample
-   computation delay (eq A.6–A.7).
-
-Under ``centralized`` (Ch 3.1.1) only the hub has a box; it computes every user's
-interaction from their (delayed) HIP and sends each client the force to render; clients
-show the hub's box as received and render the force they get back, late.
-
-Pure code: no clock, no I/O. ``time_s`` is ``tick × Tc``.
+:class:`SiteVE` holds the box copy, the avatars, the wall and one :class:`PeerLink` per
+remote site; :meth:`SiteVE.step` advances one period in the order of the thesis's discrete
+model (Appendix A): HIP sample and arrived packets in, forces from the state at k (local
+coupler, remote users by feedback eq 5.6 and/or feedforward eq 5.7–5.8, copy couplers, wall,
+damping; eq A.8), packets out (predicted one link delay ahead under the predictive schemes,
+eq 5.5), then the ZOH integration (eq A.5) with the device force rendered over the next
+period (eq A.6–A.7). Under ``centralized`` (Ch 3.1.1) only the hub has a box and clients
+render the force it sends back. Pure code: no clock, no I/O; ``time_s`` is ``tick × Tc``.
 """
 
 from __future__ import annotations

@@ -1,22 +1,12 @@
-"""The viewer's per-frame writes, straight into viser's state (issue 15: the viewer's CPU).
+"""The viewer's per-frame writes, straight into viser's state.
 
-Every frame moves up to a dozen scene nodes, three trails and, at 10 Hz, three plots.
-viser's public setters (``handle.position = ...``) are built for any caller: they look
-the attribute up on the class, cast the value through its type hints, compare it with
-``np.allclose`` and copy arrays twice, which was two thirds of a frame's cost (py-spy of
-the viewer process, ``bench.bench_viewer --frame-cost``). Our values are already the
-right type and we know when they changed, so :class:`DirectWrites` does only what the
-setter's effect consists of: the handle's server-side state is updated (what a late-joining
-browser's replay and ``handle.position`` read back) and the same message the setter would
-queue (``SetPositionMessage``, ``SceneNodeUpdateMessage``, ``GuiUpdateMessage``) is queued
-through viser's own queue, so coalescing, the persistent buffer for late joiners and
-atomic batches work unchanged.
-
-These are viser internals, so they are checked ONCE, at start (:func:`internals_problem`,
-and :meth:`DirectWrites.adopt` for each handle): if anything is not as expected for the
-installed viser, every write goes through the public setter from then on, and the log
-says so once. A node's position that moved less than :data:`DEADBAND_M` from what was
-last sent is not sent again (either way), so a resting scene costs no messages.
+viser's public setters cast, compare and copy every value for any caller; ours are already
+typed and we know when they changed, so :class:`DirectWrites` updates the handle's
+server-side state and queues the very message the setter would, through viser's own queue
+(coalescing, the late-joiner buffer and atomic batches work unchanged). These are viser
+internals, checked once at start (:func:`internals_problem`, :meth:`DirectWrites.adopt`):
+if anything differs, every write goes through the public setter and the log says so once.
+A node that moved less than :data:`DEADBAND_M` is not sent again. Cost: docs/viewer.md.
 """
 
 from __future__ import annotations

@@ -71,7 +71,7 @@ class SnapshotHistory:
         self.count = 0
 
     def _ordered(self, a: np.ndarray) -> np.ndarray:
-        """A new array, oldest first (one concatenate: np.roll was 40 % of a plot push)."""
+        """A new array, oldest first, made by one concatenate."""
         if self.count < self.capacity:
             return a[..., : self.count].copy()
         k = self._next

@@ -1,21 +1,12 @@
 """The fast read path: plain GETs of the read endpoints answered before FastAPI.
 
-A site must stay within 30 % of a core, and its main process spent 15–20 % of one
-answering the dashboard's and the benchmarks' reads: most of it in FastAPI's and
-Starlette's layers (middlewares, routing, dependency solving, the thread pool of sync
-routes), not in building the answer. :class:`FastReads` sits in front of the app and
-answers ``GET /api/health``, ``/api/state``, ``/api/peers``, ``/api/metrics`` and
-``/api/session`` itself, from the same document functions the routes call, encoded by the
-same :func:`~cohaptic.site.api.json_out.json_bytes`: the same status, body and headers.
-
-It answers only what it can answer exactly as FastAPI would: method ``GET``, no query
-string, one of those paths (``scope["path"]``, already percent-decoded, as FastAPI routes
-on it) with no ``root_path``, and a document that builds. Everything else, and any error
-the document raises (the 503 before the loop's first snapshot), goes to FastAPI
-untouched, which answers it the usual way. None of these routes needs the token, and the
-app's own middleware (:class:`~cohaptic.site.api.http_limits.BodyGuard`) acts only on write
-methods, so nothing that guards a request is stepped over; the connection limits and
-timeouts are uvicorn's protocol's, before any app.
+:class:`FastReads` sits in front of the app and answers ``GET /api/health``, ``/api/state``,
+``/api/peers``, ``/api/metrics`` and ``/api/session`` from the same document functions and
+JSON encoder the routes use, so status, body and headers are the same; FastAPI's layers
+cost the main process most of its CPU on these reads (docs/site.md). Only what it can
+answer exactly as FastAPI would (GET, no query, no root_path, a document that builds) is
+answered here; everything else, errors included, goes to FastAPI untouched. None of these
+routes needs the token and the body guard acts only on writes, so no guard is stepped over.
 """
 
 from __future__ import annotations

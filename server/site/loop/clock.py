@@ -1,16 +1,12 @@
-"""The haptic loop's clock: absolute deadlines at Tc, the adaptive spin, lateness statistics.
+"""The haptic loop's clock: absolute deadlines at Tc, an optional spin, lateness statistics.
 
-:class:`Deadlines` sleeps until each deadline ``t0 + k·Tc`` (and, when asked, spins the
-last part; the spin adapts to the p95 of the sleep's recent overshoot, at most
-``spin_s``). By default it does not spin at all: measured on a 2-core machine running
-three sites, a 200 µs spin per tick was a fifth of each loop's CPU, and that CPU was
-lateness for the *other* loops (docs/site.md). Deadlines can sit at a phase of the
-period on the machine's monotonic clock (:func:`loop_phase_s`), so that the sites of
-one machine wake in turn, not all at once. A loop that was held up steps its missed
-ticks back to back (each counted late) so ``tick × Tc`` keeps to the wall clock its peers
-measure delays against; only beyond :data:`RESYNC_S` behind does it re-base.
-:class:`LatenessStats` summarises lateness per window and since the start. The OS scheduling
-of the loop's process is :mod:`cohaptic.site.scheduling`.
+:class:`Deadlines` sleeps until each deadline ``t0 + k·Tc``; a spin of the last part is off
+by default (on a shared machine its CPU is the other loops' lateness: docs/site.md).
+Deadlines sit at a phase of the period (:func:`loop_phase_s`) so the sites of one machine
+wake in turn. A loop held up steps its missed ticks back to back (each counted late), so
+``tick × Tc`` keeps to the wall clock its peers measure delays against; only beyond
+:data:`RESYNC_S` behind does it re-base. :class:`LatenessStats` summarises lateness per
+window and since the start; the process's OS scheduling is :mod:`cohaptic.site.scheduling`.
 """
 
 from __future__ import annotations
