@@ -155,8 +155,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print(f"{base.name}: {len(schedule.rows)} rows over {len(rtts)} round trips "
-              f"({rtts[0] * 1e3:g}-{rtts[-1] * 1e3:g} ms), {wall:.1f} s")
+              f"({rtts[0] * 1e3:g}-{rtts[-1] * 1e3:g} ms)")
         for line in summary["bands"]:
             print(f"  {line}")
-        print(f"  table in {args.out}" + (f", plot in {plot}" if plot else ""))
+        print(f"  table in {args.out}" + (f", plot in {plot}" if plot else "")
+              + f" ({wall:.1f} s)")
     return 0
