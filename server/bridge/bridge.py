@@ -27,6 +27,7 @@ from ..engine.limits import limits_for, packet_violation, scaled_limits
 from ..engine.packet import PACKET_SIZE, PeerPacket
 from ..engine.session import Session
 from ..security.site_secrets import SiteSecrets, link_secret
+from .agreement import AGREEMENT_TYPES
 from .announcements import AnnouncementFlood
 from .datagram import FLAG_HEARS, DatagramError
 from .emulation import LinkEmulator, LinkImpairment, impairment_for
@@ -109,6 +110,9 @@ class PeerBridge:
         if impairments and not emulate_links:
             raise BridgeConfigError("per-link impairments need link emulation (--emulate-links)")
         self.on_session_change = on_session_change
+        # agreed changes (cohaptic.site.session_control): its frames, and lost links
+        self.on_agreement: Callable[[int, dict[str, Any]], None] | None = None
+        self.on_link_down: Callable[[int], None] | None = None
         self.ssl_context = ssl_context   # for wss:// peers: verify them, show our certificate
         self._rng = random.Random(seed)
         session: Session = runtime.session
@@ -409,6 +413,8 @@ class PeerBridge:
             writer.cancel()
             if link.sock is sock:
                 self._detach(link)
+                if self.on_link_down is not None:
+                    self.on_link_down(link.peer_id)
             self._links_log.info(("down", link.peer_id), "site %d: link to site %d down (%s)",
                                  self.site_id, link.peer_id, link.last_error)
 
@@ -598,10 +604,28 @@ class PeerBridge:
         except Refusal:
             self._reject(link, "malformed", now_s)
             return
+        if msg["type"] in AGREEMENT_TYPES and self.on_agreement is not None:
+            self.on_agreement(link.peer_id, msg)
+            return
         if msg["type"] != "session":
             self._reject(link, "control_type", now_s)
             return
         self._on_session_announcement(link, msg, now_s)
+
+    # ------------------------------------------------------------------ agreed changes
+    def send_control(self, text: str, *, exclude: int | None = None) -> int:
+        """Queue a control frame (an agreement frame) to every connected peer but
+        ``exclude``; returns how many links took it."""
+        sent = 0
+        for link in self._links.values():
+            if link.peer_id != exclude and link.connected:
+                link.enqueue(text)
+                sent += 1
+        return sent
+
+    def links_down(self) -> list[int]:
+        """The session peers this site has no open link to."""
+        return [pid for pid, link in self._links.items() if not link.connected]
 
     # ------------------------------------------------------------------ session changes
     async def broadcast_session(self, session: Session) -> None:

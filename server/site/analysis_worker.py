@@ -76,6 +76,27 @@ def _is_stable(session: Session) -> tuple[bool | None, float | None]:
     return bool(ok), float(radius)
 
 
+def _radii(session: Session) -> dict[str, float] | None:
+    """The spectral radius of every configuration a live change must keep stable (Ch 6 B):
+    in free motion and in contact, each user coupled alone (``user<i>``), every user
+    (``all_users``) and none (``no_user``); None when the model does not cover the scheme."""
+    from .. import analysis
+    from ..analysis.model import ENVIRONMENTS, build_model
+
+    try:
+        out: dict[str, float] = {}
+        for env in ENVIRONMENTS:
+            for u in session.site_ids:
+                out[f"{env}:user{u}"] = analysis.spectral_radius(
+                    build_model(session, environment=env, coupled=[u]))
+            out[f"{env}:all_users"] = analysis.spectral_radius(build_model(session, environment=env))
+            out[f"{env}:no_user"] = analysis.spectral_radius(
+                build_model(session, environment=env, coupled=[]))
+    except SessionError:            # a scheme the model does not cover (centralized)
+        return None
+    return {k: float(v) for k, v in out.items()}
+
+
 # ---------------------------------------------------------------- in the site's process
 class AnalysisWorker:
     """One worker process: started at once, its import awaited only by the callers."""
@@ -125,16 +146,24 @@ class AnalysisWorker:
     def stability(self, session: Session) -> tuple[bool | None, float | None]:
         """(stable, worst spectral radius); (None, None) when the analysis does not
         cover the scheme or is not installed. Blocks the calling thread only."""
+        return self._call(_is_stable, session, (None, None))
+
+    def radii(self, session: Session) -> dict[str, float] | None:
+        """Every configuration's spectral radius (:func:`_radii`); None when the analysis
+        does not cover the scheme or is not installed. Blocks the calling thread only."""
+        return self._call(_radii, session, None)
+
+    def _call(self, fn: Any, session: Session, unavailable: Any) -> Any:
         for attempt in range(2):
             if not self.wait_ready():
                 raise AnalysisUnavailable("the analysis worker did not start in time")
             if self.available is False:
-                return None, None
+                return unavailable
             pool = self._pool
             try:
                 if pool is None or self.available is None:
                     raise BrokenProcessPool("the worker is gone")
-                return pool.submit(_is_stable, session).result(CALL_TIMEOUT_S)
+                return pool.submit(fn, session).result(CALL_TIMEOUT_S)
             except (BrokenProcessPool, RuntimeError, concurrent.futures.TimeoutError) as exc:
                 log.warning("the analysis worker failed (%s); restarting it", exc)
                 with self._lock:

@@ -1,12 +1,12 @@
-"""The one validated path for live scheme and gain changes (REST API and viewer alike).
+"""The one validated path for live scheme and gain changes (REST, viewer and peers alike).
 
-A change is checked field by field (a bad value names its field: HTTP 422), then the
-new session is run through the linear analysis (``cohaptic.analysis.is_stable``, the
-spectral radius of the packet-rate closed loop, thesis Ch 6 B / 8.2); gains it finds
-unstable are refused with that radius (HTTP 409) unless the caller forces them. An
-accepted change goes to this site's loop (``SiteVE.apply_session``, which keeps every
-state so nothing jolts) and to every peer (``bridge.broadcast_session``), so all sites
-run one session and keep agreeing on its fingerprint.
+A change is checked field by field (a bad value names its field: HTTP 422), then the new
+session's spectral radius (the packet-rate closed loop, thesis Ch 6 B / 8.2) is taken in
+every configuration: each user coupled alone, every user, none, in free motion and in
+contact (:func:`stability_problem`); unstable gains are refused with that radius (HTTP 409)
+unless the local caller forces them. With peers, the change is then agreed
+(:mod:`cohaptic.bridge.agreement`): every site runs the same checks and votes, and all
+apply it at one announced tick, or none does (HTTP 503 while a link is down).
 """
 
 from __future__ import annotations
@@ -15,9 +15,13 @@ import asyncio
 import dataclasses
 import logging
 import math
+import secrets
 import threading
+import time
 from typing import TYPE_CHECKING, Any, Awaitable, Callable, Mapping, Protocol
 
+from ..bridge.agreement import (APPLY_LEAD_S, VOTE_TIMEOUT_S, ChangeAgreement, ChangeRefused,
+                                Proposal, apply_tick, live_change, tick_time_unix_s)
 from ..engine.errors import CohapticError, SessionError
 from ..engine.session import SCHEMES, Session
 from .analysis_worker import AnalysisWorker
@@ -27,14 +31,21 @@ if TYPE_CHECKING:
 
 
 class SessionBroadcaster(Protocol):
-    """What a change needs of the peer bridge: announce it to every peer."""
+    """What an agreed change needs of the peer bridge: its frames and its links."""
 
-    def broadcast_session(self, session: Session) -> Awaitable[None]:
-        """Flood the (already applied) ``session`` to the peers."""
+    on_agreement: Callable[[int, dict[str, Any]], None] | None
+    on_link_down: Callable[[int], None] | None
+
+    def send_control(self, text: str, *, exclude: int | None = None) -> int:
+        """Queue a control frame to every connected peer but ``exclude``."""
+
+    def links_down(self) -> list[int]:
+        """The session peers with no open link."""
 
 __all__ = [
-    "UnstableChange", "PAIR_KEYS", "LOCAL_KEYS", "validate_scheme_change",
-    "validate_gain_change", "stability", "preload_analysis", "analysis_worker", "SessionControl",
+    "UnstableChange", "ChangeRefused", "PAIR_KEYS", "LOCAL_KEYS", "validate_scheme_change",
+    "validate_gain_change", "validate_remote_change", "stability", "stability_problem",
+    "check_stability", "preload_analysis", "analysis_worker", "SessionControl",
 ]
 
 log = logging.getLogger("cohaptic.site")
@@ -48,11 +59,15 @@ MAX_GAIN = 1e6          # N/m or N·s/m: far beyond any device, catches unit sli
 class UnstableChange(CohapticError):
     """The analysis finds the changed session unstable (``spectral_radius`` ≥ δ)."""
 
-    def __init__(self, spectral_radius: float, delta: float) -> None:
+    def __init__(self, spectral_radius: float, delta: float, configuration: str | None = None,
+                 limit: float | None = None) -> None:
         self.spectral_radius = spectral_radius
         self.delta = delta
-        super().__init__(f"the new gains are unstable: spectral radius {spectral_radius:.6g} "
-                         f">= {delta:g} (send force: true to apply them anyway)")
+        self.configuration = configuration
+        where = f" with {configuration}" if configuration else ""
+        super().__init__(f"the new gains are unstable{where}: spectral radius "
+                         f"{spectral_radius:.6g} >= {delta if limit is None else limit:g} "
+                         "(send force: true to apply them anyway)")
 
 
 # ---------------------------------------------------------------- the analysis, in its worker
@@ -85,6 +100,65 @@ def stability(session: Session) -> tuple[bool | None, float | None]:
 def _delta() -> float:
     _worker.wait_ready()
     return _worker.delta
+
+
+PAST_ONE_SLACK = 1e-3     # a configuration already past 1 may not get this much worse
+_radii_cache: dict[str, dict[str, float] | None] = {}
+
+
+def _config_label(key: str) -> str:
+    env, _, config = key.partition(":")
+    who = (f"user {config[4:]} coupled alone" if config.startswith("user")
+           else "every user coupled" if config == "all_users" else "no user coupled")
+    return f"{who}, {'free motion' if env == 'free' else 'contact'}"
+
+
+def stability_problem(new: dict[str, float], old: Callable[[], dict[str, float] | None],
+                      delta: float, forcing_site: int) -> tuple[str, float, float] | None:
+    """(configuration, ρ, limit) of the first configuration ``new`` fails, or None.
+
+    The thesis's design check (Ch 6 B: the forcing user, the highest id, coupled alone,
+    and no user coupled) must stay under δ; its worst radius is reported first, as
+    ``cohaptic.analysis.is_stable`` gives it. Every other configuration (each other user
+    coupled alone, every user coupled) must not grow: ρ < 1, or no more than
+    :data:`PAST_ONE_SLACK` past the session in force where that already sits past 1
+    (two-user-no-prediction with every user coupled, ρ 1.0023 with pure-mass hands).
+    ``old`` gives the session in force's radii, asked for only when one is needed.
+    """
+    strict = [k for k in new if k.endswith((f":user{forcing_site}", ":no_user"))]
+    worst = max(strict, key=lambda k: new[k], default=None)
+    if worst is not None and new[worst] >= delta:
+        return _config_label(worst), new[worst], delta
+    for key in sorted(new, key=lambda k: -new[k]):
+        if key in strict:
+            continue
+        if new[key] < 1.0:
+            continue
+        limit = max(1.0, (old() or {}).get(key, 0.0) + PAST_ONE_SLACK)
+        if new[key] >= limit:
+            return _config_label(key), new[key], limit
+    return None
+
+
+def _radii(session: Session) -> dict[str, float] | None:
+    fp = session.fingerprint()
+    if fp not in _radii_cache:
+        if len(_radii_cache) > 64:
+            _radii_cache.clear()
+        _radii_cache[fp] = _worker.radii(session)
+    return _radii_cache[fp]
+
+
+def check_stability(old: Session, new: Session) -> None:
+    """Raise :class:`UnstableChange` if ``new`` fails :func:`stability_problem` against
+    the session in force ``old``. Blocks the calling thread (never the event loop)."""
+    radii = _radii(new)
+    if radii is None:
+        return
+    found = stability_problem(radii, lambda: _radii(old), _delta(), max(new.site_ids))
+    if found is not None:
+        config, radius, limit = found
+        raise UnstableChange(radius, _delta(), config, limit)
 
 
 def validate_scheme_change(session: Session, scheme: Any) -> Session:
@@ -216,17 +290,29 @@ def validate_gain_change(session: Session, changes: Mapping[str, Any], force: bo
         else:
             new = _with_pair_gains(new, i, j, values)
     if not force:
-        ok, radius = stability(new)
-        if ok is False:
-            raise UnstableChange(radius if radius is not None else math.inf, _delta())
+        check_stability(session, new)
+    return new
+
+
+def validate_remote_change(current: Session, proposed: Session) -> Session:
+    """A peer's proposed session, as this site would run it: only the scheme and gains
+    may differ from ``current`` (:func:`~cohaptic.bridge.agreement.live_change`), and it
+    must pass the same stability check as a local change; ``force`` does not cross the
+    mesh. Raises :class:`SessionError` or :class:`UnstableChange`."""
+    if proposed.scheme != current.scheme:
+        validate_scheme_change(current, proposed.scheme)
+    new = live_change(current, proposed)
+    if new.with_scheme(current.scheme).fingerprint() != current.fingerprint():
+        check_stability(current, new)      # gains changed (a scheme alone is reported, not refused)
     return new
 
 
 class SessionControl:
-    """Validate, apply here, broadcast to the peers; also applies peers' changes.
+    """Validate a change, agree it with every peer, apply it at one tick; vote on peers'.
 
-    Thread-safe entry points (the viewer calls from its own threads): the broadcast is
-    scheduled on the asyncio loop the site runs in.
+    ``change_scheme``/``change_gains`` are called from worker threads (the REST API's
+    thread pool, the viewer's); they validate there (the analysis blocks) and wait for the
+    agreement, which runs on the site's asyncio loop with every other agreement frame.
     """
 
     # the module's validators, for callers handed this object (the viewer)
@@ -234,61 +320,239 @@ class SessionControl:
     validate_gain_change = staticmethod(validate_gain_change)
 
     def __init__(self, runtime: "SiteRuntime",
-                 bridge_getter: Callable[[], SessionBroadcaster | None]) -> None:
+                 bridge_getter: Callable[[], SessionBroadcaster | None],
+                 vote_timeout_s: float = VOTE_TIMEOUT_S) -> None:
         self.runtime = runtime
         self._bridge = bridge_getter
         self._loop: asyncio.AbstractEventLoop | None = None
         self._lock = threading.Lock()
+        self.vote_timeout_s = vote_timeout_s
         self.changes = 0
+        self.agreement = ChangeAgreement(runtime.site_id, tuple(runtime.session.site_ids),
+                                         secrets.token_hex(4))
+        self._waiting: dict[str, asyncio.Future[None]] = {}
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self.last_applied: dict[str, Any] | None = None
         preload_analysis()            # before the first change, in its own process
 
     def bind_loop(self, loop: asyncio.AbstractEventLoop) -> None:
-        """The event loop that broadcasts changes (set at start-up)."""
+        """The event loop that runs the agreements (set at start-up); hooks the bridge."""
         self._loop = loop
+        bridge = self._bridge()
+        if bridge is not None:
+            bridge.on_agreement = self.on_agreement
+            bridge.on_link_down = self.on_link_down
 
+    # ---------------------------------------------------------------- proposing
     def change_scheme(self, scheme: Any) -> dict[str, Any]:
-        """Validate, apply here and broadcast a scheme change."""
+        """Validate, agree and apply a scheme change."""
         with self._lock:
-            new = validate_scheme_change(self.runtime.session, scheme)
-            return self._apply(new)
+            base = self.runtime.session
+            return self._apply(base, validate_scheme_change(base, scheme))
 
     def change_gains(self, changes: Mapping[str, Any], force: bool = False) -> dict[str, Any]:
-        """Validate, apply here and broadcast gain changes."""
+        """Validate, agree and apply gain changes."""
         with self._lock:
-            new = validate_gain_change(self.runtime.session, changes, bool(force))
-            return self._apply(new)
+            base = self.runtime.session
+            return self._apply(base, validate_gain_change(base, changes, bool(force)))
 
     def apply_remote(self, new: Session) -> None:
-        """A peer's validated change (the bridge's ``on_session_change``): apply here only."""
-        with self._lock:
-            self.runtime.apply_session_change(new)
-            self.changes += 1
-            log.info("site %d: applied a peer's session change (scheme %s, fingerprint %s)",
-                     self.runtime.site_id, new.scheme, new.fingerprint())
+        """A plain ``session`` announcement from a peer: refused, since every change must
+        be agreed (a ``propose`` frame) and pass this site's checks."""
+        raise ChangeRefused(409, f"site {self.runtime.site_id} takes session changes only as "
+                                 "agreed proposals, not as announcements")
 
-    def _apply(self, new: Session) -> dict[str, Any]:
-        self.runtime.apply_session_change(new)
-        self.changes += 1
-        broadcast = self._broadcast(new)
+    def _peers(self) -> tuple[int, ...]:
+        return tuple(self.runtime.session.peers(self.runtime.site_id))
+
+    def _apply(self, base: Session, new: Session) -> dict[str, Any]:
+        bridge = self._bridge()
+        agreed: dict[str, Any] = {"broadcast": False}
+        if bridge is None or not self._peers():
+            self._apply_here(new, None)
+        else:
+            down = bridge.links_down()
+            if down:
+                raise ChangeRefused(503, _link_down_reason(down))
+            loop = self._loop
+            if loop is None:
+                raise ChangeRefused(503, "the site is not serving yet; nothing was changed")
+            try:
+                if asyncio.get_running_loop() is loop:
+                    raise ChangeRefused(500, "a change cannot be agreed from the event loop")
+            except RuntimeError:
+                pass
+            fut = asyncio.run_coroutine_threadsafe(self._agree(base, new), loop)
+            p = fut.result(self.vote_timeout_s + APPLY_LEAD_S + 30.0)
+            agreed = {"broadcast": True, "agreed_by": sorted(p.votes), "apply_tick": p.tick}
         ok, radius = stability(new)
         return {"scheme": new.scheme, "fingerprint": new.fingerprint(), "stable": ok,
-                "spectral_radius": radius, "broadcast": broadcast}
+                "spectral_radius": radius, **agreed}
 
-    def _broadcast(self, new: Session) -> bool:
+    async def _agree(self, base: Session, new: Session) -> Proposal:
         bridge = self._bridge()
-        if bridge is None:
-            return False
-        coro = bridge.broadcast_session(new)
-        loop = self._loop
+        ag = self.agreement
+        assert bridge is not None
+        ag.expire(time.monotonic())
+        busy = ag.busy()
+        if busy is not None:
+            raise ChangeRefused(503, f"another change (from site {busy.origin}) is being agreed; "
+                                     "nothing was changed, try again")
+        down = bridge.links_down()
+        if down:
+            raise ChangeRefused(503, _link_down_reason(down))
+        if self.runtime.session.fingerprint() != base.fingerprint():
+            raise ChangeRefused(409, "the session changed while this change was checked; "
+                                     "nothing was changed, try again")
+        p, text = ag.propose(base, new, time.monotonic(), self.vote_timeout_s)
+        fut = asyncio.get_running_loop().create_future()
+        self._waiting[p.pid] = fut
+        bridge.send_control(text)
         try:
-            running = asyncio.get_running_loop()
-        except RuntimeError:
-            running = None
-        if running is not None:
-            running.create_task(coro)
-        elif loop is not None:
-            asyncio.run_coroutine_threadsafe(coro, loop)
+            await asyncio.wait_for(fut, self.vote_timeout_s)
+        except (asyncio.TimeoutError, TimeoutError):
+            missing = [s for s in ag.site_ids if s not in p.votes]
+            bridge.send_control(ag.abort(p, f"no vote from site(s) {_ids(missing)} within "
+                                            f"{self.vote_timeout_s:g} s"))
+            raise ChangeRefused(503, f"{p.outcome}; nothing was changed") from None
+        finally:
+            self._waiting.pop(p.pid, None)
+        if p.outcome is None and bridge.links_down():
+            ag.abort(p, _link_down_reason(bridge.links_down()))
+        if p.outcome is not None:
+            bridge.send_control(ag.abort(p, p.outcome))
+            status = 409 if "refused" in p.outcome and not p.unavailable else 503
+            raise ChangeRefused(status, f"{p.outcome}; nothing was changed at any site")
+        tick = apply_tick(time.time(), self.runtime.session.control_period_s)
+        bridge.send_control(ag.commit(p, tick))
+        await self._apply_at(p, new)
+        return p
+
+    # ---------------------------------------------------------------- voting (event loop)
+    def on_agreement(self, peer_id: int, msg: dict[str, Any]) -> None:
+        """One agreement frame from ``peer_id`` (the bridge's callback, on the loop)."""
+        ag, bridge = self.agreement, self._bridge()
+        got = ag.receive(msg, self.runtime.session, time.monotonic())
+        if got.reject is not None:
+            self.runtime.rejected[f"peer:{got.reject}"] += 1
+            return
+        if got.forward is not None and bridge is not None:
+            bridge.send_control(got.forward, exclude=peer_id)
+        if got.vote_on is not None:
+            self._spawn(self._vote(got.vote_on))
+        if got.commit is not None:
+            self._spawn(self._apply_at(got.commit, None))
+        if got.aborted is not None:
+            log.info("site %d: change %s aborted: %s", self.runtime.site_id, got.aborted.pid,
+                     got.aborted.outcome)
+        if got.decided is not None:
+            fut = self._waiting.get(got.decided.pid)
+            if fut is not None and not fut.done():
+                fut.set_result(None)
+        elif got.forward is not None and msg.get("type") == "vote":
+            p = ag.pending.get(str(msg.get("id")))
+            if p is not None and p.origin == self.runtime.site_id and ag.all_voted(p):
+                fut = self._waiting.get(p.pid)
+                if fut is not None and not fut.done():
+                    fut.set_result(None)
+
+    def on_link_down(self, peer_id: int) -> None:
+        """A link went down: every change not yet committed is aborted everywhere."""
+        bridge = self._bridge()
+        for p in self.agreement.link_lost(peer_id):
+            if bridge is not None:
+                bridge.send_control(self.agreement.abort(p, str(p.outcome)))
+            fut = self._waiting.get(p.pid)
+            if fut is not None and not fut.done():
+                fut.set_result(None)
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._done)
+
+    def _done(self, task: asyncio.Task[Any]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("site %d: an agreement step failed", self.runtime.site_id,
+                      exc_info=task.exception())
+
+    async def _vote(self, p: Proposal) -> None:
+        ag, bridge = self.agreement, self._bridge()
+        current = self.runtime.session
+        other = next((q for q in ag.pending.values() if q is not p and q.outcome is None), None)
+        down = bridge.links_down() if bridge is not None else []
+        problem: str | None = None
+        unavailable = other is not None or bool(down)
+        if other is not None:
+            problem = f"another change (from site {other.origin}) is being agreed"
+        elif down:
+            problem = _link_down_reason(down)
+        elif p.base != current.fingerprint():
+            problem = (f"it replaces session {p.base}, but site {self.runtime.site_id} runs "
+                       f"{current.fingerprint()}")
         else:
-            coro.close()
-            return False
-        return True
+            try:
+                await asyncio.to_thread(validate_remote_change, current, p.session)
+            except CohapticError as exc:
+                problem = str(exc).replace(" (send force: true to apply them anyway)", "")
+                self.runtime.rejected["peer:session_refused"] += 1
+        if problem is not None:
+            log.warning("site %d: refused site %d's change: %s", self.runtime.site_id,
+                        p.origin, problem)
+        if bridge is not None:
+            bridge.send_control(ag.vote(p, problem, unavailable))
+        if problem is None and p.outcome is None and self._loop is not None:
+            self._loop.call_later(max(0.0, p.deadline_s - time.monotonic()) + 0.1,
+                                  self._expire)
+
+    def _expire(self) -> None:
+        bridge = self._bridge()
+        for p in self.agreement.expire(time.monotonic()):
+            if bridge is not None:
+                bridge.send_control(self.agreement.abort(p, str(p.outcome)))
+
+    # ---------------------------------------------------------------- applying
+    async def _apply_at(self, p: Proposal, new: Session | None) -> None:
+        """Apply ``p`` when its tick starts on the shared clock (``new``: as validated
+        here; None for a peer's, rebuilt on this site's session)."""
+        assert p.tick is not None
+        period = self.runtime.session.control_period_s
+        at = tick_time_unix_s(p.tick, period)
+        delay = at - time.time()
+        if delay > 0.0:
+            await asyncio.sleep(delay)
+        try:
+            session = new if new is not None else live_change(self.runtime.session, p.session)
+        except SessionError as exc:           # cannot happen after a yes vote; counted
+            self.runtime.rejected["peer:session_refused"] += 1
+            log.error("site %d: committed change %s not applicable: %s", self.runtime.site_id,
+                      p.pid, exc)
+            return
+        self._apply_here(session, p)
+
+    def _apply_here(self, new: Session, p: Proposal | None) -> None:
+        self.runtime.apply_session_change(new)
+        self.changes += 1
+        if p is not None:
+            late_ms = (time.time() - tick_time_unix_s(p.tick or 0,
+                                                       new.control_period_s)) * 1e3
+            self.last_applied = {"id": p.pid, "origin": p.origin, "tick": p.tick,
+                                 "fingerprint": new.fingerprint(), "late_ms": round(late_ms, 3)}
+            log.info("site %d: applied change %s from site %d at tick %s (%.1f ms late; "
+                     "fingerprint %s)", self.runtime.site_id, p.pid, p.origin, p.tick,
+                     late_ms, new.fingerprint())
+
+    def status(self) -> dict[str, Any]:
+        """Agreement counters and the last change applied (for ``/api/metrics``)."""
+        return {**self.agreement.counts, "applied": self.changes,
+                "last_applied": self.last_applied}
+
+
+def _ids(ids: Any) -> str:
+    return ", ".join(str(i) for i in ids)
+
+
+def _link_down_reason(down: list[int]) -> str:
+    return (f"the link to site(s) {_ids(down)} is down: a change must reach every site "
+            "(nothing was changed)")

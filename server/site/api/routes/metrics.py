@@ -66,6 +66,8 @@ async def metrics_document(ctx: SiteContext) -> dict[str, Any]:
     }
     if ctx.lag_probe is not None:
         doc["event_loop"] = ctx.lag_probe.summary()
+    if ctx.session_control is not None:
+        doc["session_changes"] = ctx.session_control.status()
     if ctx.viewer is not None and hasattr(ctx.viewer, "stats"):
         try:
             doc["viewer"] = ctx.viewer.stats()

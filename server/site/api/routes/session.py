@@ -2,7 +2,9 @@
 
 Thin over :class:`cohaptic.site.session_control.SessionControl`: a bad field is a 422
 naming it, gains the analysis finds unstable a 409 with the spectral radius (unless
-``force``), and an accepted change is applied here and broadcast to every peer.
+``force``), a change some site refused a 409 and one that cannot reach every site (a link
+down, a vote missing) a 503 with the reason; an accepted change is applied at every site
+at one tick.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from fastapi import APIRouter, Body, Depends, HTTPException, Request, Response
 from ....engine.errors import SessionError
 from ..auth import require_token
 from ..json_out import json_response
-from ...session_control import UnstableChange
+from ...session_control import ChangeRefused, UnstableChange
 
 if TYPE_CHECKING:
     from ..context import SiteContext
@@ -45,7 +47,11 @@ def _run(fn: Any, *args: Any) -> dict:
         raise HTTPException(422, {"field": exc.field, "problem": exc.problem}) from None
     except UnstableChange as exc:
         raise HTTPException(409, {"error": "unstable", "spectral_radius": exc.spectral_radius,
-                                  "delta": exc.delta, "message": str(exc)}) from None
+                                  "delta": exc.delta, "configuration": exc.configuration,
+                                  "message": str(exc)}) from None
+    except ChangeRefused as exc:
+        raise HTTPException(exc.status, {"error": "not_agreed", "reason": exc.reason,
+                                         "message": str(exc)}) from None
 
 
 @router.put("/api/session/scheme", dependencies=[Depends(require_token)])
