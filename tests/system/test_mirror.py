@@ -16,10 +16,11 @@ import pytest
 
 from cohaptic.mirror.wire import KIND_SITE, Hello, encode_hello, wrap_data
 
-from mirror_helpers import MIRROR_TOKEN, Endpoint, MirrorProcess, random_link_id, raw_socket
-from site_helpers import REPO, wait_until
+from mirror_helpers import Endpoint, MirrorProcess, free_udp_port, random_link_id, raw_socket
+from site_helpers import REPO, free_port, loop_clock, start_site, wait_healthy, wait_until
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(240)
+SESSION = "two-user-no-prediction"      # stable to beyond 180 ms (docs/beyond.md)
 
 
 @pytest.fixture
@@ -146,3 +147,59 @@ def test_a_probe_measures_the_mirror_and_a_silent_host_is_one_line_and_exit_1(mi
                           "--token-file", str(mirror.token_file), "--seconds", "1"],
                          capture_output=True, text=True, timeout=60, cwd=REPO)
     assert run.returncode == 1 and run.stderr.count("\n") == 1 and "no answer" in run.stderr
+
+
+def _via_site(tmp_path, mirror: MirrorProcess, site: int, peer: int, api_port: int,
+              peer_port: int | None = None):
+    return start_site(tmp_path, session=SESSION, site=site, device="sim", api_port=api_port,
+                      peers={peer: f"ws://127.0.0.1:{peer_port}"} if peer_port else None,
+                      extra_args=["--transport", "udp", "--udp-port", str(free_udp_port()),
+                                  "--via", f"{peer}={mirror.url}",
+                                  "--mirror-token-file", str(mirror.token_file)], wait=False)
+
+
+def test_two_sites_through_a_45_ms_mirror_feel_180_ms_survive_its_restart_and_run_alone_without_it(
+        start_mirror, tmp_path):
+    mirror = start_mirror("--delay-ms", "45")
+    p1, p2 = free_port(), free_port()
+    sites = [_via_site(tmp_path, mirror, 2, 1, p2), _via_site(tmp_path, mirror, 1, 2, p1, p2)]
+    try:
+        for s in sites:
+            wait_healthy(s)
+
+        def rows():
+            return [s.get("/api/peers")[0] for s in sites]
+
+        def at_180_ms() -> bool:
+            rs = rows()
+            return all(r["transport"] == "udp" and r["udp"] and r["udp"]["mirror"] == "registered"
+                       and r["rtt_median_ms"] is not None and 162.0 <= r["rtt_median_ms"] <= 198.0
+                       for r in rs)
+        wait_until(at_180_ms, 90.0, f"not 180 ms +- 10 % through the mirror: {rows()}", poll_s=0.5)
+        for s in sites:
+            sync = s.get("/api/metrics")["sync"]
+            assert sync["peer_range"] == 0 and max(sync["copy_discrepancy_m"].values()) < 0.02, sync
+        assert [r["sites"] for r in mirror.status()["links"]] == [[1, 2]]
+
+        mirror.stop()                                  # the same mirror comes back
+        mirror.start()
+
+        def flowing_again() -> bool:        # the link may have been redialed meanwhile
+            links = mirror.status()["links"]
+            return (len(links) == 1 and links[0]["forwarded"] > 500
+                    and all(r["udp"] and r["udp"]["mirror"] == "registered" and r["rx_hz"] > 50
+                            for r in rows()))
+        wait_until(flowing_again, 60.0, "the sites did not flow again through the restarted "
+                   f"mirror: {rows()} {mirror.status()}", poll_s=0.5)
+
+        mirror.stop()                                  # and now it is gone
+        wait_until(lambda: all(r["udp"] and r["udp"]["mirror"] == "mirror unreachable"
+                               for r in rows()), 30.0,
+                   f"a silent mirror was not reported: {rows()}", poll_s=0.5)
+        ticks = [loop_clock(s)[0] for s in sites]
+        wait_until(lambda: all(loop_clock(s)[0] > t + 500 for s, t in zip(sites, ticks)), 30.0,
+                   "a site stopped running without its mirror")
+        assert all(s.get("/api/health")["status"] == "ok" for s in sites)
+    finally:
+        for s in sites:
+            s.stop()
