@@ -106,6 +106,7 @@ class Delayer:
         self._state = {s.queue: _QueueState(s) for s in self.specs}
         self._heap: list[tuple[float, int, Any]] = []
         self._seq = 0
+        self._cpu_at_ready_s = 0.0
         self._wake_r, self._wake_w = os.pipe()     # stop() wakes the select at once
         os.set_blocking(self._wake_w, False)
 
@@ -162,6 +163,7 @@ class Delayer:
                         f"kernel's nfnetlink_queue, and no other program on that queue") from None
                 bound.append(handle)
             fds = {h.get_fd(): h for h in bound}
+            self._cpu_at_ready_s = time.process_time()
             if on_ready is not None:
                 on_ready()
             while not self._stop:
@@ -201,6 +203,7 @@ class Delayer:
                        for q, st in self._state.items()},
             "lateness_ms": {"p50": pct(0.5), "p99": pct(0.99), "max": late[-1] * 1e3 if late else None,
                             "n": len(late)},
+            "cpu_s": time.process_time() - self._cpu_at_ready_s,   # since bound: per packet
         }
 
 

@@ -77,7 +77,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     s.add_argument("--count", type=int, default=500)
     s.add_argument("--rate-hz", type=float, default=125.0)
     s.add_argument("--size", type=int, default=64)
+    for q in (r, s):
+        q.add_argument("--realtime", action="store_true",
+                       help="SCHED_FIFO where permitted: measure the path, not the scheduler")
     a = p.parse_args(argv)
+    if a.realtime:
+        from .delayer import realtime
+
+        realtime(50)
     if a.role == "recv":
         rec = receive(a.host, a.port, idle_s=a.idle_s, first_timeout_s=a.first_timeout_s)
         with open(a.out, "w") as fh:
