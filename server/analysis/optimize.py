@@ -222,6 +222,8 @@ class _Problem:
         self.span = np.where(self.hi > self.lo, self.hi - self.lo, 1.0)
         self._cache: dict[bytes, dict[str, Any]] = {}
         self.evaluations = 0
+        # the best feasible point evaluated so far: SLSQP's last iterate need not be it
+        self.best_feasible: tuple[float, np.ndarray] | None = None
 
     def gains(self, x: np.ndarray) -> np.ndarray:
         return np.clip(self.lo + np.asarray(x, float) * self.span, self.lo, self.hi)
@@ -242,6 +244,10 @@ class _Problem:
             if len(self._cache) > 4096:
                 self._cache.clear()
             self._cache[key] = ev
+            if np.all(_constraint_values(ev, self.goals) >= -_FEASIBILITY_TOL):
+                f = objective_of(ev)
+                if self.best_feasible is None or f < self.best_feasible[0]:
+                    self.best_feasible = (f, np.array(x, float))
         return ev
 
     def objective(self, x: np.ndarray) -> float:
@@ -357,6 +363,8 @@ def optimize_gains(session: Session, *, design: Design | None = None,
         candidates.append(_differential_evolution(problem, x_start, t0, time_budget_s, seed,
                                                   popsize, maxiter, progress))
         message = "differential evolution polished by SLSQP, and SLSQP from the session's gains"
+    if problem.best_feasible is not None:
+        candidates.append(problem.best_feasible[1])
     best = min(candidates, key=lambda x: (not problem.feasible(x), problem.merit(x)))
     y = problem.gains(best)
     ev = problem.evaluation(best)
