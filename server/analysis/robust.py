@@ -12,6 +12,8 @@ programming; kff and kfb can be free too. ``docs/analysis.md`` (robust designs).
 
 from __future__ import annotations
 
+from ..engine import defaults
+
 import dataclasses
 import math
 import time
@@ -38,7 +40,7 @@ __all__ = ["DEFAULT_MARGIN_MS", "Hand", "HandSet", "ARM_RANGE", "hand_set", "par
 # The default delay margin: at least the 35 ms a websocket added to a 176 ms path (issue
 # "The thesis's transport") and two standard deviations of the round trip under 15 ms of
 # jitter each way (2·√2·15 = 42 ms), rounded up to the 16 ms grid.
-DEFAULT_MARGIN_MS = 48.0
+DEFAULT_MARGIN_MS = defaults.DELAY_MARGIN_MS
 
 
 @dataclass(frozen=True)

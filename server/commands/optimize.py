@@ -60,7 +60,7 @@ def register(subparsers: Any) -> None:
 
 def add_robust_arguments(p: argparse.ArgumentParser) -> None:
     """The robust design's options (docs/analysis.md, robust designs)."""
-    from ..analysis.robust import DEFAULT_MARGIN_MS
+    from ..engine.defaults import DELAY_MARGIN_MS as DEFAULT_MARGIN_MS   # no scipy at start-up
 
     p.add_argument("--delay-margin-ms", type=float, nargs="?", const=DEFAULT_MARGIN_MS,
                    default=None, metavar="M",

@@ -46,3 +46,7 @@ SPLIT_AFTER_S = 1.0              # every live peer beyond the engage limit this 
 # (e.g. Hogan 1989; Kuchenbecker et al. 2003: damping a few N*s/m, stiffness 1e2 N/m).
 ARM_STIFFNESS_N_PER_M = 100.0
 ARM_DAMPING_N_S_PER_M = 4.0
+
+# A robust design's default delay margin: stable over [RTT − M, RTT + M] (docs/analysis.md).
+# Here, not in the analysis, so the CLI can show it without importing scipy.
+DELAY_MARGIN_MS = 48.0

@@ -6,8 +6,10 @@ from __future__ import annotations
 import json
 import math
 import time
+from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
@@ -52,9 +54,24 @@ def test_health_names_the_site(site):
     assert site.get("/api/health") == {"status": "ok", "site": 1}
 
 
-def test_the_analysis_is_imported_at_start_up(site):
-    # before any live change: the first one must not stall the event loop importing it
-    wait_until(lambda: "analysis ready" in site.log(), 60, f"no 'analysis ready' in the log:\n{site.log()}")
+def _maps_scipy_linalg(pid: int) -> bool:
+    """Whether process ``pid`` has scipy's LAPACK wrapper mapped (scipy.linalg imported)."""
+    try:
+        return "_flapack" in Path(f"/proc/{pid}/maps").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc")
+def test_the_analysis_is_loaded_at_start_up_in_its_worker_and_never_in_the_main_process(site):
+    """Before any live change, a child of the site has scipy's linear algebra mapped, so
+    the first change waits for no import; the main process (bridge and API) never maps
+    it, so no import of it holds the event loop's GIL."""
+    def worker_loaded() -> bool:
+        children = psutil.Process(site.proc.pid).children(recursive=True)
+        return any(_maps_scipy_linalg(c.pid) for c in children)
+    wait_until(worker_loaded, 120, f"no child process of the site loaded the analysis:\n{site.log()}", 0.5)
+    assert not _maps_scipy_linalg(site.proc.pid)
 
 
 def test_state_has_box_avatars_forces_and_every_peer(site):
