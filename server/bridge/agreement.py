@@ -68,7 +68,16 @@ def live_change_problem(old: Session, new: Session) -> str | None:
         return "the links differ from the running session's"
     if (new.scheme == "centralized") != (old.scheme == "centralized"):
         return "a running session cannot switch to or from centralized"
-    if _gains_only(old, new).fingerprint() != new.fingerprint():
+    ends = {frozenset((ln.a, ln.b)): ln for ln in old.links}
+    if any((ends[frozenset((ln.a, ln.b))].a, ends[frozenset((ln.a, ln.b))].b) != (ln.a, ln.b)
+           for ln in new.links):
+        return "the links differ from the running session's"
+    # the channels (delays, loss) are each site's own, measured, not agreed
+    same_channels = dataclasses.replace(new, name=old.name, description=old.description, links=tuple(
+        dataclasses.replace(ln, forward=ends[frozenset((ln.a, ln.b))].forward,
+                            reverse=ends[frozenset((ln.a, ln.b))].reverse) for ln in new.links))
+    if (_gains_only(old, new).to_dict() != same_channels.to_dict()
+            or _gains_only(old, new).fingerprint() != new.fingerprint()):
         return "only the scheme and gains may change live (masses, limits, periods and the box are fixed)"
     return None
 

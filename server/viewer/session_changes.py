@@ -3,7 +3,8 @@
 The REST API and the viewer must refuse the same things, so the viewer calls the site's
 :class:`~cohaptic.site.session_control.SessionControl` (a bad value is refused naming its
 field, unstable gains with their spectral radius unless forced, Ch 6 B; an accepted
-session is applied here and broadcast to every peer). Without one (the offline
+change is agreed by every site and applied at one tick). The sliders moved at once go as
+one grouped change: all of them, or none. Without one (the offline
 :class:`~cohaptic.viewer.sim_runtime.SimulatedRuntime`) the same validators check the
 change and ``runtime.apply_session_change`` applies it. The viewer only translates slider
 values into change requests and the outcome into a one-line message.
@@ -102,19 +103,32 @@ class SessionChanges:
         requests = self.gain_changes(self.runtime.session, values)
         if not requests:
             return True, "no gain changed"
-        applied = 0
-        for req in requests:
-            try:
-                if hasattr(self.control, "change_gains"):
-                    self.control.change_gains(req, force)
-                else:
-                    self._commit(self.control.validate_gain_change(self.runtime.session, req,
-                                                                   force))
-            except CohapticError as exc:
-                done = f" ({applied} change(s) before it were applied)" if applied else ""
-                return False, f"{exc}{done}"
-            applied += len(req) - (2 if "peer" in req else 1)
+        grouped = self.grouped(requests)
+        try:
+            if hasattr(self.control, "change_gains"):
+                self.control.change_gains(grouped, force)
+            else:
+                self._commit(self.control.validate_gain_change(self.runtime.session, grouped,
+                                                               force))
+        except CohapticError as exc:
+            return False, f"{exc} (no gain was changed)"
+        applied = sum(len(req) - (2 if "peer" in req else 1) for req in requests)
         return True, f"{applied} gain(s) applied" + (" (forced)" if force else "")
+
+    def grouped(self, requests: list[dict[str, Any]]) -> dict[str, Any]:
+        """Several change requests as one grouped change (the REST API's grouped form),
+        so that they are checked, agreed and applied together, or not at all."""
+        sites: dict[str, dict[str, float]] = {}
+        pairs: dict[str, dict[str, float]] = {}
+        for req in requests:
+            i = req["site"]
+            local = {k: v for k, v in req.items() if k in LOCAL_FIELDS}
+            pair = {k: v for k, v in req.items() if k in GAIN_FIELDS}
+            if local:
+                sites.setdefault(str(i), {}).update(local)
+            if pair:
+                pairs.setdefault(f"{i}-{req['peer']}", {}).update(pair)
+        return {"sites": sites, "pairs": pairs}
 
     def _commit(self, new: Session) -> None:
         self.runtime.apply_session_change(new)
