@@ -131,6 +131,9 @@ def compose_text(session: Any, session_ref: str) -> str:
         "    # Who delays the links: auto (netem, else the kernel-path delayer, else the site",
         "    # itself), netem, kernel, app or off; /api/peers shows it as each link's emulation.",
         "    COHAPTIC_NETEM: ${COHAPTIC_NETEM:-auto}",
+        "    # How peer packets travel: auto (datagrams while they flow both ways, else the",
+        "    # websocket), udp or ws (docs/bridge.md); /api/peers shows each link's transport.",
+        "    COHAPTIC_TRANSPORT: ${COHAPTIC_TRANSPORT:-auto}",
         "  healthcheck:",
         "    test: [\"CMD\", \"python\", \"-c\", \"import json, sys, urllib.request as u; "
         f"r = json.load(u.urlopen('http://127.0.0.1:{API_PORT}/api/health', timeout=3)); "
