@@ -365,10 +365,13 @@ def robust_optimize(session: Session, *, design: Design | None = None,
         history.append(float(excess.max()) if len(excess) else 0.0)
         bad = [others[i] for i in np.argsort(-excess) if excess[i] > _FEASIBILITY_TOL
                and others[i] not in problem.active][:add_per_round]
-        if not bad:     # every condition met, or the violated ones already active
+        if not bad and history[-1] <= _FEASIBILITY_TOL:     # every condition met
             msg = f"{rnd + 1} round(s), {len(problem.active)} of {len(others)} conditions active"
             break
-        problem.active += bad
+        if len(history) > 1 and not bad and history[-1] >= history[-2] - 1e-6:
+            msg = f"no progress after {rnd + 1} round(s)"
+            break
+        problem.active += bad        # (none new: SLSQP runs again from where it stopped)
         problem.best = None          # feasible for the old set only
         if time.perf_counter() - t0 > time_budget_s:
             msg = f"stopped by the time budget after {rnd + 1} round(s)"

@@ -1,0 +1,125 @@
+"""The tables of docs/analysis.md (margins, robust designs), re-run from their commands.
+
+``--designs``: per design, eq 6.1 and f1, the stable round trips (linear model), the worst
+radius over the arm-range hands, and the simulator (fast engine) at 176 ms with 15 ms
+jitter each way and 5 % loss. ``--ends``: the robust presets in the simulator at both ends
+of their stated range, with every hand of the set. ``--squeeze``: docs/beyond.md's
+squeeze-aware FF + prediction row from its documented command.
+
+    .venv/bin/python -m bench.bench_margins --designs --ends
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+DESIGNS = ("two-user-no-prediction", "two-user-prediction", "two-user-ff-prediction",
+           "two-user-robust", "three-user", "three-user-robust")
+# Each robust preset's stated range (ms, the longest link's round trip) and hand set.
+ROBUST_RANGES = {"two-user-robust": (128.0, 224.0, "arm-range"),
+                 "three-user-robust": (128.0, 224.0, None)}
+
+
+def _sim(session: Any, scenario: str, seed: int = 0) -> Any:
+    from cohaptic.engine.fast import run_batch
+
+    return run_batch(session, scenario, seeds=[seed], engine="fast")[0][0].metrics
+
+
+def design_row(name: str) -> str:
+    """One markdown row of the --designs table."""
+    from cohaptic.analysis import evaluate
+    from cohaptic.analysis.margins import delay_margins
+    from cohaptic.analysis.optimize import objective_of
+    from cohaptic.analysis.robust import ARM_RANGE, worst_over_hands
+    from cohaptic.engine import load_session
+    from cohaptic.engine.errors import CohapticError
+
+    try:
+        s = load_session(name)
+    except CohapticError:
+        return f"| {name} | (no such preset) | | | | | | |"
+    ev = evaluate(s)
+    m = delay_margins(s)
+    h = worst_over_hands(s, ARM_RANGE)
+    jittery = s.with_channel(jitter_s=0.015, loss=0.05)
+    cells = [name, f"{objective_of(ev):.3f}", f"{ev['free']['f1']:.2f} / {ev['contact']['f1']:.2f}",
+             m["thesis"].text(), m["all_users"].text(),
+             f"{h['forcing_user']['radius']:.4f} / {h['all_users']['radius']:.4f}"]
+    for scenario in ("push-together", "push-to-wall"):
+        r = _sim(jittery, scenario)
+        cells.append(f"{r.rms_discrepancy_m * 1e3:.2f} mm{'' if r.stable else ' UNSTABLE'}")
+    return "| " + " | ".join(cells) + " |"
+
+
+def end_rows(name: str) -> list[str]:
+    """The robust preset in the simulator at both ends of its range, every hand of its set."""
+    from cohaptic.analysis.robust import parse_hand_set, with_hand
+    from cohaptic.engine import load_session
+
+    lo, hi, hands = ROBUST_RANGES[name]
+    s = load_session(name)
+    hs = parse_hand_set(hands).hands() if hands else [None]
+    rows = []
+    for rtt in (lo, hi):
+        worst: dict[str, float] = {}
+        stable = True
+        for hand in hs:
+            t = with_hand(s, hand).with_rtt(rtt / 1e3) if len(s.sites) == 2 else with_hand(s, hand)
+            if len(s.sites) != 2:
+                from cohaptic.analysis.margins import design_packets, with_packet_delays
+
+                n = design_packets(s)
+                longest = max(n[(ln.a, ln.b)] + n[(ln.b, ln.a)] for ln in s.links)
+                total = round(rtt / 8.0) - longest
+                t = with_packet_delays(t, total // 2, total - total // 2)
+            for scenario in ("push-together", "push-to-wall"):
+                r = _sim(t, scenario)
+                stable = stable and r.stable
+                worst[scenario] = max(worst.get(scenario, 0.0), r.rms_discrepancy_m * 1e3)
+        rows.append(f"| {name} | {rtt:g} ms | {len(hs)} | {worst['push-together']:.2f} mm | "
+                    f"{worst['push-to-wall']:.2f} mm | {'yes' if stable else 'NO'} |")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="bench_margins")
+    p.add_argument("--designs", action="store_true")
+    p.add_argument("--ends", action="store_true")
+    p.add_argument("--squeeze", action="store_true")
+    args = p.parse_args(argv or [])
+    if not (args.designs or args.ends or args.squeeze):
+        args.designs = args.ends = True
+    t0 = time.perf_counter()
+    if args.designs:
+        print("| design | eq 6.1 | f1 free / contact | stable RTT (forcing / no user) | "
+              "stable RTT (every user too) | worst ρ, arm-range hands (forcing / every user) | "
+              "push-together, 176 ms ±15 ms, 5 % loss | push-to-wall, same |")
+        print("|---|---|---|---|---|---|---|---|")
+        for name in DESIGNS:
+            print(design_row(name), flush=True)
+    if args.ends:
+        print("\n| preset | RTT | hands | push-together, worst RMS | push-to-wall, worst RMS | "
+              "all stable |")
+        print("|---|---|---|---|---|---|")
+        for name in ROBUST_RANGES:
+            for row in end_rows(name):
+                print(row, flush=True)
+    if args.squeeze:
+        import tempfile
+        from pathlib import Path
+
+        from cohaptic.cli import main as cli
+
+        with tempfile.TemporaryDirectory() as d:
+            out = Path(d) / "ff-sq.toml"
+            cli(["optimize", "--session", "two-user-ff-prediction", "--objective", "squeeze-aware",
+                 "--no-progress", "--out", str(out)])
+    print(f"({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
