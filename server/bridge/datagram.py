@@ -297,7 +297,8 @@ class DatagramEndpoint:
         assert self._loop is not None and self.sock is not None
         self._paused = True
         self._loop.remove_reader(self.sock.fileno())
-        self._loop.call_at(self._window_start + STRANGER_WINDOW_S, self._resume)
+        rest = self._window_start + STRANGER_WINDOW_S - time.monotonic()
+        self._loop.call_later(max(0.0, rest), self._resume)
 
     def _resume(self) -> None:
         self._paused = False

@@ -178,6 +178,54 @@ def test_forged_garbage_and_replayed_datagrams_are_counted_and_the_peer_keeps_fl
                     "(the other drops were checked)")
 
 
+FLOOD_S = 2.0
+
+
+def test_a_strangers_flood_fills_the_strangers_socket_not_the_peers(udp_pair):
+    """A stranger floods site 1's port as fast as one process can: the strangers' socket
+    is read within its budget (200 per 0.1 s) and the kernel drops the rest there, while
+    the peer's own socket loses nothing."""
+    from cohaptic.bridge.datagram import STRANGER_READS_PER_WINDOW, STRANGER_WINDOW_S
+
+    s1, _ = udp_pair
+    port1 = s1.get("/api/metrics")["bridge"]["udp"]["port"]
+    m0, p0 = s1.get("/api/metrics"), _peer(s1)
+    code = ("import socket, time\n"
+            "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+            f"a, d, end, n = ('127.0.0.1', {port1}), b'x' * {FRAME_DATAGRAM_SIZE}, "
+            f"time.monotonic() + {FLOOD_S}, 0\n"
+            "while time.monotonic() < end and n < 2_000_000:\n"
+            "    for _ in range(500):\n"
+            "        s.sendto(d, a)\n"
+            "    n += 500\n"
+            "print(n)\n")
+    t0 = time.monotonic()
+    sent = int(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              timeout=60).stdout)
+    elapsed = time.monotonic() - t0
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as late:   # reports the last drops
+        time.sleep(0.3)
+        late.sendto(b"!", ("127.0.0.1", port1))
+    rej0 = m0["rejected"]
+
+    def dropped() -> int:
+        rej = _rejected(s1)
+        return sum(rej.get(k, 0) - rej0.get(k, 0)
+                   for k in ("peer:udp_source", "peer:udp_rate", "peer:udp_unread"))
+
+    # (loopback may also drop some in its backlog queue, which no socket counts)
+    wait_until(lambda: dropped() >= min(sent, 1000) // 2, 15,
+               f"the flood was not counted: sent {sent}, counted {dropped()}")
+    reads = s1.get("/api/metrics")["bridge"]["udp"]["stranger_reads"] - m0["bridge"]["udp"]["stranger_reads"]
+    windows = (time.monotonic() - t0) / STRANGER_WINDOW_S + 2
+    assert reads <= STRANGER_READS_PER_WINDOW * windows, (reads, elapsed)
+    p = _peer(s1)
+    assert p["udp"]["kernel_drops"] == p0["udp"]["kernel_drops"], p["udp"]
+    assert p["loss"] == 0.0 and p["connects"] == p0["connects"] and p["transport"] == "udp", p
+    wait_until(lambda: _peer(s1)["udp"]["frames_rx"] > p0["udp"]["frames_rx"] + 125, 20,
+               "the peer stopped flowing")
+
+
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
