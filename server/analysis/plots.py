@@ -16,7 +16,7 @@ from ..engine.session import Session
 from .measures import DEFAULT_BAND, Band, Responses, responses
 from .model import ENVIRONMENTS
 
-__all__ = ["plot_responses"]
+__all__ = ["plot_responses", "plot_comparison"]
 
 
 def _bode(ax_mag, ax_ph, om: np.ndarray, curves: list[tuple[str, np.ndarray, str]]) -> None:
@@ -67,6 +67,64 @@ def plot_responses(session: Session, out_dir: str | Path, *, forcing_site: int |
         fig.suptitle(f"{session.name}: {title}; shaded: band of the measures")
         fig.tight_layout()
         path = out / f"{key}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def plot_comparison(sessions: list[Session], out_dir: str | Path, *,
+                    forcing_site: int | None = None, band: Band = DEFAULT_BAND,
+                    points: int = 300) -> list[Path]:
+    """``compare_h.png``, ``compare_g.png``, ``compare_d.png``: several sessions' (or
+    schemes') responses overlaid, as Figs 6.1–6.3 and 8.2–8.4 overlay the three schemes.
+    h: the forcing user's admittance; g and d: the forcing side's copy (solid) and the
+    mean of the other copies (dashed), one colour per session."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    from .model import build_model
+
+    nyquist = min(np.pi / build_model(s, coupled=[]).period_s for s in sessions)
+    log_om = np.logspace(-1, np.log10(nyquist * 0.999), points)
+    resp = [{env: responses(s, env, forcing_site=forcing_site, omegas=log_om) for env in ENVIRONMENTS}
+            for s in sessions]
+    colours = [f"C{k}" for k in range(len(sessions))]
+
+    def others(d: dict[int, np.ndarray], u: int) -> np.ndarray:
+        return np.mean([v for i, v in d.items() if i != u], axis=0)
+
+    def curves(key: str, r: Responses, name: str, c: str) -> list[tuple[str, np.ndarray, str]]:
+        u = r.forcing_site
+        if key == "h":
+            return [(name, r.h, "-" + c)]
+        d = r.g if key == "g" else r.d
+        return [(f"{name}: {key}{u}", d[u], "-" + c), (f"{name}: others", others(d, u), "--" + c)]
+
+    titles = {"h": "perceived admittance h = v_h/f_h of the forcing user",
+              "g": "copy positions g = x_o/f_h (only the forcing user coupled)",
+              "d": "disturbance on the forcing side's copy: d = x_o/f_d (no user coupled)"}
+    paths = []
+    for key, title in titles.items():
+        fig, axes = plt.subplots(2, 2, figsize=(11, 6.5), sharex=True)
+        for col, env in enumerate(ENVIRONMENTS):
+            cs = [cv for s, r, c in zip(sessions, resp, colours)
+                  for cv in curves(key, r[env], f"{s.name} ({s.scheme})", c)]
+            if key in ("h", "g"):
+                ideal = resp[0][env].h_ideal if key == "h" else resp[0][env].g_ideal
+                cs.append(("ideal", ideal, "k:"))
+            _bode(axes[0, col], axes[1, col], log_om, cs)
+            for ax in axes[:, col]:
+                ax.axvspan(max(band.lo_rad_s, log_om[0]), band.hi_rad_s, color="0.9", zorder=0)
+            axes[0, col].set_title("free motion" if env == "free" else "contact")
+        axes[0, 0].legend(loc="best", fontsize="x-small")
+        fig.suptitle(f"{title}; shaded: band of the measures")
+        fig.tight_layout()
+        path = out / f"compare_{key}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)
         paths.append(path)

@@ -43,6 +43,10 @@ def register(subparsers: Any) -> None:
                         "0.1-1 kg, damping 0-10 N*s/m, stiffness 0-300 N/m; docs/analysis.md)")
     p.add_argument("--plots", metavar="DIR", default=None,
                    help="write Bode-style PNGs of h, g_i, d_i (Figs 6.1-6.3) into DIR")
+    p.add_argument("--compare", metavar="S1,S2,...", default=None,
+                   help="several schemes (applied to --session, else each scheme's preset) "
+                        "or sessions side by side; with --plots their responses overlaid in "
+                        "one figure each (Figs 6.1-6.3, 8.2-8.4)")
     p.set_defaults(func=run)
 
 
@@ -118,6 +122,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not (args.band_rad_s > 0 and math.isfinite(args.band_rad_s)):
         raise CohapticError(f"--band-rad-s must be > 0, got {args.band_rad_s}")
+    if args.compare is not None:
+        return run_compare(args, Band(hi_rad_s=args.band_rad_s))
     session = build_session(args)
     if args.forcing_site is not None and args.forcing_site not in session.site_ids:
         raise CohapticError(f"--forcing-site: site {args.forcing_site} does not exist")
@@ -128,7 +134,10 @@ def run(args: argparse.Namespace) -> int:
 
         hands = parse_hand_set(args.users)
     result = evaluate(session, forcing_site=args.forcing_site, band=band)
-    result.update(margin_result(session, args.forcing_site, hands))
+    from ..analysis.model import mixed_periods
+
+    if not mixed_periods(session):   # the margins scan one packet grid (analysis/margins.py)
+        result.update(margin_result(session, args.forcing_site, hands))
     if args.plots:
         from ..analysis.plots import plot_responses
 
@@ -138,7 +147,50 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(result, indent=2))
     else:
         print(format_result(session.name, result))
-        print(format_margins(result))
+        if "delay_margin" in result:
+            print(format_margins(result))
+    return 0
+
+
+def compare_sessions(args: argparse.Namespace) -> list[Any]:
+    """The sessions ``--compare`` names: a scheme (on ``--session``, else on that scheme's
+    preset; ``centralized`` on the no-prediction one) or a preset name or file each."""
+    from ..analysis.model import MODELLED_SCHEMES
+    from ..engine.session import load_session
+
+    items = [x.strip() for x in args.compare.split(",")]
+    if len(items) < 2 or not all(items):
+        raise CohapticError(f"--compare needs two or more comma-separated schemes or sessions, "
+                            f"got {args.compare!r}")
+    out = []
+    for item in items:
+        if item in MODELLED_SCHEMES:
+            base = load_session(args.session or _SCHEME_PRESETS.get(item, "two-user-no-prediction"))
+            out.append(base.with_scheme(item))
+        else:
+            out.append(load_session(item))
+    return out
+
+
+def run_compare(args: argparse.Namespace, band: Any) -> int:
+    """``analyze --compare``: each session's table, and the overlaid figures."""
+    from ..analysis.evaluate import evaluate
+
+    sessions = compare_sessions(args)
+    results = {}
+    for s in sessions:
+        if args.forcing_site is not None and args.forcing_site not in s.site_ids:
+            raise CohapticError(f"--forcing-site: site {args.forcing_site} is not in {s.name}")
+        results[f"{s.name} ({s.scheme})"] = evaluate(s, forcing_site=args.forcing_site, band=band)
+    if args.plots:
+        from ..analysis.plots import plot_comparison
+
+        for path in plot_comparison(sessions, args.plots, forcing_site=args.forcing_site, band=band):
+            print(f"wrote {path}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(results, indent=2))
+    else:
+        print("\n".join(format_result(name, r) for name, r in results.items()))
     return 0
 
 

@@ -53,7 +53,8 @@ INTERACTIONS = ("push", "grasp")
 LOSS_MODELS = ("bernoulli", "gilbert")
 FORCE_PREDICTORS = ("constant", "linear", "coupled")
 HAND_PREDICTORS = ("none", "velocity", "coupled")
-PRESETS = ("two-user-no-prediction", "two-user-prediction", "two-user-ff-prediction", "three-user")
+PRESETS = ("two-user-no-prediction", "two-user-prediction", "two-user-ff-prediction", "three-user",
+           "four-user", "four-user-star")
 MIN_SITES, MAX_SITES = 2, 8
 
 
