@@ -2,11 +2,12 @@
 
 A site's recording is its trace CSV (``cohaptic.engine.trace``: its own box copy, hand
 and user force per control period) and a JSON sidecar beside it (``NAME.json``: site,
-session fingerprint, trial id, and a clock anchor: one loop tick with the host's
-monotonic and wall clocks at that tick, and the measured offsets of the peers' clocks).
-:func:`align` puts every site's rows on the first site's clock (the monotonic clock when
-all were recorded on one host, else the wall clock corrected by the measured offsets)
-and resamples them on one grid over the time all were recording. A trace holding several
+session fingerprint, trial id, clock anchors at start and stop: a loop tick with the
+host's monotonic and wall clocks then, and the measured offsets of the peers' monotonic
+clocks). :func:`align` puts every site's rows on the first site's clock (the monotonic
+clock when all were recorded on one host; across hosts each one's monotonic clock plus
+its measured offset to the first site's, else the wall clocks, trusted to NTP) and
+resamples them on one grid over the time all were recording. A trace holding several
 sites' columns (``cohaptic simulate --out``, the demo) is aligned already.
 
 :func:`summary` gives what Figs 7.4/7.5 and 8.6/8.7 show in numbers: the copy
@@ -123,16 +124,23 @@ def _check_one_trial(recs: Sequence[Recording]) -> None:
 
 
 def _row_times(rec: Recording, clock: str, reference: int) -> np.ndarray:
-    """Each row's time on the common clock (see the module docstring)."""
+    """Each row's time on the common clock: the loop time mapped through the anchors
+    (linearly between the start and the stop anchor, if both), plus, across hosts, the
+    measured offset of the reference site's monotonic clock (see the module docstring)."""
     t = rec.column("t_s")
-    anchor = rec.meta.get("anchor")
-    if clock == "trace" or not anchor:
+    anchors = [a for a in (rec.meta.get("anchor"), rec.meta.get("anchor_stop")) if a]
+    if clock == "trace" or not anchors:
         return t
-    base = anchor["monotonic_s"] if clock == "monotonic" else anchor["wall_s"]
+    key = "wall_s" if clock == "wall" else "monotonic_s"
+    if len(anchors) == 2 and anchors[1]["t_s"] > anchors[0]["t_s"]:
+        a, b = anchors
+        rate = (b[key] - a[key]) / (b["t_s"] - a["t_s"])
+    else:
+        a, rate = anchors[0], 1.0
     offset = 0.0
-    if clock == "wall" and rec.site_ids[0] != reference:
-        offset = float(rec.meta.get("clock_offsets_s", {}).get(str(reference), 0.0))
-    return base + (t - anchor["t_s"]) + offset
+    if clock == "offsets" and rec.site_ids[0] != reference:
+        offset = float(rec.meta["clock_offsets_s"][str(reference)])
+    return a[key] + (t - a["t_s"]) * rate + offset
 
 
 def align(recs: Sequence[Recording]) -> Aligned:
@@ -148,7 +156,11 @@ def align(recs: Sequence[Recording]) -> Aligned:
                           "recordings of separate sites need one to be aligned")
     else:
         hosts = {r.meta.get("host") for r in recs}
-        clock = "monotonic" if len(hosts) == 1 and None not in hosts else "wall"
+        reference = recs[0].site_ids[0]
+        measured = all(str(reference) in r.meta.get("clock_offsets_s", {})
+                       for r in recs[1:])
+        clock = ("monotonic" if len(hosts) == 1 and None not in hosts
+                 else "offsets" if measured else "wall")
     reference = recs[0].site_ids[0]
     times = [_row_times(r, clock, reference) for r in recs]
     start, end = max(t[0] for t in times), min(t[-1] for t in times)

@@ -112,6 +112,7 @@ class PeerBridge:
         self.on_session_change = on_session_change
         # agreed changes (cohaptic.site.session_control): its frames, and lost links
         self.on_agreement: Callable[[int, dict[str, Any]], None] | None = None
+        self.on_trial: Callable[[int, dict[str, Any]], None] | None = None   # recordings
         self.on_link_down: Callable[[int], None] | None = None
         self.ssl_context = ssl_context   # for wss:// peers: verify them, show our certificate
         self._rng = random.Random(seed)
@@ -607,6 +608,9 @@ class PeerBridge:
         if msg["type"] in AGREEMENT_TYPES and self.on_agreement is not None:
             self.on_agreement(link.peer_id, msg)
             return
+        if msg["type"] == "trial" and self.on_trial is not None:
+            self.on_trial(link.peer_id, msg)
+            return
         if msg["type"] != "session":
             self._reject(link, "control_type", now_s)
             return
@@ -626,6 +630,20 @@ class PeerBridge:
     def links_down(self) -> list[int]:
         """The session peers this site has no open link to."""
         return [pid for pid, link in self._links.items() if not link.connected]
+
+    def clock_offsets_s(self) -> dict[int, float]:
+        """Each connected peer's monotonic clock minus this site's (s), from the newest
+        frame's send time and its arrival less half the median round trip (NTP's
+        estimate, exact for a symmetric path)."""
+        now = time.monotonic()
+        out: dict[int, float] = {}
+        for pid, link in self._links.items():
+            if not link.connected or link.echo_send_s < 0.0:
+                continue
+            rtt = link.stats.summary(now).get("rtt_median_s")
+            if rtt is not None:
+                out[pid] = link.echo_send_s - (link.echo_arrival_s - float(rtt) / 2.0)
+        return out
 
     # ------------------------------------------------------------------ session changes
     async def broadcast_session(self, session: Session) -> None:

@@ -326,6 +326,11 @@ def run(args: argparse.Namespace) -> int:
         ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control,
                                   token, ctx.bridge, ctx.allowed_hosts)
     app = create_app(ctx)
+    if ctx.bridge is not None:       # one recording across the session (POST a trial)
+        from ..site.trials import TrialRecorder
+
+        app.state.trials = TrialRecorder(runtime, ctx.recordings_dir, lambda: ctx.bridge)
+        ctx.bridge.on_trial = app.state.trials.on_message
 
     print(f"cohaptic site {args.site} of session {session.name!r} ({session.scheme}, "
           f"fingerprint {session.fingerprint()})")

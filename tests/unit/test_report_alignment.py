@@ -22,7 +22,8 @@ def motion(t_common: np.ndarray) -> np.ndarray:
 
 def record(tmp: Path, site: int, *, start_s: float, seconds: float, tick0: int,
            trial: str = "t1", host: str = "h", wall_minus_mono_s: float = 1e9,
-           offsets: dict[str, float] | None = None, skew_s: float = 0.0) -> Path:
+           offsets: dict[str, float] | None = None, skew_s: float = 0.0,
+           mono_shift_s: float = 0.0) -> Path:
     """Site ``site``'s recording of the common motion from common time ``start_s``: its own
     loop time starts at ``tick0 * DT``; its wall clock reads ``skew_s`` off the truth."""
     n = int(round(seconds / DT))
@@ -34,7 +35,7 @@ def record(tmp: Path, site: int, *, start_s: float, seconds: float, tick0: int,
     path = tmp / f"site{site}.csv"
     write_csv(path, trace_columns([site]), table)
     meta = {"site": site, "fingerprint": "f", "trial": trial, "host": host,
-            "anchor": {"tick": tick0, "t_s": tick0 * DT, "monotonic_s": start_s,
+            "anchor": {"tick": tick0, "t_s": tick0 * DT, "monotonic_s": start_s + mono_shift_s,
                        "wall_s": start_s + wall_minus_mono_s + skew_s},
             "clock_offsets_s": offsets or {}}
     path.with_suffix(".json").write_text(json.dumps(meta))
@@ -51,17 +52,20 @@ def test_two_sites_that_started_apart_line_up_on_one_host(tmp_path):
     assert summary(al)["peak_discrepancy_m"] < 1e-9
 
 
-def test_across_hosts_the_measured_offset_corrects_the_wall_clock(tmp_path):
-    # site 2's wall clock runs 40 ms ahead; site 2 measured site 1's clock at -40 ms from its own
+def test_across_hosts_the_measured_offset_maps_one_monotonic_clock_onto_the_other(tmp_path):
+    # site 2's host booted 5000 s later: its monotonic clock reads 5000 s less; it measured
+    # site 1's clock at +5000 s from its own. Its wall clock is 40 ms off (no NTP).
     a = record(tmp_path, 1, start_s=100.0, seconds=3.0, tick0=0, host="lab-a")
     b = record(tmp_path, 2, start_s=100.5, seconds=3.0, tick0=0, host="lab-b", skew_s=0.040,
-               offsets={"1": -0.040})
+               mono_shift_s=-5000.0, offsets={"1": 5000.0})
     al = align([load_recording(a), load_recording(b)])
-    assert al.clock == "wall"
+    assert al.clock == "offsets"
     assert np.max(np.abs(al.box_m[1][:, 1] - al.box_m[2][:, 1])) < 1e-9
-    without = record(tmp_path, 2, start_s=100.5, seconds=3.0, tick0=0, host="lab-b", skew_s=0.040)
+    without = record(tmp_path, 2, start_s=100.5, seconds=3.0, tick0=0, host="lab-b", skew_s=0.040,
+                     mono_shift_s=-5000.0)
     off = align([load_recording(a), load_recording(without)])
-    assert np.max(np.abs(off.box_m[1][:, 1] - off.box_m[2][:, 1])) > 1e-3, "the offset matters"
+    assert off.clock == "wall", "without a measured offset the wall clocks are all there is"
+    assert np.max(np.abs(off.box_m[1][:, 1] - off.box_m[2][:, 1])) > 1e-3, "40 ms off shows"
 
 
 def test_recordings_of_different_trials_are_refused_naming_the_files(tmp_path):
