@@ -368,7 +368,15 @@ class PeerBridge:
             self._duplicate_of.discard(link.peer_id)
             log.warning("site %d: site %d took this process as site %d now",
                         self.site_id, link.peer_id, self.site_id)
-        await self._serve(link, sock, epoch, await self._dial_path(link, theirs, my_nonce))
+        udp = await self._dial_path(link, theirs, my_nonce)
+        if udp is None and theirs is not None and self.transports.mode == "udp":
+            link.last_error = (f"transport: no datagram address for site {link.peer_id} "
+                               f"({link.url}, port {theirs.port}); --transport udp never "
+                               "falls back to the websocket")
+            self._count(link, "refused_transport")
+            await sock.close(CLOSE_POLICY_VIOLATION, "transport")
+            return False
+        await self._serve(link, sock, epoch, udp)
         return True
 
     async def _dial_path(self, link: Link, theirs: Any, my_nonce: bytes | None) -> UdpLink | None:
@@ -711,9 +719,8 @@ class PeerBridge:
         finds the path again), and a line when the transport changes."""
         if udp.probe_due(now):
             udp.send_probe(now)
-        before = udp.choice.switches
-        now_on = udp.choice.current(now)
-        if udp.choice.switches != before:
+        if udp.choice.observe(now):
+            now_on = udp.choice.current(now)
             self._links_log.info(("transport", link.peer_id), "site %d: link to site %d on %s (%s)",
                                  self.site_id, link.peer_id, now_on, udp.choice.reason(now))
 

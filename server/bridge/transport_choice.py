@@ -115,15 +115,20 @@ class TransportChoice:
     def current(self, now_s: float) -> str:
         """``udp`` or ``ws``: what carries the next packet."""
         if self.mode == "udp":
-            now = "udp"
-        elif not self.has_path:
-            now = "ws"
-        else:
-            now = "udp" if self.hearing(now_s) and self.peer_hears else "ws"
-        if now != self._last:
-            self._last = now
-            self.switches += 1
-        return now
+            return "udp"
+        if not self.has_path:
+            return "ws"
+        return "udp" if self.hearing(now_s) and self.peer_hears else "ws"
+
+    def observe(self, now_s: float) -> bool:
+        """Note :meth:`current` (counted in ``switches``); True if it changed since the
+        last observation."""
+        now = self.current(now_s)
+        if now == self._last:
+            return False
+        self._last = now
+        self.switches += 1
+        return True
 
     def reason(self, now_s: float) -> str:
         """Why :meth:`current` is what it is, for ``/api/peers``."""

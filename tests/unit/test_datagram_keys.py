@@ -142,16 +142,17 @@ def test_probes_carry_whether_the_sender_hears_the_peer():
 
 def test_auto_uses_datagrams_only_both_ways_and_falls_back_after_a_second():
     c = TransportChoice("auto", 2, has_path=True)
-    assert c.current(0.0) == "ws" and "yet" in c.reason(0.0)
+    assert c.current(0.0) == "ws" and "yet" in c.reason(0.0) and not c.observe(0.0)
     c.on_datagram(0.0)
     assert c.current(0.1) == "ws" and "does not hear" in c.reason(0.1)
     c.on_peer_flag(True)
     assert c.current(0.2) == "udp" and c.reason(0.2) == "datagrams arrive both ways"
+    assert c.observe(0.2) and not c.observe(0.3)
     assert c.current(FALLBACK_AFTER_S) == "udp"
     t = FALLBACK_AFTER_S + 0.01
-    assert c.current(t) == "ws" and "for 1.0 s" in c.reason(t)
+    assert c.current(t) == "ws" and "for 1.0 s" in c.reason(t) and c.observe(t)
     c.on_datagram(t)
-    assert c.current(t) == "udp" and c.switches == 3
+    assert c.current(t) == "udp" and c.observe(t) and c.switches == 3
 
 
 def test_udp_mode_never_falls_back_and_ws_mode_never_uses_datagrams():
