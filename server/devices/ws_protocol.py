@@ -23,6 +23,8 @@ __all__ = [
     "MAX_FRAME_BYTES",
     "CLOSE_POLICY_VIOLATION",
     "REJECT_REASONS",
+    "INSIDE_BOX_STEP_M",
+    "inside_box_depth_m",
     "MAX_ABS_POSITION_M",
     "MAX_ABS_VELOCITY_M_PER_S",
     "MAX_FORCE_LIMIT_N",
@@ -46,7 +48,8 @@ __all__ = [
 
 MAX_FRAME_BYTES = 4096             # a hello with a long token fits; anything bigger is abuse
 CLOSE_POLICY_VIOLATION = 1008      # websocket close code for a bad token or a bad hello
-REJECT_REASONS = ("json", "type", "field", "non_finite", "size", "range", "workspace", "jump")
+REJECT_REASONS = ("json", "type", "field", "null", "non_finite", "size", "range", "workspace",
+                  "jump", "inside_box")
 
 # Sanity bounds: far outside any desktop device, tight enough to catch unit mistakes
 # (millimetres sent as metres) and corrupted numbers before they reach the physics.
@@ -58,6 +61,7 @@ MAX_SEQ = 2**63 - 1                # a sequence number is an int64 from here on 
 WORKSPACE_MARGIN_M = 0.005         # a reading this far past the hello's workspace is noise
 JUMP_NOISE_M = 0.002               # sensor noise allowed between samples of one instant
 REANCHOR_SAMPLES = 3               # this many agreeing samples after a jump: a real re-homing
+INSIDE_BOX_STEP_M = 0.01           # a hand may arrive this deep in the box (one allowed step)
 MAX_TOKEN_CHARS = 1024
 MAX_NAME_CHARS = 128
 
@@ -205,6 +209,9 @@ def _hello(obj: Mapping[str, Any]) -> Hello:
 
 def _sample(obj: Mapping[str, Any]) -> Sample:
     _no_extra(obj, {"seq", "t_s", "position_m", "velocity_m_per_s"}, "sample")
+    for key, value in obj.items():
+        if value is None:          # docs/device-protocol.md: left out, never sent as null
+            raise DeviceMessageError("null", f"{key} is null (leave an optional field out)")
     velocity = obj.get("velocity_m_per_s")
     return Sample(
         seq=_integer(_field(obj, "seq", "sample"), "seq"),
@@ -301,8 +308,14 @@ class SampleGate:
         dt = min(t_s - t0, rx_s - r0 + 0.1)
         return math.dist(p, p0) <= self.max_speed_m_per_s * max(dt, 0.0) + JUMP_NOISE_M
 
-    def check(self, sample: Sample, received_s: float) -> None:
-        """Raise :class:`DeviceMessageError` (``workspace`` or ``jump``) if implausible."""
+    def check(self, sample: Sample, received_s: float,
+              box: tuple[Vec3, Vec3] | None = None) -> None:
+        """Raise :class:`DeviceMessageError` (``workspace``, ``jump`` or ``inside_box``) if
+        implausible. ``box`` is (centre, half extents) of this site's box now: no sample
+        may take the hand more than :data:`INSIDE_BOX_STEP_M` deeper into it than the last
+        accepted one was (both against the box as it is now, so the box's own motion does
+        not count), and a first sample or a re-homed device's no deeper than that from
+        outside (on a face is fine: every scenario's hand starts there)."""
         p, t = sample.position_m, sample.t_s
         prev, self._prev = self._prev, (t, received_s, p)
         if not all(self.lo[a] <= p[a] <= self.hi[a] for a in range(3)):
@@ -316,9 +329,31 @@ class SampleGate:
                 raise DeviceMessageError("jump", f"{math.dist(p, self.accepted[2]):.3g} m from the "
                                          f"last accepted sample: faster than "
                                          f"{self.max_speed_m_per_s:g} m/s")
+            self._check_depth(p, None, box)
             self.reanchors += 1
+        else:
+            self._check_depth(p, None if self.accepted is None else self.accepted[2], box)
         self._agreeing = 0
         self.accepted = (t, received_s, p)
+
+    def _check_depth(self, p: Vec3, frm: Vec3 | None, box: tuple[Vec3, Vec3] | None) -> None:
+        """``p`` no more than one step deeper in ``box`` than ``frm`` (None: outside)."""
+        if box is None:
+            return
+        depth = inside_box_depth_m(p, box)
+        was = max(inside_box_depth_m(frm, box), 0.0) if frm is not None else 0.0
+        if depth > was + INSIDE_BOX_STEP_M:
+            self._agreeing = 0
+            raise DeviceMessageError("inside_box", f"position {p} m puts the hand {depth * 1e3:.3g} mm "
+                                     f"inside the box, more than {INSIDE_BOX_STEP_M * 1e3:g} mm "
+                                     f"deeper than {'it was' if frm is not None else 'outside'}")
+
+
+def inside_box_depth_m(p: Vec3, box: tuple[Vec3, Vec3]) -> float:
+    """How deep ``p`` is inside the axis-aligned box (centre, half extents): the distance
+    to its nearest face, positive inside, zero on a face, negative outside."""
+    c, h = box
+    return min(h[a] - abs(p[a] - c[a]) for a in range(3))
 
 
 # --------------------------------------------------------------------------- encoders

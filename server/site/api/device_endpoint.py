@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import logging
 import time
+from typing import Any
 
 from fastapi import WebSocket, WebSocketDisconnect
 
@@ -227,12 +228,20 @@ class _Intake:
         if msg is None:
             return
         try:
-            self.gate.check(msg, now)
+            self.gate.check(msg, now, self._box())
         except DeviceMessageError as exc:
             self.bad(exc.reason)
             return
         self.bad_in_row = 0
         self.rt.deliver_device_sample(msg.seq, msg.t_s, msg.position_m, msg.velocity_m_per_s)
+
+    def _box(self) -> tuple[Any, Any] | None:
+        """(centre, half extents) of this site's box copy now (None before the loop's
+        first snapshot)."""
+        snap = self.rt.latest_snapshot()
+        if snap is None:
+            return None
+        return tuple(snap.box_pos), tuple(self.rt.session.box.half_extents_m)
 
     def bad(self, reason: str) -> None:
         self.rt.rejected[f"device:{reason}"] += 1

@@ -15,6 +15,7 @@ import time
 from typing import Any, Protocol, Sequence
 
 from ...devices.force_safety import RAMP_S, STALE_AFTER_S, clamp_force, stale_force_scale
+from ...devices.ws_protocol import INSIDE_BOX_STEP_M, inside_box_depth_m
 from ...engine.scenarios import rest_position
 from ...engine.session import Session
 from ...engine.environment import SiteVE
@@ -87,12 +88,17 @@ class HipInput:
         self.device_force = [0.0, 0.0, 0.0]
         self.clamped = 0
         self._prev_force: Vec3 = ZERO3
+        # a hardware device's first reading must not put the hand inside the box
+        self.box_half_m: Vec3 = tuple(session.box.half_extents_m)   # type: ignore[assignment]
+        self.hardware_arrived = False
+        self.inside_box_refused = 0
 
     # ---------------------------------------------------------- inputs
     def attach_hardware(self, device: HardwareDevice, max_force_n: float) -> None:
         """Poll ``device`` from now on; its force limit (N) holds with the session's."""
         self.hardware = device
         self.device_max_force_n = min(max_force_n, self.session_max_force_n)
+        self.hardware_arrived = False
 
     def on_device_link(self, attached: bool, max_force_n: float) -> None:
         """A websocket device attached (with its limit) or detached: forget old samples."""
@@ -163,7 +169,16 @@ class HipInput:
         return "hold"
 
     def set_hip(self, site: SiteVE, src: str) -> None:
-        """Give the engine this tick's HIP sample from ``src``."""
+        """Give the engine this tick's HIP sample from ``src``. A hardware device's hand
+        arrives only outside the box or on it (at most :data:`INSIDE_BOX_STEP_M` in);
+        until then the HIP holds where it was (counted)."""
+        if src == "device" and self.hardware is not None and not self.hardware_arrived:
+            box = (tuple(site.box_pos), self.box_half_m)
+            if inside_box_depth_m(tuple(self.sample_pos), box) > INSIDE_BOX_STEP_M:  # type: ignore[arg-type]
+                self.inside_box_refused += 1
+                site.set_hip(site.hip_pos, ZERO3)
+                return
+            self.hardware_arrived = True
         if src == "device":
             site.set_hip(self.sample_pos, self.sample_vel)
         elif src == "browser":
