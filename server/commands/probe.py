@@ -29,6 +29,10 @@ def register(subparsers: Any) -> None:
                    help="probe packets per second (default 125, the thesis's packet rate)")
     p.add_argument("--seconds", type=float, default=30.0, metavar="S")
     p.add_argument("--out", default=None, metavar="FILE.toml", help="write the network profile")
+    p.add_argument("--through-mirror", action="store_true",
+                   help="write the profile of a link between two sites each as far from the "
+                        "mirror as this host (twice the round trip, jitter x sqrt 2, the loss "
+                        "of two paths): what --via gives two such sites")
     p.set_defaults(func=run)
 
 
@@ -49,7 +53,7 @@ def format_table(target: str, stats: Any) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from ..mirror.client import MirrorUnreachable, parse_udp_url, probe
-    from ..netpath.profile import profile_from_stats, write_path_profile
+    from ..netpath.profile import profile_from_stats, through_mirror, write_path_profile
     from ..security.tokens import load_token
 
     try:
@@ -73,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
         return 1
     if args.out:
         profile = profile_from_stats(f"probe {args.target}", stats, args.rate_hz)
+        if args.through_mirror:
+            profile = through_mirror(profile)
         path = write_path_profile(args.out, profile, {"target": args.target, **stats.as_dict()})
         print(f"profile: {path}")
     return 0

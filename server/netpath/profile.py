@@ -19,7 +19,7 @@ from ..engine.errors import CohapticError
 from .stats import PathStats
 
 __all__ = ["PathProfile", "PathProfileError", "load_path_profile", "write_path_profile",
-           "profile_from_stats", "looks_like_profile_file"]
+           "profile_from_stats", "looks_like_profile_file", "through_mirror"]
 
 
 class PathProfileError(CohapticError):
@@ -57,6 +57,14 @@ def profile_from_stats(name: str, stats: PathStats, rate_hz: float) -> PathProfi
     if stats.received == 0:
         raise PathProfileError(f"profile {name!r}: no probe came back; nothing to write")
     return PathProfile(name, stats.rtt_mean_s, stats.jitter_s, min(stats.loss, 0.999), rate_hz)
+
+
+def through_mirror(profile: PathProfile) -> PathProfile:
+    """The link between two sites that are each ``profile`` away from one mirror: both
+    round trips, independent jitters (sqrt 2) and two paths' loss."""
+    return PathProfile(f"{profile.name} (site - mirror - site)", 2.0 * profile.rtt_s,
+                       math.sqrt(2.0) * profile.jitter_rms_s,
+                       1.0 - (1.0 - profile.loss) ** 2, profile.packet_rate_hz)
 
 
 def _toml_value(v: Any) -> str:

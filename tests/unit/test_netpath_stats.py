@@ -60,3 +60,11 @@ def test_a_written_profile_reads_back_and_a_broken_one_is_one_clear_error(tmp_pa
         load_path_profile(tmp_path / "missing.toml")
     with pytest.raises(PathProfileError):
         PathProfile("x", 0.1, 0.0, loss=1.0)
+
+
+def test_a_link_through_a_mirror_has_both_round_trips_and_both_losses():
+    from cohaptic.netpath.profile import through_mirror
+
+    link = through_mirror(PathProfile("m", 0.09, 0.001, loss=0.1))
+    assert link.rtt_s == pytest.approx(0.18) and link.jitter_rms_s == pytest.approx(0.001 * 2 ** 0.5)
+    assert link.loss == pytest.approx(0.19)
