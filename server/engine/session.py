@@ -54,7 +54,7 @@ LOSS_MODELS = ("bernoulli", "gilbert")
 FORCE_PREDICTORS = ("constant", "linear", "coupled")
 HAND_PREDICTORS = ("none", "velocity", "coupled")
 PRESETS = ("two-user-no-prediction", "two-user-prediction", "two-user-ff-prediction", "three-user",
-           "four-user", "four-user-star")
+           "four-user", "four-user-star", "two-user-robust")
 MIN_SITES, MAX_SITES = 2, 8
 
 
