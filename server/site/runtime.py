@@ -19,18 +19,17 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
-
 from ..engine.errors import CohapticError
 from ..engine.packet import PACKET_SIZE
 from ..engine.session import Session
 from ..engine.environment import SiteSnapshot
-from ..engine.trace import write_csv
 from ..engine.vec import vec3
 from . import ipc
+from .recording_writer import RecordingDiskFull, RecordingWriteError, RecordingWriter
 from .loop.haptic_loop import DEFAULT_SPIN_S, LoopConfig, run_loop
 
-__all__ = ["SiteRuntime", "SiteRuntimeError", "Published", "MAX_RECORDING_S", "MAX_HAND_ABS_M"]
+__all__ = ["SiteRuntime", "SiteRuntimeError", "Published", "MAX_RECORDING_S", "MAX_HAND_ABS_M",
+           "RecordingDiskFull", "RecordingWriteError"]
 
 log = logging.getLogger("cohaptic.site")
 
@@ -79,7 +78,7 @@ class SiteRuntime:
         self.logs: collections.deque[str] = collections.deque(maxlen=50)
         # recording
         self._rec_path: Path | None = None
-        self._rec_rows: list[tuple[float, ...]] = []
+        self._rec_writer: RecordingWriter | None = None
         self._rec_pos = 0
         self._rec_lost = 0
         self._rec_lock = threading.Lock()
@@ -410,8 +409,12 @@ class SiteRuntime:
             target = Path(path)
             if not target.parent.is_dir():
                 raise SiteRuntimeError(f"directory {target.parent} does not exist")
-            self._rec_path = target
-            self._rec_rows = []
+            try:
+                writer = RecordingWriter(target, ipc.TraceRing.columns_for(self.site_id),
+                                         max_rows=int(MAX_RECORDING_S / self.session.control_period_s))
+            except OSError as exc:
+                raise SiteRuntimeError(f"cannot write {target}: {exc.strerror or exc}") from None
+            self._rec_path, self._rec_writer = target, writer
             self._rec_lost = 0
             self._rec_pos = self._trace.written()
             self._send(ipc.RecordStart(), "command")
@@ -431,23 +434,27 @@ class SiteRuntime:
             return
         rows, self._rec_pos, lost = self._trace.read_since(self._rec_pos)
         self._rec_lost += lost
-        room = int(MAX_RECORDING_S / self.session.control_period_s) - len(self._rec_rows)
-        if room > 0:
-            self._rec_rows.extend(rows[:room])
+        if self._rec_writer is not None:
+            self._rec_writer.put(rows)           # streamed to disk by its thread
 
     def recording_stop(self) -> dict[str, Any]:
-        """Stop, write the CSV, and say what was written (thread-safe)."""
+        """Stop, finish the CSV (its writer thread has written all but the last rows),
+        and say what was written (thread-safe). Raises :class:`RecordingDiskFull` when
+        the disk filled up: the whole rows written before are kept."""
         with self._rec_lock:
-            if self._rec_path is None:
+            if self._rec_path is None or self._rec_writer is None:
                 raise SiteRuntimeError("not recording")
             self._send(ipc.RecordStop(), "command")
             time.sleep(0.003)                   # the loop sees the stop on its next tick
             self._drain_trace()
-            path, rows, lost = self._rec_path, self._rec_rows, self._rec_lost
-            self._rec_path, self._rec_rows = None, []
+            writer, lost = self._rec_writer, self._rec_lost
+            self._rec_path, self._rec_writer = None, None
         columns = ipc.TraceRing.columns_for(self.site_id)
-        table = np.asarray(rows, dtype=float).reshape(-1, len(columns))
-        write_csv(path, columns, table)
-        return {"path": str(path), "rows": int(table.shape[0]), "lost_rows": lost,
-                "duration_s": table.shape[0] * self.session.control_period_s,
-                "columns": columns}
+        try:
+            done = writer.close()
+        except RecordingWriteError as exc:
+            exc.lost_rows += lost
+            raise
+        rows = int(done["rows"])
+        return {"path": done["path"], "rows": rows, "lost_rows": lost + int(done["lost_rows"]),
+                "duration_s": rows * self.session.control_period_s, "columns": columns}

@@ -5,7 +5,9 @@ control period, loadable with ``np.genfromtxt(path, delimiter=",", names=True)``
 this site's columns. Files go into the site's recordings folder (``out/recordings``
 under the working directory); a client may choose only the file name. With a ``trial``
 in the body the recording starts (and ``stop`` stops it) at every site at one agreed
-tick (:mod:`cohaptic.site.trials`).
+tick (:mod:`cohaptic.site.trials`). Rows stream to the file while recording
+(:mod:`cohaptic.site.recording_writer`); a full disk keeps the whole rows written and the
+stop answers 507 with how many.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from typing import Any
 from fastapi import APIRouter, Body, Depends, HTTPException, Request
 
 from ..auth import require_token
-from ...runtime import SiteRuntimeError
+from ...runtime import RecordingDiskFull, RecordingWriteError, SiteRuntimeError
 
 __all__ = ["router"]
 
@@ -77,5 +79,10 @@ def stop(request: Request) -> dict:
         return _trial(request, "stop", None)
     try:
         return request.app.state.ctx.runtime.recording_stop()
+    except RecordingWriteError as exc:
+        status = 507 if isinstance(exc, RecordingDiskFull) else 500
+        raise HTTPException(status, {"error": "disk_full" if status == 507 else "write_failed",
+                                     "path": str(exc.path), "rows_kept": exc.rows_kept,
+                                     "lost_rows": exc.lost_rows, "message": str(exc)}) from None
     except SiteRuntimeError as exc:
         raise HTTPException(409, str(exc)) from None
