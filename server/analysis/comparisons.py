@@ -83,13 +83,14 @@ _MODEL_COLS = [("f1_f", "f1 free"), ("f2_f", "f2 free"), ("f3_f", "f3 free"),
 
 
 def topologies() -> str:
-    """Per topology, three and four users at the thesis's delays (hub: site 1)."""
+    """Per topology, three and four users at the thesis's delays; the star's hub is
+    site 3, the nearest to the others."""
     rows = []
     for users in (3, 4):
         base = load_session(_PRESET_OF_USERS[users])
         for topo, relay in (("full", False), ("star", False), ("star", True),
                             ("ring", False), ("line", False)):
-            s = with_topology(base, topo, hub=1, relay=relay)
+            s = with_topology(base, topo, hub=3, relay=relay)
             sim = simulate(s, "push-together")
             rows.append({"users": users, "topology": topo + (" (relay)" if relay else ""),
                          "busiest_pps": sim["busiest_pps"], "total_pps": sim["total_pps"],

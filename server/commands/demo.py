@@ -51,6 +51,9 @@ def register(subparsers: Any) -> None:
         description="Start three `cohaptic site` processes for the three-user session "
                     "(simulated users, link emulation at the thesis's delays), print their "
                     "URLs, and stop them all cleanly on Ctrl-C or SIGTERM.")
+    p.add_argument("--session", default=SESSION, metavar="NAME|FILE",
+                   help="the session its sites run, one site per [[sites]] (default "
+                        f"{SESSION}; e.g. four-user)")
     p.add_argument("--headless", action="store_true", help="no 3-D viewers (--no-viewer)")
     p.add_argument("--duration-s", type=float, default=None, metavar="D",
                    help="stop after D seconds of running (default: until Ctrl-C)")
@@ -82,14 +85,18 @@ class SiteCommand:
 
 
 def site_commands(token_file: Path, api_base: int, viewer_base: int | None,
-                  certs_dir: Path | None = None, transport: str | None = None) -> list[SiteCommand]:
+                  certs_dir: Path | None = None, transport: str | None = None,
+                  session: str = SESSION) -> list[SiteCommand]:
     """The ``cohaptic site`` command lines of the three sites (full mesh, loopback); with
     ``certs_dir`` (``cohaptic certs`` output) over TLS; ``transport`` passed on when given
     (each site's datagrams on the UDP port of its API port's number)."""
+    from ..engine.session import load_session
+
+    s_cfg = load_session(session)
     out = []
-    for i in SITE_IDS:
+    for i in s_cfg.site_ids:
         api = api_base + i - 1
-        argv = [sys.executable, "-m", "cohaptic.cli", "site", "--session", SESSION,
+        argv = [sys.executable, "-m", "cohaptic.cli", "site", "--session", session,
                 "--site", str(i), "--api-port", str(api), "--device", "sim",
                 "--token-file", str(token_file), "--emulate-links"]
         if transport is not None:
@@ -99,9 +106,8 @@ def site_commands(token_file: Path, api_base: int, viewer_base: int | None,
                      "--tls-key", str(certs_dir / f"site{i}.key"),
                      "--tls-ca", str(certs_dir / "ca.pem")]
         scheme = "ws" if certs_dir is None else "wss"
-        for j in SITE_IDS:
-            if j != i:
-                argv += ["--peer", f"{j}={scheme}://127.0.0.1:{api_base + j - 1}"]
+        for j in s_cfg.peers(i):
+            argv += ["--peer", f"{j}={scheme}://127.0.0.1:{api_base + j - 1}"]
         viewer = viewer_base + i - 1 if viewer_base is not None else None
         argv += ["--no-viewer"] if viewer is None else ["--viewer-port", str(viewer)]
         out.append(SiteCommand(i, api, viewer, tuple(argv), tls=certs_dir is not None))
@@ -221,7 +227,10 @@ def run(args: argparse.Namespace) -> int:
     headless = args.headless or importlib.util.find_spec("cohaptic.viewer") is None
     if args.transport is not None and args.transport not in ("auto", "udp", "ws"):
         raise CohapticError(f"--transport {args.transport!r}: choose one of auto, udp, ws")
-    for i in SITE_IDS:
+    from ..engine.session import load_session
+
+    site_ids = load_session(args.session).site_ids
+    for i in site_ids:
         _check_free(args.api_port_base + i - 1, f"API of site {i}")
         if not headless:
             _check_free(args.viewer_port_base + i - 1, f"viewer of site {i}")
@@ -244,9 +253,10 @@ def run(args: argparse.Namespace) -> int:
         from ..security.certificates import make_session_certificates
 
         certs_dir = workdir / "certs"
-        make_session_certificates(certs_dir, SITE_IDS)
+        make_session_certificates(certs_dir, site_ids)
     sites = site_commands(token_file, args.api_port_base,
-                          None if headless else args.viewer_port_base, certs_dir, args.transport)
+                          None if headless else args.viewer_port_base, certs_dir, args.transport,
+                          args.session)
     sup = ProcessGroupSupervisor()
     code = 0
     try:
@@ -257,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
         ca = certs_dir / "ca.pem" if certs_dir is not None else None
         code = _wait_ready(sites, sup, stop, workdir, ca)
         if code == 0 and not stop.is_set():
-            _print_urls(sites, token, args.duration_s, ca)
+            _print_urls(sites, token, args.duration_s, ca, args.session)
             code = _run_until_stopped(sup, stop, args.duration_s, workdir)
     finally:
         codes = sup.stop()
@@ -300,10 +310,12 @@ def _wait_ready(sites: list[SiteCommand], sup: ProcessGroupSupervisor, stop: thr
 
 
 def _print_urls(sites: list[SiteCommand], token: str, duration_s: float | None,
-                ca: Path | None = None) -> None:
+                ca: Path | None = None, session: str = SESSION) -> None:
+    from ..engine.session import load_session
     from ..viewer.access import viewer_key
 
-    print("\ncohaptic demo: three-user session, links emulated at 176/80/112 ms round trip"
+    rtts = "/".join(f"{ln.rtt_s * 1e3:g}" for ln in load_session(session).links)
+    print(f"\ncohaptic demo: {session} session, links emulated at {rtts} ms round trip"
           + (", over TLS (wss://)" if ca is not None else ""))
     for s in sites:
         print(f"  site {s.site_id}: dashboard {s.api_url}/   api {s.api_url}/api/state   "
