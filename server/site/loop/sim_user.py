@@ -6,7 +6,8 @@ rendered on the previous tick (eq A.6–A.7), as in the simulator. The scenarios
 endless cycle whose phase comes from the wall clock, so separate site processes act out
 the same scenario at the same moment without talking. Between scenarios the hand moves
 around the box (minimum-jerk segments over a ring) to the next start, and each scenario
-is acted out where the copies' mean box is: ``docs/site.md`` (the simulated user).
+is acted out where the copies' mean box rests, wherever that is; a box more than
+:data:`HOME_M` from home is first pushed back home: ``docs/site.md`` (the simulated user).
 """
 
 from __future__ import annotations
@@ -20,10 +21,12 @@ from ...engine.session import Session
 from ...engine.users import HandCommand, SimulatedHand, arm_impedance
 from ...engine.vec import Vec3
 
-__all__ = ["SimUser", "TRANSITION_S", "BACKOFF_M"]
+__all__ = ["SimUser", "TRANSITION_S", "BACKOFF_M", "HOME_M", "HOMING_S"]
 
 TRANSITION_S = 2.0      # the move between scenarios; each scenario's clock starts after it
 BACKOFF_M = 0.03        # the ring round the box passes its corners this far out
+HOME_M = 0.1            # a box resting further than this from home is pushed back first
+HOMING_S = 4.0          # the way round, the push home and the way to the next start
 _ABSOLUTE_Y = frozenset({"push-to-wall"})   # scenarios whose vertical target is the wall
 
 
@@ -52,6 +55,8 @@ class SimUser:
         self._cmd = HandCommand(start)
         self._path: list[Vec3] = []
         self._path_t0 = 0.0
+        self._path_s = TRANSITION_S
+        self.homings = 0
 
     @property
     def scenario(self) -> str:
@@ -82,13 +87,35 @@ class SimUser:
                            c.intent_velocity_m_per_s, c.exogenous_force_n)
 
     def _start_scenario(self, k: int, box_pos: Sequence[float]) -> None:
-        """Anchor the new scenario on the box and plan the way there, round the box."""
+        """Anchor the new scenario on the box wherever it rests (in the plane; a wall
+        scenario keeps its height) and plan the way there, round the box. A box more than
+        :data:`HOME_M` from home is pushed home first, and the scenario played there."""
         p = self._cmd.intent_position_m
         self.index = k
-        dy = 0.0 if self.scenarios[k] in _ABSOLUTE_Y else box_pos[1] - self.initial[1]
-        self.offset = (0.0, dy, 0.0)
-        self._path = self._waypoints(p, self._command(k, 0.0).intent_position_m, box_pos)
         self._path_t0 = self._clock()
+        home = self.initial
+        away = (box_pos[0] - home[0], box_pos[1] - home[1])
+        far = math.hypot(*away)
+        if far > HOME_M:
+            self.homings += 1
+            self.offset = (0.0, 0.0, 0.0)
+            target = self._command(k, 0.0).intent_position_m
+            # round the box to its far side, push it home along the line, then on round
+            u = (away[0] / far, away[1] / far)
+            reach = max(self.half[0], self.half[1]) + BACKOFF_M
+            behind = (box_pos[0] + u[0] * reach, box_pos[1] + u[1] * reach, p[2])
+            face = min(self.half[a] / abs(u[a]) for a in range(2) if abs(u[a]) > 1e-9)
+            pushed = (home[0] + u[0] * face, home[1] + u[1] * face, p[2])   # on the home face
+            to_behind = self._waypoints(p, behind, box_pos)
+            onward = self._waypoints(pushed, target, home)
+            self._path = to_behind + onward
+            self._path_s = HOMING_S
+            return
+        dx = box_pos[0] - home[0]
+        dy = 0.0 if self.scenarios[k] in _ABSOLUTE_Y else box_pos[1] - home[1]
+        self.offset = (dx, dy, 0.0)
+        self._path = self._waypoints(p, self._command(k, 0.0).intent_position_m, box_pos)
+        self._path_s = TRANSITION_S
 
     def _waypoints(self, p: Vec3, target: Vec3, box: Sequence[float]) -> list[Vec3]:
         """p → straight out from the box's centre onto a ring round it → along the ring
@@ -118,7 +145,7 @@ class SimUser:
 
     def _along_path(self) -> HandCommand:
         segs = len(self._path) - 1
-        seg_s = TRANSITION_S / segs
+        seg_s = self._path_s / segs
         u = (self._clock() - self._path_t0) / seg_s
         if u >= segs:
             end = self._path[-1]
