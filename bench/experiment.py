@@ -11,7 +11,7 @@ Every step is a ``cohaptic`` command, as ``docs/experiment.md`` gives them for r
    site 1, stopped from site 2), during the simulated users' push-together;
 6. ``cohaptic report`` aligns the two recordings and draws the figures.
 
-``.venv/bin/python -m bench.experiment [--session two-user-no-prediction] [--seconds 10]
+``.venv/bin/python -m bench.experiment [--session two-user-no-prediction] [--seconds 8]
 [--out out/experiment] [--figures docs/img]`` (``--figures``: copy the report's PNGs
 there as ``experiment-*.png``); the summary is printed and written to
 ``OUT/experiment.json``.
@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                    for s, p in api.items()}
         _wait(lambda: all(c.get("/api/peers").json()[0]["transport"] == "udp"
                           and c.get("/api/peers").json()[0]["rtt_median_ms"]
-                          for c in clients.values()), 120, "the sites did not link via the mirror")
+                          for c in clients.values()), 300, "the sites did not link via the mirror")
         time.sleep(args.settle_s)         # the RTT window fills with the mirror's path
 
         def pushing() -> bool:
@@ -173,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--delay-ms", type=float, default=45.0, help="the mirror's delay per leg")
     p.add_argument("--probe-s", type=float, default=5.0)
     p.add_argument("--settle-s", type=float, default=5.0)
-    p.add_argument("--seconds", type=float, default=10.0, help="the trial's length")
+    p.add_argument("--seconds", type=float, default=8.0,
+                   help="the trial's length (push-together acts 10 s after its contact)")
     p.add_argument("--out", default="out/experiment")
     p.add_argument("--figures", default=None, metavar="DIR")
     args = p.parse_args(argv)

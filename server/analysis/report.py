@@ -232,7 +232,7 @@ def plot_report(al: Aligned, out_dir: Path, *, title: str) -> list[Path]:
                [("discrepancy", 1e3 * d)])]
     paths = []
     for name, ylabel, what, series in panels:
-        fig, ax = plt.subplots(figsize=(8, 3.6), dpi=100)
+        fig, ax = plt.subplots(figsize=(8, 3.6), dpi=80)
         for k, (label, y) in enumerate(series):
             ax.plot(al.t_s, y, color=colours[k % len(colours)], label=label, linewidth=1.2)
         ax.set(xlabel="time (s)", ylabel=ylabel, title=f"{title}: {what}")
