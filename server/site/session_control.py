@@ -18,7 +18,7 @@ import math
 import secrets
 import threading
 import time
-from typing import TYPE_CHECKING, Any, Awaitable, Callable, Mapping, Protocol
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Protocol
 
 from ..bridge.agreement import (APPLY_LEAD_S, VOTE_TIMEOUT_S, ChangeAgreement, ChangeRefused,
                                 Proposal, apply_tick, live_change, tick_time_unix_s)
@@ -355,6 +355,13 @@ class SessionControl:
         with self._lock:
             base = self.runtime.session
             return self._apply(base, validate_gain_change(base, changes, bool(force)))
+
+    def change_session(self, new: Session) -> dict[str, Any]:
+        """Validate, agree and apply a whole design at once (scheme and every gain: a
+        schedule's row), with the checks a peer's proposal gets."""
+        with self._lock:
+            base = self.runtime.session
+            return self._apply(base, validate_remote_change(base, new))
 
     def apply_remote(self, new: Session) -> None:
         """A plain ``session`` announcement from a peer: refused, since every change must

@@ -16,7 +16,7 @@ from websockets.sync.client import connect
 
 from cohaptic.analysis import is_stable
 from cohaptic.devices.ws_protocol import encode_hello, encode_sample, parse_site_message
-from cohaptic.engine import load_session, parse_session
+from cohaptic.engine import load_session
 from cohaptic.engine.trace import trace_columns
 from cohaptic.site.session_control import validate_gain_change
 from site_helpers import TOKEN, loop_clock, site_process, wait_until
@@ -221,21 +221,18 @@ def test_unstable_gains_are_refused_with_the_spectral_radius(site):
     assert site.get("/api/session")["fingerprint"] == session.fingerprint()   # unchanged
 
 
-def test_gain_and_scheme_changes_apply_live(site):
+def test_a_change_with_the_peer_down_is_refused_and_nothing_applied(site):
+    """Site 2 never runs here: a change could not reach it, and site 2 would come back
+    on the old session and be refused for its fingerprint, so it is refused (503); the
+    changes applied live at every site are in test_session_agreement.py."""
     before = site.get("/api/session")
     r = site.put("/api/session/gains", {"site": 1, "peer": 2, "copy_stiffness_n_per_m": 40.0})
-    assert r.status_code == 200, r.text
-    assert r.json()["stable"] is True
-    after = site.get("/api/session")
-    assert after["fingerprint"] == r.json()["fingerprint"] != before["fingerprint"]
-    live = parse_session(after["session"])
-    assert live.gains(1, 2).copy_stiffness_n_per_m == 40.0          # at site 1 for peer 2
-    assert live.gains(2, 1) == load_session(SESSION).gains(2, 1)    # the other end untouched
+    assert r.status_code == 503, r.text
+    assert "site(s) 2 is down" in r.json()["detail"]["reason"]
     r = site.put("/api/session/scheme", {"scheme": "distributed"})
-    assert r.status_code == 200, r.text
-    wait_until(lambda: site.get("/api/state")["scheme"] == "distributed", 5,
-               "the loop did not switch scheme")
-    assert site.put("/api/session/scheme", {"scheme": "predictive"}).status_code == 200
+    assert r.status_code == 503, r.text
+    assert site.get("/api/session")["fingerprint"] == before["fingerprint"]
+    assert site.get("/api/state")["scheme"] == load_session(SESSION).scheme
 
 
 def test_recording_writes_a_trace_csv_numpy_loads(site):

@@ -109,6 +109,6 @@ def test_the_thesis_check_keeps_delta_and_the_others_may_not_grow():
 
 @pytest.mark.parametrize("k", [2100.0])
 def test_a_proposal_carries_a_parseable_session(k):
-    p, text = ChangeAgreement(1, (1, 2), "b").propose(S, _gain(S, k), 0.0)
+    _, text = ChangeAgreement(1, (1, 2), "b").propose(S, _gain(S, k), 0.0)
     msg = json.loads(text)
     assert msg["type"] == "propose" and msg["fingerprint"] == _gain(S, k).fingerprint()

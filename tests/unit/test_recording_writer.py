@@ -50,7 +50,7 @@ def test_rows_stream_in_the_trace_format(tmp_path):
         w.put(_rows(100, 100 * k))
     done = w.close()
     assert done["rows"] == 1000 and done["lost_rows"] == 0
-    cols, table = read_csv(tmp_path / "a.csv")
+    cols, _ = read_csv(tmp_path / "a.csv")
     write_csv(tmp_path / "b.csv", COLUMNS, np.asarray(_rows(1000)))
     assert cols == COLUMNS and (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
 
