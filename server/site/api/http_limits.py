@@ -234,14 +234,17 @@ def guarded_protocol(rejected: Counter, limits: SourceLimits | None = None, *,
     class GuardedHttpToolsProtocol(HttpToolsProtocol):
         _head_timer: asyncio.TimerHandle | None = None
         _upgraded = False
+        _refused = False
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-            super().connection_made(transport)
-            refused = limits.admit(self.client)
-            if refused is not None:
-                rejected[f"http:{refused}"] += 1
+            peer = transport.get_extra_info("peername")
+            refused = limits.admit((peer[0], peer[1]) if isinstance(peer, tuple) else None)
+            if refused is not None:           # before uvicorn sets anything up: a flood of
+                rejected[f"http:{refused}"] += 1      # refusals costs as little as it can
+                self._refused = True
                 transport.abort()             # no FIN handshake to wait on: gone at once
                 return
+            super().connection_made(transport)
             self._arm()
 
         def handle_websocket_upgrade(self) -> None:
@@ -264,22 +267,26 @@ def guarded_protocol(rejected: Counter, limits: SourceLimits | None = None, *,
                 rejected["http:head_timeout"] += 1
                 self.transport.close()
 
-        def data_received(self, data: bytes) -> None:
-            cycle = self.cycle
-            if cycle is None or cycle.response_complete:      # a new request begins
-                self._arm()
-            super().data_received(data)
-
         def on_headers_complete(self) -> None:
             self._disarm()
             limits.head_complete(self.client)
             super().on_headers_complete()
 
         def connection_lost(self, exc: Exception | None) -> None:
+            if self._refused:
+                return
             self._disarm()
             if not self._upgraded:
                 limits.release(self.client)
             super().connection_lost(exc)
+
+        def data_received(self, data: bytes) -> None:
+            if self._refused:
+                return
+            cycle = self.cycle
+            if cycle is None or cycle.response_complete:      # a new request begins
+                self._arm()
+            HttpToolsProtocol.data_received(self, data)
 
     return GuardedHttpToolsProtocol
 
