@@ -110,6 +110,7 @@ class Endpoint:
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.05)
         self.received = 0
+        self.foreign = 0                 # datagrams of another link, or not the mirror's
         self.rtts_s: list[float] = []
         self.sending = True
         self._stop = threading.Event()
@@ -142,6 +143,7 @@ class Endpoint:
                 continue
             wrapped = unwrap_data(data)
             if wrapped is None or wrapped[0] != self.link_id:
+                self.foreign += 1
                 continue
             payload = wrapped[1]
             with self._lock:

@@ -78,6 +78,18 @@ def test_a_link_through_a_45_ms_mirror_has_a_180_ms_round_trip_between_its_sites
     assert row["sites"] == [1, 2] and row["forwarded"] > 0
 
 
+def test_three_sites_with_two_links_through_one_mirror_each_hear_only_their_peer(mirror, endpoints):
+    link_12, link_13 = random_link_id(), random_link_id()
+    one_a, two = Endpoint(mirror, 1, link_12), Endpoint(mirror, 2, link_12, echo=True)
+    one_b, three = Endpoint(mirror, 1, link_13), Endpoint(mirror, 3, link_13, echo=True)
+    endpoints += [one_a, two, one_b, three]
+    for e in (two, three, one_a, one_b):
+        flowing(e, 20, 30.0, f"site {e.site_id} on link {e.link_id:08x} heard nothing")
+    rows = {r["link"]: r["sites"] for r in mirror.status()["links"]}
+    assert rows == {link_12: [1, 2], link_13: [1, 3]}
+    assert [e.foreign for e in (one_a, two, one_b, three)] == [0, 0, 0, 0]
+
+
 def test_a_restarted_mirror_is_survived_by_the_endpoints_re_registering_by_themselves(
         mirror, endpoints):
     a, b = link(mirror, endpoints)
