@@ -12,6 +12,7 @@ squeeze-aware FF + prediction row from its documented command.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from typing import Any
 
@@ -145,4 +146,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(main(sys.argv[1:]))
