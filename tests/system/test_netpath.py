@@ -154,13 +154,25 @@ def test_two_sites_over_the_kernel_delay_measure_it_as_their_round_trip(tmp_path
             seen: list[dict] = []
             wait_until(lambda: bool((r := row()) and seen.append(r) is None), timeout_s=120,
                        what="site 1 hears site 2 over the kernel path", poll_s=0.5)
-            r = seen[-1]
-            assert r["emulation"] == "kernel", r
-            assert abs(r["rtt_min_ms"] - 80.0) <= 15.0, r
-            if transport == "udp":
-                assert abs(r["rtt_median_ms"] - 80.0) <= 15.0, r
-            else:   # TCP adds delay of its own to a thin stream's median (docs/bridge.md)
-                assert 80.0 - 15.0 <= r["rtt_median_ms"] <= 80.0 + 40.0, r
+            assert seen[-1]["emulation"] == "kernel", seen[-1]
+
+            def reflects_the_path() -> bool:
+                # a site still warming up (imports, its first analysis) stalls its event
+                # loop and inflates a median for a few seconds: ask again until it settles
+                r = row()
+                if r is None:
+                    return False
+                seen.append(r)
+                ok = abs(r["rtt_min_ms"] - 80.0) <= 15.0
+                if transport == "udp":
+                    return ok and abs(r["rtt_median_ms"] - 80.0) <= 15.0
+                # TCP adds delay of its own to a thin stream's median (docs/bridge.md)
+                return ok and 80.0 - 15.0 <= r["rtt_median_ms"] <= 80.0 + 40.0
+
+            deadline = time.monotonic() + 60
+            while not reflects_the_path():
+                assert time.monotonic() < deadline, seen[-1]
+                time.sleep(0.5)
         finally:
             for p in procs:
                 if p.poll() is None:
