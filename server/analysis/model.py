@@ -4,9 +4,10 @@ The thesis chooses coupling gains from a linear model of every site at once (Ch 
 Appendix A). Each site's fast subsystem (hand, one-sample computation delay, local copy)
 runs at Tc and is downsampled to the packet period Tt = N·Tc (eq 3.2, A.9) with remote
 data held over each packet period; the sites are joined through n-step delay lines of
-packets (Appendix A.4). It covers N sites, ``full`` and ``star`` topologies and the
-schemes ``distributed`` (eq 5.6), ``predictive`` (eq 5.5) and ``ff-predictive`` (eq 5.8).
-The fast-rate equations and the choices behind them: ``docs/analysis.md``.
+packets (Appendix A.4). It covers N sites in any topology (a star may relay hands), the
+schemes ``distributed`` (eq 5.6), ``predictive`` (eq 5.5), ``ff-predictive`` (eq 5.8) and
+``centralized``, the predicted hand, and mixed packet periods (lifted: ``multirate.py``).
+Equations and choices: ``docs/analysis.md``, ``docs/open-items.md``.
 """
 
 from __future__ import annotations

@@ -47,3 +47,15 @@ def test_the_demo_serves_the_four_user_sessions(tmp_path, session, peers):
         n = sum(a == "--peer" for a in c.argv)
         assert n == (peers if peers is not None else len(s.peers(c.site_id)))
         assert c.argv[c.argv.index("--session") + 1] == session
+
+
+@pytest.mark.parametrize("preset", ["four-user", "four-user-star"])
+def test_the_four_user_designs_meet_the_thesis_constraints(preset):
+    """Ch 6 B's constraints, as the optimiser states them (active ones met to 1e-6)."""
+    ev = evaluate(load_session(preset))
+    assert ev["free"]["f1"] < 0.6 + 1e-6
+    assert ev["contact"]["f1"] < 0.5 + 1e-6
+    for env in ("free", "contact"):
+        for config in ("forcing_user", "no_user"):
+            assert ev[env]["spectral_radius"][config] < 0.99 + 1e-6
+        assert ev[env]["spectral_radius"]["all_users"] < 1.0     # stable with every user holding
