@@ -1,10 +1,13 @@
-"""The viewer in real headless Chromium, against a real ``cohaptic site --device sim``.
+"""The viewer in real headless Chromium, against a real ``cohaptic site`` with a websocket device.
 
 The page must receive the GUI over viser's websocket, draw the 3-D scene (a screenshot
-of the canvas is not blank), show the simulated user's avatar moving (two screenshots
-differ while ``GET /api/state`` reports the HIP moved), and the browser-hand gizmo, when
-dragged (once the tab is unlocked with the session token), must become this site's hand: the API then reports the browser hand in charge
-and a drag of the gizmo moves the HIP by the distance dragged on the screen.
+of the canvas is not blank), show the avatar moving while a device moves the hand (two
+screenshots differ while ``GET /api/state`` reports the HIP moved), and the browser-hand gizmo, when
+dragged (once the tab is unlocked with the session token), must become this site's hand:
+the API then reports the browser hand in charge and a drag of the gizmo moves the HIP by
+the distance dragged on the screen. Once the device has left, nothing else moves the hand
+or the box, so where the gizmo is grabbed does not depend on how long start-up took (a
+lone simulated user used to push the box away without end, and the grab missed).
 """
 
 from __future__ import annotations
@@ -12,13 +15,17 @@ from __future__ import annotations
 import math
 import time
 
+import json
+
+import httpx
 import numpy as np
 import pytest
+from websockets.sync.client import connect
 
-from site_helpers import TOKEN, free_port, site_process
+from site_helpers import TOKEN, free_port, site_process, wait_until
 from viewer_browser import TOP_CAMERA, browser_page, camera_query, image, project
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(480)
 
 WIDTH, HEIGHT = 1100, 520      # wide: the GUI panel keeps to the right, off the box
 TOKEN_INPUT = "xpath=//*[text()='Token or key']/ancestor::*[.//input][1]//input"
@@ -33,6 +40,13 @@ SCENE_CANVAS_JS = """() => {            // the 3-D canvas: the largest (uPlot dr
 }"""
 
 
+def _serves(port: int) -> bool:
+    try:
+        return httpx.get(f"http://127.0.0.1:{port}/", timeout=5.0).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
 def _hip(site) -> np.ndarray:
     return np.asarray(site.get("/api/state")["hip_pos"])
 
@@ -42,6 +56,23 @@ def _scene(page) -> np.ndarray:
     return image(page.screenshot(timeout=120_000))[:, SCENE_COLS]
 
 
+def _move_the_hand_with_a_device(site, dx_m: float, seconds: float = 2.0) -> None:
+    """A websocket device takes the hand from where it rests, moves it ``dx_m`` along x at
+    100 Hz (along the box's face, never into it), then leaves: the hand is held there."""
+    start = _hip(site)
+    with connect(site.ws_url("/ws/device"), open_timeout=30) as ws:
+        ws.send(json.dumps({"type": "hello", "token": TOKEN, "name": "test hand", "dof": 3,
+                            "workspace_m": [[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]],
+                            "max_force_n": 5.0, "rate_hz": 100}))
+        assert json.loads(ws.recv(timeout=30))["type"] == "welcome"
+        n = int(seconds * 100)
+        for k in range(n + 1):
+            u = 0.5 - 0.5 * math.cos(math.pi * k / n)             # a smooth move out
+            pos = [float(start[0] + dx_m * u), float(start[1]), float(start[2])]
+            ws.send(json.dumps({"type": "sample", "seq": k + 1, "t_s": k * 0.01, "position_m": pos}))
+            time.sleep(0.01)
+
+
 def test_viewer_draws_moves_and_takes_the_browser_hand(tmp_path):
     viewer_port = free_port()
     t0 = time.monotonic()
@@ -49,16 +80,19 @@ def test_viewer_draws_moves_and_takes_the_browser_hand(tmp_path):
     def mark(what: str) -> None:
         print(f"{time.monotonic() - t0:6.1f} s  {what}")
 
-    with site_process(tmp_path, session="two-user-prediction", site=1, device="sim",
+    with site_process(tmp_path, session="two-user-prediction", site=1, device="ws",
                       viewer=True, extra_args=["--viewer-port", str(viewer_port)]) as site, \
             browser_page(WIDTH, HEIGHT) as page:
         mark("site and browser up")
+        wait_until(lambda: _serves(viewer_port), 180, "the viewer process never served its page")
+        mark("viewer serving")
         url = f"http://127.0.0.1:{viewer_port}/" + camera_query(TOP_CAMERA)
 
         def open_viewer() -> None:
             page.goto(url)
-            # the GUI arrives over the websocket
-            page.get_by_text("copy position y (mm)").first.wait_for()
+            # the GUI arrives over the websocket (the viewer process may still be importing
+            # on a loaded machine: its own start, not the page, sets this wait)
+            page.get_by_text("copy position y (mm)").first.wait_for(timeout=150_000)
             page.get_by_text("Links", exact=True).first.wait_for()
             # the tab is read-only (no hand gizmo) until unlocked with the session token
             page.locator(TOKEN_INPUT).first.fill(TOKEN)
@@ -78,16 +112,16 @@ def test_viewer_draws_moves_and_takes_the_browser_hand(tmp_path):
         assert first.std() > 6.0, f"the 3-D canvas looks blank (pixel std {first.std():.2f})"
 
         mark("canvas drawn")
-        # the avatar moves: the simulated user's HIP changes and so does the picture
+        # the avatar moves: a device moves the HIP, and the picture changes with it
         hip_a = _hip(site)
+        _move_the_hand_with_a_device(site, 0.04)
         moved = False
         deadline = time.monotonic() + 25.0
         while time.monotonic() < deadline and not moved:
-            time.sleep(0.5)
             shot = _scene(page)
-            hip_b = _hip(site)
             changed = float((np.abs(shot - first) > 25).mean())
-            moved = np.linalg.norm(hip_b - hip_a) > 2e-3 and changed > 2e-4
+            moved = np.linalg.norm(_hip(site) - hip_a) > 2e-3 and changed > 2e-4
+            time.sleep(0.2)
         assert moved, "the avatar did not move between screenshots"
 
         mark("avatar moved")
@@ -118,9 +152,9 @@ def test_viewer_draws_moves_and_takes_the_browser_hand(tmp_path):
                 prev = now
             return prev
 
-        # 1. grab the gizmo: it becomes this site's hand (the API says so). The gizmo rides
-        # on the moving avatar, so grab the y arrow (the push axis: motion along it does
-        # not make the grab miss) and pull it a little toward −y.
+        # 1. grab the gizmo: it becomes this site's hand (the API says so). The device has
+        # left, so the hand is held where it stopped; grab the y arrow and pull it a little
+        # toward −y (away from the box).
         engaged = False
         for attempt in range(3):
             if attempt:                  # a missed grab orbits the camera: start afresh
