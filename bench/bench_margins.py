@@ -39,26 +39,32 @@ def _at_rtt(session: Any, rtt_ms: float) -> Any:
     return with_packet_delays(session, total // 2, total - total // 2)
 
 
-def design_row(name: str) -> str:
-    """One markdown row of the --designs table."""
+def model_cells(name: str) -> list[str]:
+    """The linear model's cells of a --designs row (a unit test re-reads them from the docs)."""
     from cohaptic.analysis import evaluate
     from cohaptic.analysis.margins import delay_margins
     from cohaptic.analysis.optimize import objective_of
     from cohaptic.analysis.robust import ARM_RANGE, worst_over_hands
+    from cohaptic.engine import load_session
+
+    s = load_session(name)
+    ev, m, h = evaluate(s), delay_margins(s), worst_over_hands(s, ARM_RANGE)
+    return [name, f"{objective_of(ev):.3f}", f"{ev['free']['f1']:.2f} / {ev['contact']['f1']:.2f}",
+            m["thesis"].text(), m["all_users"].text(),
+            f"{h['forcing_user']['radius']:.4f} / {h['all_users']['radius']:.4f}"]
+
+
+def design_row(name: str) -> str:
+    """One markdown row of the --designs table."""
     from cohaptic.engine import load_session
     from cohaptic.engine.errors import CohapticError
 
     try:
         s = load_session(name)
     except CohapticError:
-        return f"| {name} | (no such preset) | | | | | | |"
-    ev = evaluate(s)
-    m = delay_margins(s)
-    h = worst_over_hands(s, ARM_RANGE)
+        return f"| {name} | (no such preset) | | | | | | | |"
+    cells = model_cells(name)
     jittery = s.with_channel(jitter_s=0.015, loss=0.05)
-    cells = [name, f"{objective_of(ev):.3f}", f"{ev['free']['f1']:.2f} / {ev['contact']['f1']:.2f}",
-             m["thesis"].text(), m["all_users"].text(),
-             f"{h['forcing_user']['radius']:.4f} / {h['all_users']['radius']:.4f}"]
     for t, scenario in ((jittery, "push-together"), (jittery, "push-to-wall"),
                         (_at_rtt(s, 224.0), "push-together")):
         r = _sim(t, scenario)
