@@ -122,3 +122,17 @@ def test_hands_change_the_model_only_where_a_user_is_coupled():
     assert worst_radius(held, ("no_user",)) == pytest.approx(worst_radius(s, ("no_user",)))
     assert worst_radius(held, ("forcing_user",)) != pytest.approx(worst_radius(s, ("forcing_user",)))
     assert dataclasses.replace(held.site(1)).hand_stiffness_n_per_m == 300.0
+
+
+def test_weighted_method_scores_the_weighted_sum_and_free_gains_are_searched():
+    from cohaptic.analysis.robust import robust_optimize
+
+    s = load_session("two-user-ff-prediction")
+    d = free_design(s, default_design(s), ("kff", "kfb"))
+    r = robust_optimize(s, design=d, method="weighted", weights=(1.0, 2.0, 0.5), maxiter=1,
+                        rounds=1)
+    ev = r.evaluation
+    want = sum(ev[e]["f1"] + 2.0 * ev[e]["f2"] + 0.5 * ev[e]["f3"] for e in ("free", "contact"))
+    assert r.objective == pytest.approx(want)
+    assert r.method == "robust weighted" and r.names[-2:] == ("kff", "kfb")
+    assert (r.session.feedforward_gain, r.session.feedback_gain) == tuple(r.gains[-2:])
