@@ -7,7 +7,8 @@ announcement: every site that hears it forwards it once and starts its own recor
 that tick; ``stop`` likewise. Each site's file is its own trace (``TRIAL-siteN.csv``) with
 a JSON sidecar (``TRIAL-siteN.json``): site, session, trial, the agreed ticks, two clock
 anchors (loop tick and time with the host's monotonic and wall clocks, at start and
-stop) and the measured offsets of the peers' monotonic clocks, from which
+stop) and the measured offsets of the peers' monotonic clocks (the median over the
+trial of one-frame estimates, sampled four times a second), from which
 ``cohaptic report`` aligns the sites (:mod:`cohaptic.analysis.report`).
 """
 
@@ -20,6 +21,7 @@ import math
 import re
 import secrets
 import socket
+import statistics
 import time
 from collections import OrderedDict
 from pathlib import Path
@@ -29,6 +31,7 @@ __all__ = ["TrialRecorder", "TrialError", "START_LEAD_S", "host_id"]
 
 log = logging.getLogger("cohaptic.site")
 
+OFFSET_SAMPLE_S = 0.25       # the peers' clock offsets sampled this often while recording
 START_LEAD_S = 0.5           # the agreed tick this far ahead: every site hears it first
 MAX_LEAD_S = 10.0            # a tick further ahead (or behind) than this is refused
 SEEN = 256
@@ -66,6 +69,8 @@ class TrialRecorder:
         self.last: dict[str, Any] | None = None
         self._seen: OrderedDict[tuple[str, str], None] = OrderedDict()
         self._pending: dict[str, asyncio.TimerHandle | None] = {}
+        self._offsets: list[dict[int, float]] = []
+        self._sampler: asyncio.TimerHandle | None = None
 
     @property
     def period_s(self) -> float:
@@ -171,13 +176,32 @@ class TrialRecorder:
                      "fingerprint": session.fingerprint(), "trial": trial,
                      "start_tick": tick, "period_s": self.period_s, "host": host_id(),
                      "anchor": self._anchor()}
+        self._offsets = []
+        self._sample_offsets()
+
+    def _sample_offsets(self) -> None:
+        """Every :data:`OFFSET_SAMPLE_S` while recording: the peers' clock offsets now
+        (each from one frame; their median over the trial is what the sidecar keeps)."""
+        bridge = self.bridge()
+        if bridge is not None:
+            self._offsets.append(bridge.clock_offsets_s())
+        self._sampler = asyncio.get_running_loop().call_later(OFFSET_SAMPLE_S,
+                                                              self._sample_offsets)
+
+    def _median_offsets(self) -> dict[str, float]:
+        peers = sorted({p for sample in self._offsets for p in sample})
+        return {str(p): statistics.median(s[p] for s in self._offsets if p in s) for p in peers}
 
     def _end(self, tick: int) -> dict[str, Any]:
+        if self._sampler is not None:
+            self._sampler.cancel()
         result = self.runtime.recording_stop()
         bridge = self.bridge()
-        offsets = bridge.clock_offsets_s() if bridge is not None else {}
+        if bridge is not None:
+            self._offsets.append(bridge.clock_offsets_s())
         meta = dict(self.meta, stop_tick=tick, anchor_stop=self._anchor(),
-                    clock_offsets_s={str(k): v for k, v in offsets.items()},
+                    clock_offsets_s=self._median_offsets(),
+                    clock_offset_samples=len(self._offsets),
                     rows=result.get("rows"), lost_rows=result.get("lost_rows"))
         assert self.path is not None
         self.path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n",

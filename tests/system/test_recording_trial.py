@@ -58,8 +58,9 @@ def test_a_trial_started_at_one_site_is_recorded_at_every_site_and_reported_toge
     metas = [json.loads(p.with_suffix(".json").read_text()) for p in files]
     assert {m["trial"] for m in metas} == {"t-1"} and len({m["start_tick"] for m in metas}) == 1
     assert all(m["rows"] > 1000 and set(m["clock_offsets_s"]) for m in metas), metas
-    # one host: the measured offset of the monotonic clocks is small (a few ms)
-    assert all(abs(v) < 0.05 for m in metas for v in m["clock_offsets_s"].values()), metas
+    # one host, one monotonic clock: the true offset is 0, and NTP's estimate is off by at
+    # most half the round trip (88 ms on this 176 ms link)
+    assert all(abs(v) < 0.1 for m in metas for v in m["clock_offsets_s"].values()), metas
 
     al = align([load_recording(p) for p in files])
     assert sorted(al.box_m) == [1, 2] and al.t_s[-1] > 2.0
