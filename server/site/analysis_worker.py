@@ -79,19 +79,23 @@ def _is_stable(session: Session) -> tuple[bool | None, float | None]:
 def _radii(session: Session) -> dict[str, float] | None:
     """The spectral radius of every configuration a live change must keep stable (Ch 6 B):
     in free motion and in contact, each user coupled alone (``user<i>``), every user
-    (``all_users``) and none (``no_user``); None when the model does not cover the scheme."""
+    (``all_users``) and none (``no_user``); None when the model does not cover the scheme.
+    On one BLAS thread: threaded BLAS on these small matrices cost 50 times the CPU."""
     from .. import analysis
+    from ..analysis._blas import single_blas_thread
     from ..analysis.model import ENVIRONMENTS, build_model
 
+    out: dict[str, float] = {}
     try:
-        out: dict[str, float] = {}
-        for env in ENVIRONMENTS:
-            for u in session.site_ids:
-                out[f"{env}:user{u}"] = analysis.spectral_radius(
-                    build_model(session, environment=env, coupled=[u]))
-            out[f"{env}:all_users"] = analysis.spectral_radius(build_model(session, environment=env))
-            out[f"{env}:no_user"] = analysis.spectral_radius(
-                build_model(session, environment=env, coupled=[]))
+        with single_blas_thread():
+            for env in ENVIRONMENTS:
+                for u in session.site_ids:
+                    out[f"{env}:user{u}"] = analysis.spectral_radius(
+                        build_model(session, environment=env, coupled=[u]))
+                out[f"{env}:all_users"] = analysis.spectral_radius(
+                    build_model(session, environment=env))
+                out[f"{env}:no_user"] = analysis.spectral_radius(
+                    build_model(session, environment=env, coupled=[]))
     except SessionError:            # a scheme the model does not cover (centralized)
         return None
     return {k: float(v) for k, v in out.items()}
