@@ -45,5 +45,7 @@ def test_a_full_disk_keeps_the_rows_and_stop_answers_507(tmp_path, tiny_disk):
         columns, table = read_csv(path)
         assert kept > 10 and table.shape[0] == kept and len(columns) == table.shape[1]
         assert path.read_text().endswith("\n")
+        print(f"64 kB disk: stop {r.status_code}, {kept} whole rows kept, "
+              f"{detail['lost_rows']} lost after it")
         # the site goes on
         assert sp.get("/api/health")["status"] == "ok"

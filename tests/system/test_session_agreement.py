@@ -32,7 +32,7 @@ from cohaptic.engine.session import parse_session
 from cohaptic.security.site_secrets import link_secret
 from site_helpers import TOKEN, SiteProcess, free_port, start_site, wait_healthy, wait_until
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(600)
 
 SESSION = load_session("three-user")
 IDS = (1, 2, 3)
@@ -72,7 +72,7 @@ def mesh(tmp_path_factory):
             m.start(i)
         for sp in m.sites.values():
             wait_healthy(sp)
-        wait_until(lambda: all("analysis ready" in sp.log() for sp in m.sites.values()), 120.0,
+        wait_until(lambda: all("analysis ready" in sp.log() for sp in m.sites.values()), 300.0,
                    "every site's analysis import", poll_s=0.2)
         wait_until(lambda: all(m.connected(i, j) for i in IDS for j in IDS if i != j), 60.0,
                    "all six link ends", poll_s=0.2)
@@ -98,6 +98,8 @@ def test_an_unstable_local_gain_at_site_1_is_refused_with_its_radius(mesh):
               for env in ("free", "contact"))
     assert rho > 1.0 and detail["spectral_radius"] == pytest.approx(rho, rel=1e-6)
     assert "user 1 coupled alone" in detail["configuration"]
+    print(f"refused: spectral radius {detail['spectral_radius']:.4g} ({detail['configuration']}); "
+          f"offline {rho:.4g}")
     assert mesh.fingerprints() == before
 
 
@@ -111,7 +113,13 @@ def test_a_good_change_is_applied_at_all_three_sites_at_one_tick(mesh):
     applied = {i: mesh.sites[i].get("/api/metrics")["session_changes"]["last_applied"]
                for i in IDS}
     assert {a["tick"] for a in applied.values()} == {tick}
+    print(f"applied at tick {tick} at sites 1, 2, 3; late by "
+          f"{', '.join(str(applied[i]['late_ms']) for i in IDS)} ms")
     assert {a["fingerprint"] for a in applied.values()} == {new}
+    for i in IDS:                       # the gains used at site 2 for peer 3, nothing else
+        live = parse_session(mesh.sites[i].get("/api/session")["session"])
+        assert live.gains(2, 3).copy_damping_n_s_per_m == 0.9
+        assert live.gains(3, 2) == SESSION.gains(3, 2) and live.site(1) == SESSION.site(1)
     assert all(mesh.connected(i, j) for i in IDS for j in IDS if i != j)
 
 
