@@ -12,6 +12,7 @@ apply it at one announced tick, or none does (HTTP 503 while a link is down).
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import dataclasses
 import logging
 import math
@@ -390,7 +391,13 @@ class SessionControl:
             except RuntimeError:
                 pass
             fut = asyncio.run_coroutine_threadsafe(self._agree(base, new), loop)
-            p = fut.result(self.vote_timeout_s + APPLY_LEAD_S + 30.0)
+            try:
+                p = fut.result(self.vote_timeout_s + APPLY_LEAD_S + 30.0)
+            except concurrent.futures.TimeoutError:
+                fut.cancel()
+                raise ChangeRefused(503, "the agreement did not finish in time (the site's event "
+                                         "loop is stalled); /api/metrics session_changes says "
+                                         "whether it was applied") from None
             agreed = {"broadcast": True, "agreed_by": sorted(p.votes), "apply_tick": p.tick}
         ok, radius = stability(new)
         return {"scheme": new.scheme, "fingerprint": new.fingerprint(), "stable": ok,
@@ -432,7 +439,7 @@ class SessionControl:
             raise ChangeRefused(status, f"{p.outcome}; nothing was changed at any site")
         tick = apply_tick(time.time(), self.runtime.session.control_period_s)
         bridge.send_control(ag.commit(p, tick))
-        await self._apply_at(p, new)
+        await asyncio.shield(self._apply_at(p, new))     # committed: applied here whatever
         return p
 
     # ---------------------------------------------------------------- voting (event loop)
