@@ -12,16 +12,24 @@ with every user coupled as well. ``docs/analysis.md`` (margins).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 from ..engine.session import Session
 from ._blas import one_blas_thread
 from .model import ENVIRONMENTS, build_model, packet_ratio
 from .stability import spectral_radius
 
-__all__ = ["CHECKS", "DelayMargin", "with_packet_delays", "worst_radius", "delay_margin",
-           "delay_margins", "design_packets"]
+__all__ = [
+    "CHECKS",
+    "DelayMargin",
+    "delay_margin",
+    "delay_margins",
+    "design_packets",
+    "with_packet_delays",
+    "worst_radius",
+]
 
 CHECKS: dict[str, tuple[str, ...]] = {
     "thesis": ("forcing_user", "no_user"),

@@ -12,29 +12,53 @@ programming; kff and kfb can be free too. ``docs/analysis.md`` (robust designs).
 
 from __future__ import annotations
 
-from ..engine import defaults
-
 import dataclasses
 import math
 import time
 import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
+from ..engine import defaults
 from ..engine.errors import CohapticError
 from ..engine.session import Session
 from ._blas import one_blas_thread
 from .margins import design_packets, with_packet_delays, worst_radius
 from .measures import DEFAULT_BAND, Band
-from .optimize import (Design, Goals, OptimizationResult, _bounds_array, _FEASIBILITY_TOL,
-                       _Problem, _slsqp, default_design, objective_of)
+from .optimize import (
+    _FEASIBILITY_TOL,
+    Design,
+    Goals,
+    OptimizationResult,
+    _bounds_array,
+    _Problem,
+    _slsqp,
+    default_design,
+    objective_of,
+)
 
-__all__ = ["DEFAULT_MARGIN_MS", "Hand", "HandSet", "ARM_RANGE", "hand_set", "parse_hand_set", "with_hand",
-           "delay_shifts", "Condition", "conditions", "robust_radii", "worst_over_hands",
-           "free_design", "FREE_BOUNDS", "GOAL_METHODS", "robust_optimize"]
+__all__ = [
+    "ARM_RANGE",
+    "DEFAULT_MARGIN_MS",
+    "FREE_BOUNDS",
+    "GOAL_METHODS",
+    "Condition",
+    "Hand",
+    "HandSet",
+    "conditions",
+    "delay_shifts",
+    "free_design",
+    "hand_set",
+    "parse_hand_set",
+    "robust_optimize",
+    "robust_radii",
+    "with_hand",
+    "worst_over_hands",
+]
 
 
 # The default delay margin: at least the 35 ms a websocket added to a 176 ms path (issue
@@ -147,13 +171,12 @@ def delay_shifts(session: Session, margin_ms: float, jitter_ms: float = 0.0) -> 
     σ = √2·jitter the round trip's spread, one period of one direction a step."""
     tt_ms = session.links[0].packet_period_s * 1e3
     n = design_packets(session)
-    longest = max(n[(ln.a, ln.b)] + n[(ln.b, ln.a)] for ln in session.links)
     if not (math.isfinite(margin_ms) and margin_ms >= 0):
         raise CohapticError(f"--delay-margin-ms must be >= 0, got {margin_ms:g}")
     if not (math.isfinite(jitter_ms) and jitter_ms >= 0):
         raise CohapticError(f"--jitter-ms must be >= 0, got {jitter_ms:g}")
-    down = int(math.floor(margin_ms / tt_ms + 1e-9))
-    up = int(math.ceil((margin_ms + 2 * math.sqrt(2) * jitter_ms) / tt_ms - 1e-9))
+    down = math.floor(margin_ms / tt_ms + 1e-9)
+    up = math.ceil((margin_ms + 2 * math.sqrt(2) * jitter_ms) / tt_ms - 1e-9)
     shortest = min(n.values())
     if 2 * shortest - down < 2:
         raise CohapticError(
@@ -396,5 +419,5 @@ def _extremes(others: list[Condition]) -> list[Condition]:
     plain = [c for c in others if c.hand is None]
     if not plain:
         return []
-    key = lambda c: c.shift_forward + c.shift_reverse  # noqa: E731
+    key = lambda c: c.shift_forward + c.shift_reverse
     return list(dict.fromkeys([min(plain, key=key), max(plain, key=key)]))

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import argparse
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from ..engine.errors import CohapticError
 
-__all__ = ["parse_weights", "parse_free", "run_robust"]
+__all__ = ["parse_free", "parse_weights", "run_robust"]
 
 
 def parse_weights(text: str) -> tuple[float, float, float]:
@@ -39,8 +40,14 @@ def parse_free(text: str) -> tuple[str, ...]:
 def run_robust(args: argparse.Namespace, session: Any, design: Any,
                bounds: Mapping[str, tuple[float, float]], goals: Any) -> Any:
     """The robust search the options ask for; raises (exit 2) if no gains meet the set."""
-    from ..analysis.robust import (conditions, delay_shifts, free_design, parse_hand_set,
-                                   robust_optimize, robust_radii)
+    from ..analysis.robust import (
+        conditions,
+        delay_shifts,
+        free_design,
+        parse_hand_set,
+        robust_optimize,
+        robust_radii,
+    )
 
     if args.global_search:
         raise CohapticError("--global cannot be combined with the robust options "

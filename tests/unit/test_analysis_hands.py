@@ -7,13 +7,11 @@ import dataclasses
 
 import numpy as np
 import pytest
-
+from cohaptic.analysis import step_response
 from cohaptic.engine import load_session
 from cohaptic.engine.errors import SessionError
 from cohaptic.engine.session import parse_session, session_to_toml
 from cohaptic.engine.simulator import Simulator
-
-from cohaptic.analysis import step_response
 from cohaptic.engine.users import HandCommand
 
 N_PACKETS = 200

@@ -8,12 +8,24 @@ import dataclasses
 
 import numpy as np
 import pytest
-
-from cohaptic.analysis.margins import (CHECKS, delay_margin, design_packets, with_packet_delays,
-                                       worst_radius)
-from cohaptic.analysis.robust import (ARM_RANGE, Condition, delay_shifts, free_design, hand_set,
-                                      parse_hand_set, robust_radii, with_hand)
+from cohaptic.analysis.margins import (
+    CHECKS,
+    delay_margin,
+    design_packets,
+    with_packet_delays,
+    worst_radius,
+)
 from cohaptic.analysis.optimize import default_design
+from cohaptic.analysis.robust import (
+    ARM_RANGE,
+    Condition,
+    delay_shifts,
+    free_design,
+    hand_set,
+    parse_hand_set,
+    robust_radii,
+    with_hand,
+)
 from cohaptic.engine import load_session
 from cohaptic.engine.errors import CohapticError
 

@@ -7,8 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from cohaptic.analysis.margins import CHECKS, design_packets, with_packet_delays, worst_radius
+from cohaptic.analysis.margins import (
+    CHECKS,
+    design_packets,
+    with_packet_delays,
+    worst_radius,
+)
 from cohaptic.analysis.robust import ARM_RANGE, Hand, with_hand
 from cohaptic.engine import load_session
 from cohaptic.engine.fast import run_batch
