@@ -20,7 +20,7 @@ from typing import Any
 
 from ..engine.errors import CohapticError
 from . import link_shaping
-from .analyze import add_system_arguments, build_session, format_result
+from .analyze import add_system_arguments, build_session, format_margins, format_result, margin_result
 
 __all__ = ["register", "parse_bound"]
 
@@ -155,5 +155,6 @@ def _report(result: Any, out: Path) -> str:
         f"optimised: objective {result.objective:.4f}, {ok} the constraints; {gains}",
         f"{result.evaluations} evaluations in {result.wall_s:.1f} s ({result.message})",
         format_result(result.session.name, result.evaluation),
+        format_margins(margin_result(result.session, None)),
         f"wrote {out}",
     ])
