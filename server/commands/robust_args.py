@@ -70,7 +70,8 @@ def run_robust(args: argparse.Namespace, session: Any, design: Any,
         raise CohapticError(
             f"no gains found that meet the set: worst {conds[k].label(session)} has radius "
             f"{r[k].max():.4f} (bound {args.robust_delta:g}; nominal goals "
-            f"{'met' if _nominal_ok(result, goals) else 'not met'}); nothing written")
+            f"{'met' if _nominal_ok(result, goals) else 'not met'}; {result.message}); "
+            "nothing written")
     return result
 
 
