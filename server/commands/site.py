@@ -60,6 +60,9 @@ def register(subparsers: Any) -> None:
                    help="file whose first line is the session token (default: a random token, printed)")
     p.add_argument("--emulate-links", action="store_true",
                    help="apply the session's delay/jitter/loss to outgoing peer packets in the application")
+    p.add_argument("--schedule", default=None, metavar="SCHEDULE.toml",
+                   help="follow a gain schedule (cohaptic schedule): the measured round trip "
+                        "picks the row, changes agreed by every site (docs/beyond.md §6)")
     p.add_argument("--link-profile", default=None, type=link_shaping.link_profile_arg,
                    metavar="NAME|FILE",
                    help="with --emulate-links: every link gets this network profile's delay "
@@ -263,6 +266,27 @@ def _make_viewer(runtime: "SiteRuntime", host: str, port: int, control: Any, tok
                          bridge=bridge, allowed_hosts=allowed_hosts)
 
 
+def _load_schedule(path: str, session: Any) -> Any:
+    """``--schedule``: the table, refused (exit 2) if it is not this session's."""
+    from ..analysis.schedule_table import load_schedule
+
+    schedule = load_schedule(path)
+    schedule.check_session(session)
+    return schedule
+
+
+def _schedule_follower(schedule: Any, runtime: Any, ctx: Any) -> Any:
+    """The ``--schedule`` follower of this site, reading the bridge's measured delays."""
+    from ..site.schedule_live import LiveFollower
+
+    def measured() -> list[float]:
+        rows = ctx.bridge.peers_status() if ctx.bridge is not None else []
+        return [r["rtt_low_ms"] / 1e3 for r in rows if r["connected"] and r["rtt_low_ms"]]
+
+    return LiveFollower(schedule, runtime.site_id, lambda: runtime.session, measured,
+                        ctx.session_control.change_session)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``cohaptic site`` with the parsed ``args``; the exit status."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -307,6 +331,7 @@ def run(args: argparse.Namespace) -> int:
     if early_mode is None and transport != "ws":
         _check_udp_port(args.api_host, udp_port)
     vias = mirror_via.parse_vias(args, session, args.site, transport)
+    schedule = _load_schedule(args.schedule, session) if args.schedule is not None else None
 
     runtime = SiteRuntime(session, args.site, device=device, realtime=args.realtime,
                           spin_s=_spin_s(), device_config=device_config)
@@ -322,6 +347,8 @@ def run(args: argparse.Namespace) -> int:
                               site_secrets, ctx.peer_cert_required,
                               (transport, args.api_host, udp_port, announce))
     mirror_via.attach(ctx.bridge, vias, session)
+    if schedule is not None:
+        ctx.schedule_follower = _schedule_follower(schedule, runtime, ctx)
     if not args.no_viewer:
         ctx.viewer = _make_viewer(runtime, args.viewer_host, viewer_port, ctx.session_control,
                                   token, ctx.bridge, ctx.allowed_hosts)

@@ -26,12 +26,13 @@ from ..analysis.schedule_follow import Choice, ScheduleFollower
 from ..engine.errors import CohapticError
 from ..engine.session import Session
 
-__all__ = ["FOLLOW_PERIOD_S", "RETRY_S", "LiveFollower"]
+__all__ = ["FOLLOW_PERIOD_S", "RETRY_S", "SETTLE_LOOKS", "LiveFollower"]
 
 log = logging.getLogger("cohaptic.site")
 
 FOLLOW_PERIOD_S = 0.5
 RETRY_S = 2.0
+SETTLE_LOOKS = 3            # a row is proposed once it has been wanted this many looks running
 
 
 class LiveFollower:
@@ -39,7 +40,8 @@ class LiveFollower:
 
     def __init__(self, schedule: Schedule, site_id: int, session: Callable[[], Session],
                  measured_rtts_s: Callable[[], list[float]],
-                 propose: Callable[[Session], Any], *, retry_s: float = RETRY_S) -> None:
+                 propose: Callable[[Session], Any], *, retry_s: float = RETRY_S,
+                 settle_looks: int = SETTLE_LOOKS) -> None:
         self.follower = ScheduleFollower(schedule, session())
         self.schedule = schedule
         self.site_id = site_id
@@ -47,6 +49,8 @@ class LiveFollower:
         self._measured = measured_rtts_s
         self._propose = propose
         self.retry_s = retry_s
+        self.settle_looks = max(1, settle_looks)
+        self._same_looks = 0
         self.proposer = site_id == min(session().site_ids)
         self.wanted: Choice | None = None
         self.measured_rtt_s: float | None = None
@@ -64,11 +68,17 @@ class LiveFollower:
                 return k
         return None
 
-    def step(self, now_s: float | None = None) -> Session | None:
-        """One look at the measured round trip; the session proposed, if any (this call
-        blocks while the change is agreed: run it off the event loop)."""
+    def measured(self) -> list[float]:
+        """Every link's measured round trip now (read it where the bridge runs)."""
+        return list(self._measured())
+
+    def step(self, now_s: float | None = None, rtts_s: list[float] | None = None) -> Session | None:
+        """One look at the measured round trip (``rtts_s``, else :meth:`measured`); the
+        session proposed, if any (this call blocks while the change is agreed: run it off
+        the event loop)."""
         now = time.monotonic() if now_s is None else now_s
-        rtts = [r for r in self._measured() if r is not None and math.isfinite(r) and r >= 0]
+        got = self.measured() if rtts_s is None else rtts_s
+        rtts = [r for r in got if r is not None and math.isfinite(r) and r >= 0]
         if not rtts:
             return None
         rtt = max(rtts)
@@ -78,9 +88,12 @@ class LiveFollower:
             self.follower.active = Choice(in_force, self.schedule.rows[in_force].backstop,
                                           "the session runs this row's design")
         choice = self.follower.choose(rtt)
+        same = self.wanted is not None and self.wanted.row == choice.row
+        self._same_looks = self._same_looks + 1 if same else 1
         self.wanted = choice
-        if not self.proposer or choice.row is None or now < self._retry_at:
-            return None
+        if (not self.proposer or choice.row is None or now < self._retry_at
+                or self._same_looks < self.settle_looks):
+            return None     # a spike (a stalled process's late echoes) is not a new row
         current = self._session()
         row = self.schedule.rows[choice.row]
         new = apply_gains(current, row.design.scheme, row.design.gains)

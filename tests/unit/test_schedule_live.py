@@ -39,7 +39,7 @@ class _Mesh:
 
 def _follower(schedule, mesh, site_id=1):
     return LiveFollower(schedule, site_id, lambda: mesh.session, lambda: list(mesh.rtts),
-                        mesh.propose, retry_s=2.0)
+                        mesh.propose, retry_s=2.0, settle_looks=1)
 
 
 def test_the_measured_round_trip_picks_the_row_and_the_status_says_why(schedule):
@@ -98,3 +98,15 @@ def test_a_schedule_for_another_session_is_refused(schedule):
     mesh.session = load_session("three-user")
     with pytest.raises(CohapticError, match="does not fit"):
         _follower(schedule, mesh)
+
+
+def test_a_spike_of_the_measured_round_trip_is_not_a_new_row(schedule):
+    mesh = _Mesh()
+    f = LiveFollower(schedule, 1, lambda: mesh.session, lambda: list(mesh.rtts), mesh.propose,
+                     settle_looks=3)
+    for k, rtt in enumerate((0.08, 0.27, 0.08, 0.27, 0.27)):   # a stall's late echoes, then real
+        mesh.rtts = [rtt]
+        f.step(float(k))
+    assert mesh.proposals == []
+    mesh.rtts = [0.27]
+    assert f.step(5.0) is not None and len(mesh.proposals) == 1

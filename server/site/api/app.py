@@ -99,6 +99,36 @@ def _warm_endpoints(app: FastAPI) -> None:
                 extract(endpoint)
 
 
+async def _follow_schedule(ctx: SiteContext) -> None:
+    """``--schedule``: look at the measured round trip every period; a change is agreed
+    off the event loop (it waits for the peers' votes)."""
+    import threading
+
+    from ..schedule_live import FOLLOW_PERIOD_S
+
+    follower = ctx.schedule_follower
+    assert follower is not None
+    loop = asyncio.get_running_loop()
+
+    def look(rtts: list[float], done: asyncio.Future[None]) -> None:
+        try:
+            follower.step(None, rtts)
+        except Exception:                # the site serves on; the next period tries again
+            log.exception("site %d: the schedule follower failed", ctx.runtime.site_id)
+        finally:
+            with contextlib.suppress(RuntimeError):     # the loop closed meanwhile (exit)
+                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+
+    while True:
+        await asyncio.sleep(FOLLOW_PERIOD_S)
+        rtts = follower.measured()                # the bridge's state, read on its loop
+        done = loop.create_future()
+        # a daemon thread of its own: an agreed change may wait a while for the stability
+        # check, and must neither queue behind the shared threads nor hold up the exit
+        threading.Thread(target=look, args=(rtts, done), name="schedule", daemon=True).start()
+        await done
+
+
 def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> SiteApp:
     """The site's FastAPI app for ``ctx``: routes, websockets, dashboard, lifecycle, and
     the fast read path in front."""
@@ -113,9 +143,12 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Sit
             ctx.session_control = SessionControl(ctx.runtime, lambda: ctx.bridge)
         ctx.session_control.bind_loop(asyncio.get_running_loop())
         await ctx.runtime.start()
+        follow: asyncio.Task[None] | None = None
         try:
             if ctx.bridge is not None:
                 await ctx.bridge.start()
+            if ctx.schedule_follower is not None:
+                follow = asyncio.ensure_future(_follow_schedule(ctx))
             if ctx.viewer is not None:
                 try:
                     started = ctx.viewer.start()
@@ -126,6 +159,10 @@ def create_app(ctx: SiteContext, *, static_dir: Path | None = STATIC_DIR) -> Sit
                     ctx.viewer = None
             yield
         finally:
+            if follow is not None:
+                follow.cancel()
+                with contextlib.suppress(BaseException):
+                    await follow
             if ctx.viewer is not None:
                 with contextlib.suppress(Exception):
                     stopped = ctx.viewer.stop()

@@ -18,6 +18,7 @@ if TYPE_CHECKING:
     from .http_limits import SourceLimits
     from ..session_control import SessionControl
     from .lag_probe import LagProbe
+    from ..schedule_live import LiveFollower
 
 __all__ = ["SiteContext", "SiteViewerHandle"]
 
@@ -49,3 +50,4 @@ class SiteContext:
     fast_reads: int = 0                              # reads answered by the fast read path
     source_limits: SourceLimits | None = None        # what one address holds unauthenticated
     allowed_hosts: frozenset[str] = frozenset()      # --allowed-host names (security/hosts.py)
+    schedule_follower: LiveFollower | None = None     # --schedule: follows the measured delay

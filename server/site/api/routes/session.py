@@ -30,7 +30,10 @@ async def session_document(ctx: SiteContext) -> dict[str, Any]:
     """The ``GET /api/session`` document; its parts are built once per session object
     (:attr:`SiteRuntime.fingerprint`)."""
     rt = ctx.runtime
-    return {"site": rt.site_id, "fingerprint": rt.fingerprint, "session": rt.session_document()}
+    doc = {"site": rt.site_id, "fingerprint": rt.fingerprint, "session": rt.session_document()}
+    if ctx.schedule_follower is not None:       # --schedule: the row in force and why
+        doc["schedule"] = ctx.schedule_follower.status()
+    return doc
 
 
 # async, and answered before FastAPI for plain GETs: see routes/health.py
