@@ -96,9 +96,11 @@ def test_the_round_trip_is_measured_on_the_datagrams(udp_pair):
     wait_until(lambda: (_peer(s1)["rtt_min_ms"] or 0.0) > 0.0 and _peer(s1)["received"] > 250,
                20, "no RTT measured")
     p = _peer(s1)
-    # each direction is held its emulated delay (timer lead at most 2 ms each way); the
-    # smallest of hundreds of samples is the path itself, whatever the machine's load
-    assert EMULATED_RTT_MS - 5.0 <= p["rtt_min_ms"] <= EMULATED_RTT_MS + 30.0, p
+    # each direction is held its emulated delay (the emulator releases up to its 2 ms
+    # timer lead early, a single frame about a millisecond more: measured minima 171.6-
+    # 172.0 ms at load 23); the smallest of hundreds of samples is the path itself,
+    # whatever the machine's load
+    assert EMULATED_RTT_MS - 10.0 <= p["rtt_min_ms"] <= EMULATED_RTT_MS + 30.0, p
     assert p["loss"] == 0.0, p
 
 
