@@ -40,6 +40,9 @@ def register(subparsers: Any) -> None:
                    help="normal jitter (std dev, ms) of each leg's delay")
     p.add_argument("--loss", type=float, default=0.0, metavar="P",
                    help="loss probability (0..1) of each leg")
+    p.add_argument("--source-rate-hz", type=float, default=1000.0, metavar="R",
+                   help="datagrams a second one source address may send (default 1000: "
+                        "eight links at 125 Hz); beyond, dropped and counted as rate")
     p.add_argument("--log-interval-s", type=float, default=10.0, metavar="S",
                    help="one log line per link every S seconds")
     p.add_argument("--seed", type=int, default=None, help="seed of the far-host emulation")
@@ -91,8 +94,11 @@ def run(args: argparse.Namespace) -> int:
     except OSError:
         logging.getLogger("cohaptic.mirror").info("nice %d refused; running at nice %d",
                                                   args.nice, os.getpriority(os.PRIO_PROCESS, 0))
+    if not (math.isfinite(args.source_rate_hz) and args.source_rate_hz >= 1.0):
+        raise CohapticError(f"--source-rate-hz: must be >= 1, got {args.source_rate_hz!r}")
     mirror = MirrorServer(token, far_host=far_host, seed=args.seed,
-                          log_interval_s=args.log_interval_s)
+                          log_interval_s=args.log_interval_s,
+                          source_rate_per_s=args.source_rate_hz)
 
     async def main() -> None:
         try:
