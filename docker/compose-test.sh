@@ -4,8 +4,10 @@
 #
 # Starts a private Docker daemon (temporary data and exec roots, its own socket, overlay2
 # or else vfs, no iptables, no default bridge), builds a stand-in base image with debootstrap when the
-# default one cannot be pulled, brings the compose file up (`up -d --build`), waits until
-# every site is healthy, runs docker/compose_check.py through the published ports, then
+# default one cannot be pulled, brings the compose file up (`up -d --build`) twice, with
+# the delays in the sites (COHAPTIC_NETEM=app, the baseline) and then in the kernel's path
+# (auto: netem, else the kernel-path delayer), waits each time until every site is
+# healthy and runs docker/compose_check.py through the published ports, then
 # `down --rmi local`, checks that nothing of the project is left, and stops the daemon:
 # always, whatever failed (trap). Where no daemon can be started it says so and passes.
 #
@@ -58,6 +60,7 @@ export COMPOSE_DOCKER_CLI_BUILD=0 DOCKER_BUILDKIT=0 COMPOSE_PROJECT_NAME=$projec
 # client waits longer than docker-compose's default 60 s for each answer.
 export COMPOSE_HTTP_TIMEOUT=600 DOCKER_CLIENT_TIMEOUT=600
 created_token=""
+created_wheels=""
 daemon_pid=""
 up_done=""
 base_id=""
@@ -108,6 +111,7 @@ cleanup() {
   fi
   stop_daemon
   [[ -z $created_token ]] || rm -f "$created_token"
+  [[ -z $created_wheels ]] || rm -rf docker/wheels
   rm -rf "$work"
   if [[ -n $skipped ]]; then :
   elif [[ $rc == 0 ]]; then say "passed in $(elapsed)"
@@ -212,40 +216,74 @@ fi
 
 base_id=$(docker image inspect -f '{{.Id}}' "$COHAPTIC_BASE_IMAGE" | cut -d: -f2 | cut -c1-12)
 
-# ------------------------------------------------------------------- up
+# ------------------------------------------------------------------- up, twice
+# Run 1, the baseline: the sites delay their own links (COHAPTIC_NETEM=app). Run 2: auto,
+# which here (a kernel without netem) is the kernel-path delayer; its copies may diverge
+# at most 1.5x the baseline's, with the session's round trips (compose_check.py). Both on
+# datagrams where the compose file passes COHAPTIC_TRANSPORT (default udp here).
 if [[ ! -f docker/secrets/token.txt ]]; then
   mkdir -p docker/secrets
   (umask 022; "$PY" -c 'import secrets; print(secrets.token_urlsafe(32))' >docker/secrets/token.txt)
   created_token=docker/secrets/token.txt
 fi
-say "docker-compose up -d --build ($(elapsed) so far)"
-up_done=1
-up_rc=0
-timeout 600 "${dc_cmd[@]}" up -d --build >"$work/up.log" 2>&1 || up_rc=$?
-if [[ $up_rc != 0 ]]; then
-  say "error: docker-compose up failed (exit $up_rc):"
-  grep -v -E '^ *(Collecting|Downloading|Using cached|Requirement already|Getting|Preparing|Building|Created|Stored|Removing|Installing|Successfully|Obtaining|Running in|---> )' "$work/up.log" | tail -25
-  exit 1
+if grep -q COHAPTIC_TRANSPORT docker-compose.yml; then
+  export COHAPTIC_TRANSPORT=${COHAPTIC_TRANSPORT:-udp}
+  say "transport: $COHAPTIC_TRANSPORT (COHAPTIC_TRANSPORT)"
 fi
-say "built and started in $(elapsed); waiting for the sites to be healthy"
+# The kernel-path delayer's netfilterqueue, built here as a wheel for the image (no gcc
+# in the image); without it the auto run is compared as netem or the application's.
+kernel_run=""
+if [[ -z $(ls docker/wheels/*.whl 2>/dev/null) ]]; then
+  mkdir -p docker/wheels
+  created_wheels=1
+  if "$PY" -m pip wheel --quiet --no-deps --no-cache-dir -w docker/wheels 'netfilterqueue>=1.1' >"$work/wheel.log" 2>&1; then
+    kernel_run=1
+  else
+    say "no netfilterqueue wheel (needs gcc and libnetfilter-queue-dev): $(tail -1 "$work/wheel.log" | cut -c1-160)"
+  fi
+else
+  kernel_run=1
+fi
 
-services=$(dc config --services)
-deadline=$(($(date +%s) + 180))
-while :; do
-  states=""
-  for s in $services; do
-    id=$(dc ps -q "$s")
-    states+="$s=$(docker inspect -f '{{.State.Status}}/{{if .State.Health}}{{.State.Health.Status}}{{end}}' "$id") "
+services=""
+up_and_healthy() {  # LABEL
+  say "$1: docker-compose up -d --build ($(elapsed) so far)"
+  up_done=1
+  local up_rc=0 states id s deadline
+  timeout 600 "${dc_cmd[@]}" up -d --build >"$work/up.log" 2>&1 || up_rc=$?
+  if [[ $up_rc != 0 ]]; then
+    say "error: docker-compose up failed (exit $up_rc):"
+    grep -v -E '^ *(Collecting|Downloading|Using cached|Requirement already|Getting|Preparing|Building|Created|Stored|Removing|Installing|Successfully|Obtaining|Running in|---> )' "$work/up.log" | tail -25
+    exit 1
+  fi
+  say "$1: built and started in $(elapsed); waiting for the sites to be healthy"
+  services=$(dc config --services)
+  deadline=$(($(date +%s) + 180))
+  while :; do
+    states=""
+    for s in $services; do
+      id=$(dc ps -q "$s")
+      states+="$s=$(docker inspect -f '{{.State.Status}}/{{if .State.Health}}{{.State.Health.Status}}{{end}}' "$id") "
+    done
+    [[ $states == *exited* || $states == *dead* ]] && { say "error: a site stopped: $states"; exit 1; }
+    [[ $(grep -o 'running/healthy' <<<"$states" | wc -l) == $(wc -w <<<"$services") ]] && break
+    (($(date +%s) < deadline)) || { say "error: not healthy in time: $states"; exit 1; }
+    sleep 2
   done
-  [[ $states == *exited* || $states == *dead* ]] && { say "error: a site stopped: $states"; exit 1; }
-  [[ $(grep -o 'running/healthy' <<<"$states" | wc -l) == $(wc -w <<<"$services") ]] && break
-  (($(date +%s) < deadline)) || { say "error: not healthy in time: $states"; exit 1; }
-  sleep 2
-done
-say "all healthy after $(elapsed): $states"
-for s in $services; do
-  dc logs --no-color "$s" 2>&1 | grep -m3 'cohaptic-netem:' | sed "s/^/  /" || true
-done
+  say "$1: all healthy after $(elapsed): $states"
+  for s in $services; do
+    dc logs --no-color "$s" 2>&1 | grep -m4 'cohaptic-netem:' | sed "s/^/  /" || true
+  done
+}
 
 # ------------------------------------------------------------------- checks
-"$PY" docker/compose_check.py --token-file docker/secrets/token.txt --json "$work/check.json"
+COHAPTIC_NETEM=app up_and_healthy "baseline (delays in the application)"
+"$PY" docker/compose_check.py --token-file docker/secrets/token.txt --expect-emulation app \
+  --json "$work/baseline.json"
+timeout 180 "${dc_cmd[@]}" down --volumes --remove-orphans -t 5 >"$work/down.log" 2>&1 ||
+  { say "error: docker-compose down between the runs failed:"; tail -5 "$work/down.log"; exit 1; }
+expect=netem,kernel
+[[ -n $kernel_run ]] || expect=netem,app
+COHAPTIC_NETEM=auto up_and_healthy "auto (netem, else the kernel-path delayer)"
+"$PY" docker/compose_check.py --token-file docker/secrets/token.txt --expect-emulation "$expect" \
+  --baseline-json "$work/baseline.json" --json "$work/check.json"

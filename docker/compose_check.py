@@ -1,11 +1,15 @@
 """The compose demo, checked from the host through its published ports (docs/docker.md).
 
 Run by ``docker/compose-test.sh`` once every container is healthy: each site answers on
-127.0.0.1:800n; every link is connected and shaped (netem or the site's own emulation);
-each link's measured round trip is the session's within ±(10 % + 3 ms); each haptic
-loop runs at >= 990 Hz (the median of its own 1 s rate, Ch 3's 1 kHz) at nice -10 or
-better (the container's CAP_SYS_NICE kept by the entrypoint, docs/site.md); and a scheme
-changed live at one site reaches all of them (and back). Exit status 0 only if all hold.
+127.0.0.1:800n; every link is connected and shaped (netem, the kernel-path delayer or the
+site's own emulation: ``--expect-emulation``); each link's measured round trip is the
+session's within ±(10 % + 3 ms); each haptic loop runs at >= 990 Hz (the median of its own
+1 s rate, Ch 3's 1 kHz) at nice -10 or better (the container's CAP_SYS_NICE kept by the
+entrypoint, docs/site.md); no packet was refused as ``peer:range``; the copy discrepancy
+(RMS over one cycle of the simulated users' scenarios of every site's distance to each
+peer's copy) is at most 1.5x a baseline run's (``--baseline-json``), or 1 mm above it;
+and a scheme changed live at one site reaches all of them (and back). Exit status 0 only
+if all hold.
 """
 
 from __future__ import annotations
@@ -20,10 +24,15 @@ import urllib.request
 from typing import Any, Callable
 
 from cohaptic.engine import load_session
+from cohaptic.engine.scenarios import DEFAULT_DURATION_S, SCENARIOS
 from cohaptic.site.scheduling import LOOP_NICE
 
 RTT_REL_TOL, RTT_ABS_TOL_MS = 0.10, 3.0
 MIN_LOOP_HZ = 990.0
+DISCREPANCY_RATIO = 1.5          # against the baseline run (delays in the application)
+DISCREPANCY_FLOOR_MM = 1.0       # ... or this much above it: two runs of a 2 mm RMS differ
+                                 # by their scenario phases alone
+DISCREPANCY_HZ = 4.0
 
 
 def get(port: int, path: str, timeout_s: float = 10.0) -> Any:
@@ -75,7 +84,13 @@ def main() -> int:
     ap.add_argument("--json", default=None, metavar="FILE", help="also write the numbers here")
     ap.add_argument("--settle-s", type=float, default=60.0,
                     help="how long round trips and loop rates may take to meet their bounds")
+    ap.add_argument("--expect-emulation", default="netem,kernel,app", metavar="LIST",
+                    help="who may shape the links (comma-separated: netem, kernel, app)")
+    ap.add_argument("--baseline-json", default=None, metavar="FILE",
+                    help="another run's --json: the copy discrepancy may be at most "
+                         f"{DISCREPANCY_RATIO:g}x its")
     args = ap.parse_args()
+    expected = set(args.expect_emulation.split(","))
     session = load_session(args.session)
     token = open(args.token_file).readline().strip()
     port = {i: args.api_port_base + i for i in session.site_ids}
@@ -107,10 +122,13 @@ def main() -> int:
                 got_ms = row["rtt_median_ms"]
                 tol_ms = RTT_REL_TOL * want_ms + RTT_ABS_TOL_MS
                 report["links"][f"{i}->{j}"] = {"rtt_median_ms": got_ms, "rtt_min_ms": row["rtt_min_ms"],
+                                                "jitter_ms": row.get("jitter_ms"),
                                                 "session_rtt_ms": want_ms, "tolerance_ms": tol_ms,
-                                                "emulation": row["emulation"]}
-                if row["emulation"] not in ("netem", "app"):
-                    errors.append(f"link {i}->{j}: emulation {row['emulation']!r}, expected netem or app")
+                                                "emulation": row["emulation"],
+                                                "transport": row.get("transport")}
+                if row["emulation"] not in expected:
+                    errors.append(f"link {i}->{j}: emulation {row['emulation']!r}, expected "
+                                  f"{' or '.join(sorted(expected))}")
                 if got_ms is None or abs(got_ms - want_ms) > tol_ms:
                     errors.append(f"link {i}->{j}: RTT {got_ms} ms (min {row['rtt_min_ms']}), "
                                   f"session {want_ms:.0f} ms ± {tol_ms:.1f} ms")
@@ -120,7 +138,8 @@ def main() -> int:
     for name, link in report["links"].items():
         print(f"compose-check: link {name}: RTT {link['rtt_median_ms']:6.1f} ms median, "
               f"{link['rtt_min_ms']:6.1f} min (session {link['session_rtt_ms']:.0f} ms "
-              f"± {link['tolerance_ms']:.1f}), shaped by {link['emulation']}")
+              f"± {link['tolerance_ms']:.1f}), jitter {link['jitter_ms'] or 0:.1f} ms, shaped by "
+              f"{link['emulation']}, transport {link['transport'] or 'ws'}")
 
     # Loops: the loop's own rate over its last second, sampled for 5 s; the median; again
     # until all are fast enough or the settle time is over.
@@ -146,6 +165,39 @@ def main() -> int:
     for i, hz in report["loops_hz"].items():
         print(f"compose-check: site {i}: loop {hz['median']:.1f} Hz (median over 5 s, min "
               f"{hz['min']:.1f}), nice {hz['nice']}")
+
+    # The copies: every site's distance to each peer's last copy, sampled; and no packet
+    # refused as out of the peers' limits (an honest peer's, delayed, is never).
+    # Over one whole cycle of the simulated users' scenarios (each slot holds its move
+    # there), so that two runs compare the same mix of pushing and standing off.
+    cycle_s = sum(DEFAULT_DURATION_S[n] for n in SCENARIOS)
+    samples: list[float] = []
+    t_end = time.monotonic() + cycle_s
+    while time.monotonic() < t_end:
+        for i in port:
+            try:
+                samples += get(port[i], "/api/metrics")["sync"]["copy_discrepancy_m"].values()
+            except (OSError, ValueError, KeyError):
+                pass
+        time.sleep(1.0 / DISCREPANCY_HZ)
+    rms_mm = (statistics.fmean(x * x for x in samples) ** 0.5) * 1e3 if samples else float("nan")
+    report["discrepancy_rms_mm"] = rms_mm
+    refused = {}
+    for i in port:
+        m = get(port[i], "/api/metrics")
+        refused[str(i)] = int(m["sync"].get("peer_range", 0)) + int(m["rejected"].get("peer:range", 0))
+    report["peer_range"] = refused
+    line = f"compose-check: copy discrepancy RMS {rms_mm:.2f} mm ({len(samples)} samples)"
+    if args.baseline_json:
+        base_mm = json.load(open(args.baseline_json))["discrepancy_rms_mm"]
+        report["baseline_discrepancy_rms_mm"] = base_mm
+        line += f", {rms_mm / base_mm:.2f}x the baseline's {base_mm:.2f} mm"
+        if not rms_mm <= max(DISCREPANCY_RATIO * base_mm, base_mm + DISCREPANCY_FLOOR_MM):
+            failures.append(f"copy discrepancy RMS {rms_mm:.2f} mm > {DISCREPANCY_RATIO:g} x the "
+                            f"baseline's {base_mm:.2f} mm (and > it + {DISCREPANCY_FLOOR_MM:g} mm)")
+    print(line + f"; peer:range refusals {refused}")
+    if any(refused.values()):
+        failures.append(f"packets refused as peer:range: {refused}")
 
     # A live scheme change at one site reaches every site; then back from another.
     ids = sorted(port)
