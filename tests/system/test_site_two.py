@@ -98,7 +98,7 @@ def test_a_gain_change_at_one_site_is_applied_at_the_other(linked):
     s1, s2 = linked
     # both sites check the change (the proposer, then the voter): let their analysis
     # imports finish first (tens of seconds at load 30), within the client's 30 s wait
-    wait_until(lambda: all("analysis ready" in s.log() for s in (s1, s2)), 300,
+    wait_until(lambda: all("analysis ready" in s.log() for s in (s1, s2)), 200,
                "the analysis imports", poll_s=0.2)
     r = s1.put("/api/session/gains", {"site": 2, "peer": 1, "copy_stiffness_n_per_m": 40.0})
     assert r.status_code == 200, r.text
