@@ -103,7 +103,8 @@ def _delta() -> float:
     return _worker.delta
 
 
-PAST_ONE_SLACK = 1e-3     # a configuration already past 1 may not get this much worse
+GROWTH_LIMIT = 1.01       # other configurations: a mode growing faster than this is refused
+PAST_ONE_SLACK = 1e-3     # a configuration already past that may not get this much worse
 _radii_cache: dict[str, dict[str, float] | None] = {}
 
 
@@ -121,9 +122,10 @@ def stability_problem(new: dict[str, float], old: Callable[[], dict[str, float] 
     The thesis's design check (Ch 6 B: the forcing user, the highest id, coupled alone,
     and no user coupled) must stay under δ; its worst radius is reported first, as
     ``cohaptic.analysis.is_stable`` gives it. Every other configuration (each other user
-    coupled alone, every user coupled) must not grow: ρ < 1, or no more than
-    :data:`PAST_ONE_SLACK` past the session in force where that already sits past 1
-    (two-user-no-prediction with every user coupled, ρ 1.0023 with pure-mass hands).
+    coupled alone, every user coupled) must not grow: ρ < :data:`GROWTH_LIMIT` (1.01:
+    the thesis's own two-user-no-prediction design sits at 1.0023 with every user coupled,
+    a mode that the hands' damping, absent from pure-mass hands, holds), or no more than
+    :data:`PAST_ONE_SLACK` worse than the session in force where that is already past it.
     ``old`` gives the session in force's radii, asked for only when one is needed.
     """
     strict = [k for k in new if k.endswith((f":user{forcing_site}", ":no_user"))]
@@ -133,9 +135,9 @@ def stability_problem(new: dict[str, float], old: Callable[[], dict[str, float] 
     for key in sorted(new, key=lambda k: -new[k]):
         if key in strict:
             continue
-        if new[key] < 1.0:
+        if new[key] < GROWTH_LIMIT:
             continue
-        limit = max(1.0, (old() or {}).get(key, 0.0) + PAST_ONE_SLACK)
+        limit = max(GROWTH_LIMIT, (old() or {}).get(key, 0.0) + PAST_ONE_SLACK)
         if new[key] >= limit:
             return _config_label(key), new[key], limit
     return None
@@ -360,6 +362,15 @@ class SessionControl:
     def change_session(self, new: Session) -> dict[str, Any]:
         """Validate, agree and apply a whole design at once (scheme and every gain: a
         schedule's row), with the checks a peer's proposal gets."""
+        with self._lock:
+            base = self.runtime.session
+            return self._apply(base, validate_remote_change(base, new))
+
+    def change_session(self, new: Any) -> dict[str, Any]:
+        """Validate, agree and apply a whole new session (the schedule follower's rows):
+        only its scheme and gains may differ, checked as a peer's proposal is."""
+        if not isinstance(new, Session):
+            raise SessionError("session", "must be a Session")
         with self._lock:
             base = self.runtime.session
             return self._apply(base, validate_remote_change(base, new))

@@ -10,7 +10,7 @@ import pytest
 from cohaptic.bridge.agreement import (ChangeAgreement, apply_tick, live_change,
                                        live_change_problem, tick_time_unix_s)
 from cohaptic.engine import load_session
-from cohaptic.site.session_control import PAST_ONE_SLACK, stability_problem
+from cohaptic.site.session_control import GROWTH_LIMIT, PAST_ONE_SLACK, stability_problem
 
 S = load_session("three-user")
 
@@ -98,13 +98,16 @@ def test_the_thesis_check_keeps_delta_and_the_others_may_not_grow():
     # another user alone past 1 (the check that let site 1's gain through)
     got = stability_problem({**RADII, "free:user1": 4285.0}, lambda: None, 0.99, 3)
     assert got[:2] == ("user 1 coupled alone, free motion", 4285.0)
-    # between delta and 1: kept (three-user's own user 1 sits at 0.992)
+    # between delta and the growth limit: kept (three-user's own user 1 sits at 0.992,
+    # two-user-no-prediction with every user coupled at 1.0023)
     assert stability_problem({**RADII, "free:user1": 0.992}, lambda: None, 0.99, 3) is None
-    # already past 1 in force: no more than the slack worse
-    old = {**RADII, "free:all_users": 1.0023}
-    assert stability_problem({**RADII, "free:all_users": 1.0023}, lambda: old, 0.99, 3) is None
-    worse = 1.0023 + 2 * PAST_ONE_SLACK
+    assert stability_problem({**RADII, "free:all_users": 1.0023}, lambda: None, 0.99, 3) is None
+    # already past the limit in force: no more than the slack worse
+    old = {**RADII, "free:all_users": 1.05}
+    assert stability_problem({**RADII, "free:all_users": 1.05}, lambda: old, 0.99, 3) is None
+    worse = 1.05 + 2 * PAST_ONE_SLACK
     assert stability_problem({**RADII, "free:all_users": worse}, lambda: old, 0.99, 3) is not None
+    assert GROWTH_LIMIT == 1.01
 
 
 @pytest.mark.parametrize("k", [2100.0])
