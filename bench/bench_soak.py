@@ -121,9 +121,10 @@ async def _oversized(port: int) -> None:
 def _half_open(port: int, n: int) -> list[socket.socket]:
     socks = []
     for k in range(n):
-        s = socket.create_connection(("127.0.0.1", port), timeout=5)
+        s = socket.create_connection(("127.0.0.1", port), timeout=5,   # a stranger: another
+                                     source_address=("127.0.0.2", 0))   # address than the probes
         if k % 2:
-            s.sendall(b"GET /api/health HTTP/1.1\r\nHost: x\r\n")
+            s.sendall(b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n")
         socks.append(s)
     return socks
 
