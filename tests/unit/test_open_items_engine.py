@@ -1,5 +1,6 @@
-"""The open items in the fast engine: the predicted hand, ring and line run compiled
-and agree with the reference tick; a relaying star runs on the reference (named)."""
+"""The open items in the fast engine: the predicted hand, ring and line and mixed packet
+periods run compiled and agree with the reference tick; a relaying star runs on the
+reference (named)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,9 @@ def _cases():
     yield "three-coupled", three.replace(hand_predictor="coupled"), "push-to-wall"
     yield "four-ring", parse_session(four_sites("ring")), "push-together"
     yield "four-line-velocity", parse_session(four_sites("line", hand_predictor="velocity")), "push-together"
+    mixed = three.to_dict()
+    mixed["links"][0]["packet_period_s"] = 0.004      # 1-2 at 4 ms, the others at 8 ms
+    yield "mixed-periods", parse_session(mixed), "push-together"
 
 
 @pytest.mark.parametrize("name, session, scenario", list(_cases()), ids=[c[0] for c in _cases()])
