@@ -76,6 +76,8 @@ def test_a_hand_never_arrives_inside_the_box(tmp_path):
                 state = sp.get("/api/state")
                 assert math.dist(state["hip_pos"], face) < 1e-6
                 assert math.dist(state["box_pos"], box) < 2e-3          # nothing struck it
+                print(f"re-homing into the box: hand held on the face, box moved "
+                      f"{math.dist(state['box_pos'], box) * 1e3:.3f} mm; {_counts(sp)}")
                 # a re-homing outside the box is taken after the agreeing samples
                 for _ in range(15):
                     await dev.send(far)
