@@ -4,7 +4,6 @@ recording drained from the loop's thread."""
 
 from __future__ import annotations
 
-import struct
 
 import numpy as np
 import pytest
@@ -12,7 +11,6 @@ import pytest
 from cohaptic.analysis import is_stable
 from cohaptic.engine import load_session
 from cohaptic.site import ipc
-from cohaptic.site.loop.haptic_loop import RAMP_S, STALE_AFTER_S, HapticLoop, LoopConfig
 from cohaptic.site.session_control import (
     UnstableChange,
     validate_gain_change,
@@ -49,49 +47,6 @@ def test_seqlock_never_returns_a_torn_copy_of_a_concurrent_writer_in_another_pro
         block.close()
 
 
-_HEADER = struct.Struct("<Q")      # the block's sequence number, before the payload
-
-
-def _held_block(payload: tuple[float, ...]) -> tuple[ipc.SeqlockBlock, struct.Struct]:
-    """A block with a first payload published, then a second write begun (seq odd)."""
-    st = struct.Struct(f"<{len(payload)}d")
-    block = ipc.SeqlockBlock(st.size)
-    block.write(st.pack_into, *([0.0] * len(payload)))       # seq 2: published
-    _HEADER.pack_into(block.buf, 0, 3)                       # seq 3: a write begins
-    st.pack_into(block.buf, _HEADER.size, *payload)
-    return block, st
-
-
-# ------------------------------------------------------------------ timing statistics
-# ------------------------------------------------------------------ the loop's device output
-@pytest.fixture
-def ws_loop():
-    session = load_session("two-user-prediction")
-    layout = ipc.SnapshotLayout(1, session.peers(1))
-    block = ipc.SeqlockBlock(layout.size)
-    ring = ipc.TraceRing(1, 64)
-    main_end, loop_end = ipc.channel_pair()
-    cfg = LoopConfig(session=session, site_id=1, device="ws", snapshot_name=block.name,
-                     trace_name=ring.name, trace_capacity=64)
-    loop = HapticLoop(cfg, loop_end)
-    yield loop, ipc.Channel(main_end), session
-    loop.shutdown()
-    block.close()
-    ring.close()
-
-
-def _forces(ch: ipc.Channel) -> list[tuple]:
-    out = []
-    while (msg := ch.recv()) is not None:
-        m = ipc.decode(msg)
-        if isinstance(m, ipc.DeviceForce):
-            out.append((m.seq, m.t_s, m.force_n))
-    return out
-
-
-@pytest.mark.parametrize("age_s,scale", [(0.0, 1.0), (STALE_AFTER_S, 1.0),
-                                         (STALE_AFTER_S + RAMP_S / 2, 0.5),
-                                         (STALE_AFTER_S + RAMP_S, 0.0), (1.0, 0.0)])
 # ------------------------------------------------------------------ live changes
 def test_gain_change_touches_only_the_named_direction_and_site():
     s = load_session("three-user")
@@ -104,17 +59,6 @@ def test_gain_change_touches_only_the_named_direction_and_site():
     assert new.site(1) == s.site(1)
 
 
-@pytest.mark.parametrize("change,field", [
-    ({"peer": 2, "user_stiffness_n_per_m": 1.0}, "site"),
-    ({"site": 1, "user_stiffness_n_per_m": 1.0}, "peer"),
-    ({"site": 1, "peer": 1, "user_stiffness_n_per_m": 1.0}, "peer"),
-    ({"site": 1, "peer": 2, "user_stiffness_n_per_m": -1.0}, "user_stiffness_n_per_m"),
-    ({"site": 1, "peer": 2, "user_stiffness_n_per_m": float("nan")}, "user_stiffness_n_per_m"),
-    ({"site": 1, "peer": 2, "user_stiffness_n_per_m": True}, "user_stiffness_n_per_m"),
-    ({"site": 1, "peer": 2, "stiffness": 1.0}, "stiffness"),
-    ({"site": 1}, "body"),
-    ({"pairs": {"1-9": {"copy_stiffness_n_per_m": 1.0}}}, "pairs.1-9"),
-])
 def test_unstable_gains_are_refused_with_the_analysis_radius_unless_forced():
     s = load_session("two-user-prediction")
     change = {"site": 1, "peer": 2, "copy_stiffness_n_per_m": 50000.0}
@@ -133,8 +77,7 @@ def test_grouped_gain_changes_apply_together():
     assert new.gains(1, 3).user_damping_n_s_per_m == 1.1
 
 
-# ------------------------------------------------------------------ tokens
-# ------------------------------------------------------------------ the simulated user
+# ------------------------------------------------------------------ recording
 def test_recording_from_another_thread_while_the_loop_thread_drains(tmp_path):
     """The viewer starts and stops recordings from its own threads."""
     import asyncio
