@@ -205,8 +205,11 @@ async def _try_peer(port: int, hello: dict, frames: list[bytes]) -> tuple[dict, 
     async with websockets.connect(f"ws://127.0.0.1:{port}/ws/peer") as ws:
         await ws.send(json.dumps(hello))
         reply = json.loads(await ws.recv())
-        for f in frames:
-            await ws.send(f)
+        try:
+            for f in frames:                  # a refused one is closed under them
+                await ws.send(f)
+        except websockets.ConnectionClosed as exc:
+            return reply, exc.rcvd.code if exc.rcvd else 1006
         try:
             while True:
                 await asyncio.wait_for(ws.recv(), 10.0)
