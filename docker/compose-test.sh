@@ -246,11 +246,11 @@ else
 fi
 
 services=""
-up_and_healthy() {  # LABEL
-  say "$1: docker-compose up -d --build ($(elapsed) so far)"
+up_and_healthy() {  # LABEL BUILD_FLAG (--build the first time, --no-build: the same image)
+  say "$1: docker-compose up -d $2 ($(elapsed) so far)"
   up_done=1
   local up_rc=0 states id s deadline
-  timeout 600 "${dc_cmd[@]}" up -d --build >"$work/up.log" 2>&1 || up_rc=$?
+  timeout 600 "${dc_cmd[@]}" up -d "$2" >"$work/up.log" 2>&1 || up_rc=$?
   if [[ $up_rc != 0 ]]; then
     say "error: docker-compose up failed (exit $up_rc):"
     grep -v -E '^ *(Collecting|Downloading|Using cached|Requirement already|Getting|Preparing|Building|Created|Stored|Removing|Installing|Successfully|Obtaining|Running in|---> )' "$work/up.log" | tail -25
@@ -277,13 +277,14 @@ up_and_healthy() {  # LABEL
 }
 
 # ------------------------------------------------------------------- checks
-COHAPTIC_NETEM=app up_and_healthy "baseline (delays in the application)"
+COHAPTIC_NETEM=app up_and_healthy "baseline (delays in the application)" --build
 "$PY" docker/compose_check.py --token-file docker/secrets/token.txt --expect-emulation app \
   --json "$work/baseline.json"
 timeout 180 "${dc_cmd[@]}" down --volumes --remove-orphans -t 5 >"$work/down.log" 2>&1 ||
   { say "error: docker-compose down between the runs failed:"; tail -5 "$work/down.log"; exit 1; }
 expect=netem,kernel
 [[ -n $kernel_run ]] || expect=netem,app
-COHAPTIC_NETEM=auto up_and_healthy "auto (netem, else the kernel-path delayer)"
+# The same image (a rebuild would leave the first one behind, and could differ from it).
+COHAPTIC_NETEM=auto up_and_healthy "auto (netem, else the kernel-path delayer)" --no-build
 "$PY" docker/compose_check.py --token-file docker/secrets/token.txt --expect-emulation "$expect" \
   --baseline-json "$work/baseline.json" --json "$work/check.json"
