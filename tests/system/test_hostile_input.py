@@ -22,7 +22,7 @@ import websockets
 from cohaptic.devices.ws_protocol import encode_hello
 from cohaptic.engine import load_session
 from cohaptic.engine.limits import limits_for
-from cohaptic.site.api.http_limits import HEAD_TIMEOUT_S
+from cohaptic.site.api.http_limits import HEAD_TIMEOUT_S, MAX_PER_SOURCE
 from site_helpers import TOKEN, free_port, site_process, start_site, wait_until
 
 pytestmark = pytest.mark.timeout(240)
@@ -274,11 +274,14 @@ def test_an_impostor_with_the_token_but_not_site_1s_secret_is_refused(tmp_path):
 
     token, files = _keys(tmp_path)
     p2 = free_port()
-    s2 = start_site(tmp_path, session=SESSION, site=2, device="sim", api_port=p2, token=token,
-                    extra_args=["--site-secrets", files[2]])
-    s1 = start_site(tmp_path, session=SESSION, site=1, device="sim", token=token,
-                    peers={2: f"ws://127.0.0.1:{p2}"}, extra_args=["--site-secrets", files[1]])
+    started = []
     try:
+        s2 = start_site(tmp_path, session=SESSION, site=2, device="sim", api_port=p2,
+                        token=token, extra_args=["--site-secrets", files[2]])
+        started.append(s2)
+        started.append(start_site(tmp_path, session=SESSION, site=1, device="sim", token=token,
+                                  peers={2: f"ws://127.0.0.1:{p2}"},
+                                  extra_args=["--site-secrets", files[1]]))
         wait_until(lambda: _heard(s2, 1), 40, "the real site 1 heard (its key is taken)")
         fp = s2.get("/api/session")["fingerprint"]
 
@@ -294,8 +297,8 @@ def test_an_impostor_with_the_token_but_not_site_1s_secret_is_refused(tmp_path):
         assert _peer_view(s2, 1)["connects"] == 1
         wait_until(lambda: _heard(s2, 1), 20, "the real site 1 still heard")
     finally:
-        s1.stop()
-        s2.stop()
+        for sp in reversed(started):
+            sp.stop()
 
 
 def test_a_second_process_as_site_1_is_refused_once_and_the_link_stays(tmp_path):
@@ -303,14 +306,16 @@ def test_a_second_process_as_site_1_is_refused_once_and_the_link_stays(tmp_path)
     per link in 20 s (199 log lines), never detected. The newer one is now refused as a
     ``duplicate``, told so in one line, and retries rarely; the first keeps its link."""
     p2 = free_port()
-    s2 = start_site(tmp_path, session=SESSION, site=2, device="sim", api_port=p2)
-    first = start_site(tmp_path, session=SESSION, site=1, device="sim",
-                       peers={2: f"ws://127.0.0.1:{p2}"})
-    second = None
+    started = []
     try:
+        s2 = start_site(tmp_path, session=SESSION, site=2, device="sim", api_port=p2)
+        started.append(s2)
+        started.append(start_site(tmp_path, session=SESSION, site=1, device="sim",
+                                  peers={2: f"ws://127.0.0.1:{p2}"}))
         wait_until(lambda: _heard(s2, 1), 40, "the first site 1 heard")
         second = start_site(tmp_path, session=SESSION, site=1, device="sim",
                             peers={2: f"ws://127.0.0.1:{p2}"})
+        started.append(second)
         wait_until(lambda: "duplicate" in (_peer_view(second, 2)["last_error"] or ""), 30,
                    "the second site 1 told it is a duplicate")
         t0 = time.monotonic()
@@ -325,9 +330,8 @@ def test_a_second_process_as_site_1_is_refused_once_and_the_link_stays(tmp_path)
         assert not _peer_view(second, 2)["connected"]
         wait_until(lambda: _heard(s2, 1), 20, "the first site 1 still heard")
     finally:
-        for sp in (second, first, s2):
-            if sp is not None:
-                sp.stop()
+        for sp in reversed(started):
+            sp.stop()
 
 
 def test_a_forged_sequence_number_does_not_poison_the_loss(tmp_path):
@@ -469,10 +473,13 @@ def test_a_stranger_holding_connections_locks_out_no_probe_and_no_peer(tmp_path)
     scale = min(1.0, budget / (n_ws + n_half))
     n_ws, n_half = int(n_ws * scale), int(n_half * scale)
     p1, p2 = free_port(), free_port()
-    s2 = start_site(tmp_path, session=SESSION, site=2, device="sim", api_port=p2)
-    s1 = start_site(tmp_path, session=SESSION, site=1, device="sim", api_port=p1,
-                    peers={2: f"ws://127.0.0.1:{p2}"})
+    started = []
     try:
+        s2 = start_site(tmp_path, session=SESSION, site=2, device="sim", api_port=p2)
+        started.append(s2)
+        s1 = start_site(tmp_path, session=SESSION, site=1, device="sim", api_port=p1,
+                        peers={2: f"ws://127.0.0.1:{p2}"})
+        started.append(s1)
         wait_until(lambda: _heard(s2, 1), 40, "site 1 heard before the attack")
         assert _probe(p2)                                     # well-formed: answered
         PROBE_LATENCIES_S.clear()
@@ -485,22 +492,27 @@ def test_a_stranger_holding_connections_locks_out_no_probe_and_no_peer(tmp_path)
             wait_until(lambda: not _heard(s2, 1), 10, "site 1 silent")
             s1 = start_site(tmp_path, session=SESSION, site=1, device="sim", api_port=p1,
                             peers={2: f"ws://127.0.0.1:{p2}"})   # ... and is back
+            started.append(s1)
             t0 = time.monotonic()
             wait_until(lambda: _heard(s2, 1), 60, "the restarted site 1 heard during the attack")
             heard_s = time.monotonic() - t0
             answered += [_probe(p2) for _ in range(5)]
             rounds = stranger.rounds
-        rej = _rejected(s2)
-        refused = sum(v for k, v in rej.items() if k.startswith("http:source"))
+        def refused_per_source() -> int:
+            return sum(v for k, v in _rejected(s2).items() if k.startswith("http:source"))
+
+        # the first round alone: every connection past what the address may hold
+        wait_until(lambda: refused_per_source() >= n_ws + n_half - MAX_PER_SOURCE, 30,
+                   "the stranger's connections past its quota refused")
+        rej, refused = _rejected(s2), refused_per_source()
         print(f"stranger: {rounds} rounds of {n_ws} websockets + {n_half} half-open from "
               f"{STRANGER}; probes answered {sum(answered)}/{len(answered)} (slowest "
               f"{max(PROBE_LATENCIES_S, default=0):.2f} s); restarted site 1 "
               f"heard {heard_s:.2f} s after it answered; refused per source {refused}; {rej}")
         assert all(answered)
-        assert refused >= n_ws + n_half                       # the quota did the work
     finally:
-        s1.stop()
-        s2.stop()
+        for sp in reversed(started):
+            sp.stop()
 
 
 def test_a_host_that_is_not_the_sites_is_refused(tmp_path):
