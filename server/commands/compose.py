@@ -187,7 +187,10 @@ def run(args: argparse.Namespace) -> int:
     """Run ``cohaptic compose`` with the parsed ``args``; the exit status."""
     from ..engine import load_session
 
+    from .site import check_servable
+
     session = load_session(args.session)
+    check_servable(session)
     text = compose_text(session, _session_ref(args.session))
     if args.out is None:
         sys.stdout.write(text)

@@ -228,8 +228,11 @@ def run(args: argparse.Namespace) -> int:
     if args.transport is not None and args.transport not in ("auto", "udp", "ws"):
         raise CohapticError(f"--transport {args.transport!r}: choose one of auto, udp, ws")
     from ..engine.session import load_session
+    from .site import check_servable
 
-    site_ids = load_session(args.session).site_ids
+    demo_session = load_session(args.session)
+    check_servable(demo_session)
+    site_ids = demo_session.site_ids
     for i in site_ids:
         _check_free(args.api_port_base + i - 1, f"API of site {i}")
         if not headless:

@@ -287,6 +287,15 @@ def _schedule_follower(schedule: Any, runtime: Any, ctx: Any) -> Any:
                         ctx.session_control.change_session)
 
 
+def check_servable(session: Any) -> None:
+    """A session that live sites can't run as it says is one line at start, not a silent
+    plain star: relayed hands exist in the simulator and the model, not on the wire."""
+    if session.relay_via is not None:
+        raise CohapticError(f"session {session.name!r}: a star whose hub relays hands "
+                            f"(relay_via = {session.relay_via}) runs in the simulator and the "
+                            "model only; the peer packet has no room for relayed hands yet")
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``cohaptic site`` with the parsed ``args``; the exit status."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -308,6 +317,7 @@ def run(args: argparse.Namespace) -> int:
     if args.site not in session.site_ids:
         raise CohapticError(f"--site {args.site}: session {session.name!r} has sites "
                             f"{', '.join(map(str, session.site_ids))}")
+    check_servable(session)
     if args.link_profile is not None and not args.emulate_links:
         raise CohapticError(f"--link-profile {args.link_profile} needs --emulate-links "
                             "(the profile replaces the emulated links' delay and jitter)")
