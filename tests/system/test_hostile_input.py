@@ -205,6 +205,11 @@ def test_half_open_connections_are_closed_and_the_api_keeps_answering(tmp_path):
         waited = time.monotonic() - t0
         for s in socks:
             s.close()
+        # the client's kept-alive connection idled as long as the head timeout, which is
+        # also the server's keep-alive: a request on it now races its close; a fresh one
+        import httpx
+        sp.client.close()
+        sp.client = httpx.Client(base_url=sp.base_url, timeout=30.0)
         print(f"{closed} of {len(socks)} half-open connections closed after {waited:.1f} s")
         assert closed == len(socks) and waited < HEAD_TIMEOUT_S + 8
         rej = _rejected(sp)
