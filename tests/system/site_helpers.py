@@ -26,7 +26,7 @@ from typing import Any, Iterator, Sequence
 
 import httpx
 
-__all__ = ["free_port", "SiteProcess", "start_site", "site_process", "loop_clock", "pid_alive",
+__all__ = ["free_port", "SiteProcess", "start_site", "site_process", "linked_site_1", "loop_clock", "pid_alive",
            "wait_until",
            "REPO", "TOKEN"]
 
@@ -146,6 +146,21 @@ def site_process(tmp_path: Path, **kw: Any) -> Iterator[SiteProcess]:
         yield sp
     finally:
         sp.stop()
+
+
+@contextlib.contextmanager
+def linked_site_1(tmp_path: Path, **kw: Any) -> Iterator[SiteProcess]:
+    """Site 1 (as ``site_process``) with its peer site 2 running and linked: a live
+    change must be agreed by every site, and is refused while a peer is away."""
+    p2 = free_port()
+    with site_process(tmp_path, session="two-user-prediction", site=2, device="sim",
+                      api_port=p2) as s2:
+        with site_process(tmp_path, session="two-user-prediction", site=1, device="sim",
+                          peers={2: f"ws://127.0.0.1:{p2}"}, **kw) as site:
+            wait_until(lambda: site.get("/api/peers")[0]["connected"], 60, "the link to site 2")
+            wait_until(lambda: "analysis ready" in s2.log(), 200, "site 2's analysis",
+                       poll_s=0.2)
+            yield site
 
 
 def wait_until(predicate: Any, timeout_s: float, what: str, poll_s: float = 0.05) -> None:

@@ -181,7 +181,7 @@ def test_what_the_document_cannot_answer_falls_through_to_fastapi():
 
     async def get(path: str) -> httpx.Response:
         transport = httpx.ASGITransport(app=app)
-        async with httpx.AsyncClient(transport=transport, base_url="http://site") as client:
+        async with httpx.AsyncClient(transport=transport, base_url="http://127.0.0.1") as client:
             return await client.get(path)
 
     async def main() -> tuple[httpx.Response, httpx.Response]:

@@ -178,12 +178,12 @@ SCHEME_SELECT = "xpath=//*[text()='Scheme']/ancestor::*[.//input][1]//input[@rol
 
 def test_a_real_site_refuses_the_measured_attack_and_chromium_shows_how_to_unlock(tmp_path):
     from site_helpers import TOKEN as SITE_TOKEN
-    from site_helpers import site_process
+    from site_helpers import linked_site_1
     from viewer_browser import browser_page
 
     viewer_port = _free_port()
-    with site_process(tmp_path, session="two-user-prediction", site=1, device="sim",
-                      viewer=True, extra_args=["--viewer-port", str(viewer_port)]) as site:
+    # with its peer: an unlocked change must be agreed by every site of the session
+    with linked_site_1(tmp_path, viewer=True, extra_args=["--viewer-port", str(viewer_port)]) as site:
         assert f"viewer key {viewer_key(SITE_TOKEN)}" in site.log()
 
         def scheme() -> str:

@@ -12,7 +12,6 @@ probe in this test process, under the same machine load).
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import os
 import threading
 import time
@@ -23,7 +22,8 @@ import psutil
 import pytest
 
 from cohaptic.site.api.lag_probe import LagProbe
-from site_helpers import TOKEN, free_port, pid_alive, site_process, start_site, wait_until
+from site_helpers import (TOKEN, free_port, linked_site_1, pid_alive, site_process, start_site,
+                          wait_until)
 from viewer_wire import WireViewerClient
 
 pytestmark = pytest.mark.timeout(240)
@@ -38,21 +38,6 @@ def _maps(pid: int, fragment: str) -> bool:
 
 def _viewer(site) -> dict:
     return site.get("/api/metrics")["viewer"]
-
-
-@contextlib.contextmanager
-def _linked_site_1(tmp_path, **kw):
-    """Site 1 (as ``site_process``) with its peer site 2 running and linked: a live
-    change must be agreed by every site, and is refused while a peer is away."""
-    p2 = free_port()
-    with site_process(tmp_path, session="two-user-prediction", site=2, device="sim",
-                      api_port=p2) as s2:
-        with site_process(tmp_path, session="two-user-prediction", site=1, device="sim",
-                          peers={2: f"ws://127.0.0.1:{p2}"}, **kw) as site:
-            wait_until(lambda: site.get("/api/peers")[0]["connected"], 60, "the link to site 2")
-            wait_until(lambda: "analysis ready" in s2.log(), 200, "site 2's analysis",
-                       poll_s=0.2)
-            yield site
 
 
 def _unlocked(site, client: WireViewerClient) -> None:
@@ -137,7 +122,7 @@ def test_the_viewer_is_a_process_of_its_own_that_draws_the_loops_snapshot(tmp_pa
 
 def test_a_scheme_chosen_in_the_viewer_process_reaches_the_loop(tmp_path):
     vport = free_port()
-    with _linked_site_1(tmp_path, viewer=True, extra_args=["--viewer-port", str(vport)]) as site:
+    with linked_site_1(tmp_path, viewer=True, extra_args=["--viewer-port", str(vport)]) as site:
         assert site.get("/api/state")["scheme"] == "predictive"
         with WireViewerClient(vport) as client:
             _unlocked(site, client)
@@ -178,7 +163,7 @@ def test_no_event_loop_stall_at_start_or_under_live_changes(tmp_path):
     the worst lag of the last 2000 probe samples (10 s, the live changes) under 150 ms or
     four times this process's worst over its own last 2000 (a lag spent waiting for a
     core is the machine's, and this process waits too)."""
-    with _ReferenceProbe() as reference, _linked_site_1(tmp_path, viewer=True) as site:
+    with _ReferenceProbe() as reference, linked_site_1(tmp_path, viewer=True) as site:
         wait_until(lambda: "analysis ready" in site.log(), 120, f"no analysis:\n{site.log()}")
         wait_until(lambda: site.get("/api/metrics")["event_loop"]["samples"] > 2100, 90,
                    "the lag probe did not run")                # the start is out of the window
