@@ -31,3 +31,14 @@ def test_a_process_is_refused() -> None:
         subprocess.run([sys.executable, "-c", "pass"])
     with pytest.raises(UnitTierViolation):
         multiprocessing.get_context("spawn").Process(target=print).start()
+
+
+def test_no_two_test_files_share_a_name_across_the_tiers() -> None:
+    """pytest imports test files by their base name (rootdir mode): two alike would stop
+    the whole run at collection."""
+    from collections import Counter
+    from pathlib import Path
+
+    tests = Path(__file__).resolve().parents[1]
+    names = Counter(p.name for p in tests.rglob("test_*.py"))
+    assert not [n for n, k in names.items() if k > 1]
