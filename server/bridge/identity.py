@@ -35,9 +35,16 @@ def _mac(key: bytes, *parts: Any) -> str:
     return hmac.new(key, text, hashlib.sha256).hexdigest()
 
 
+def _offer(msg: dict[str, Any]) -> str:
+    """The datagram offer (port, nonce, mode) as signed: canonical JSON, so a man in the
+    middle of a plain-ws handshake can't redirect the link's datagrams or change its keys."""
+    return json.dumps(msg.get("udp"), sort_keys=True, separators=(",", ":"))
+
+
 def _hello_mac(key: bytes, msg: dict[str, Any], acceptor: int) -> str:
     return _mac(key, "cohaptic hello", BRIDGE_PROTOCOL_VERSION, msg.get("site"), acceptor,
-                msg.get("session"), msg.get("epoch", 0), msg.get("nonce"), msg.get("time_ms"))
+                msg.get("session"), msg.get("epoch", 0), msg.get("nonce"), msg.get("time_ms"),
+                _offer(msg))
 
 
 def sign_hello(hello_text: str, key: bytes, acceptor: int,
@@ -99,7 +106,7 @@ def sign_accept(accept_text: str, key: bytes, dialer: int, hello_nonce: str) -> 
     """The acceptor's ``accept`` with its proof over the hello's nonce."""
     msg = json.loads(accept_text)
     msg["proof"] = _mac(key, "cohaptic accept", BRIDGE_PROTOCOL_VERSION, msg.get("site"),
-                        dialer, msg.get("session"), msg.get("epoch", 0), hello_nonce)
+                        dialer, msg.get("session"), msg.get("epoch", 0), hello_nonce, _offer(msg))
     return json.dumps(msg)
 
 
@@ -107,7 +114,7 @@ def verify_accept(msg: dict[str, Any], key: bytes, dialer: int, hello_nonce: str
     """Check the acceptor's proof at the dialer; :class:`Refusal` ``identity`` if wrong."""
     proof = msg.get("proof")
     want = _mac(key, "cohaptic accept", BRIDGE_PROTOCOL_VERSION, msg.get("site"), dialer,
-                msg.get("session"), msg.get("epoch", 0), hello_nonce)
+                msg.get("session"), msg.get("epoch", 0), hello_nonce, _offer(msg))
     if not isinstance(proof, str) or not hmac.compare_digest(
             proof.encode("ascii", "replace"), want.encode("ascii")):
         raise Refusal("identity", f"site {msg.get('site')} did not prove its identity "

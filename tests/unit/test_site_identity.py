@@ -82,3 +82,20 @@ def test_a_forged_sequence_number_does_not_poison_the_loss():
     assert st.loss == 0.0 and st.received == 200
     # an honest gap (a second of silence, then numbers 1000 on) is still a loss
     assert st.on_frame(1200, 1.2, 1.2) == "new" and st.lost == 999
+
+
+def test_the_datagram_offer_is_signed_in_the_hello_and_the_accept():
+    """A man in the middle of a plain-ws handshake can't redirect a link's datagrams (the
+    offer's port) or change its keys (the offer's nonce): either change breaks the proof."""
+    key = b"k" * 32
+    offer = {"udp": {"port": 9001, "nonce": "a" * 32, "transport": "auto"}}
+    text, nonce = sign_hello(encode_hello(1, "fp", "tok", "s", 7, offer), key, 2, _clock())
+    hello = json.loads(text)
+    verify_hello(dict(hello), key, 2, ReplayGuard(), _clock())
+    redirected = dict(hello, udp=dict(hello["udp"], port=6666))
+    with pytest.raises(Refusal, match="does not prove"):
+        verify_hello(redirected, key, 2, ReplayGuard(), _clock())
+    acc = json.loads(sign_accept(encode_accept(2, "fp", 9, offer), key, 1, nonce))
+    verify_accept(acc, key, 1, nonce)
+    with pytest.raises(Refusal, match="did not prove"):
+        verify_accept(dict(acc, udp=dict(acc["udp"], nonce="b" * 32)), key, 1, nonce)
