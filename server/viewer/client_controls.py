@@ -48,6 +48,10 @@ class SharedPanel(Protocol):
 
     def toggle_recording(self, path: str) -> None: ...
 
+# every lockable control is created locked, so no client ever sees it enabled before it
+# has unlocked (the add and a later disable would be two messages)
+LOCKED: dict[str, Any] = {"disabled": True, "hint": UNLOCK_HINT}
+
 LOCKED_TEXT = ("**Read-only** until unlocked: changing the scheme, the gains or the recording, "
                "or dragging the hand, needs the **session token** (the first line of the "
                "site's `--token-file`, or the token `cohaptic site` printed) or this "
@@ -82,7 +86,7 @@ class ClientControls:
             self.unlock_button.on_click(lambda e: self._unlock(e))
         with panel.session_folder:
             self.scheme = g.add_dropdown("Scheme", panel.schemes, initial_value=session.scheme,
-                                         order=panel.order_after_session_md)
+                                         order=panel.order_after_session_md, **LOCKED)
             self.scheme.on_update(self._on_scheme)
             self.sliders: dict[tuple[int, str], viser.GuiSliderHandle] = {}
             with g.add_folder("Gains", expand_by_default=False,
@@ -91,20 +95,23 @@ class ClientControls:
                     value = changes.value(session, *key)
                     top = max(10.0, 3.0 * value)
                     h = g.add_slider(label, min=0.0, max=float(round(top)),
-                                     step=0.1 if top <= 100 else 1.0, initial_value=float(value))
+                                     step=0.1 if top <= 100 else 1.0, initial_value=float(value),
+                                     **LOCKED)
                     h.on_update(self._on_slider)
                     self.sliders[key] = h
-                self.force_gains = g.add_checkbox("Allow unstable (force)", initial_value=False)
+                self.force_gains = g.add_checkbox("Allow unstable (force)", initial_value=False,
+                                                  **LOCKED)
                 self.force_gains.on_update(self._on_force)
-                self.apply_button = g.add_button("Apply gains")
+                self.apply_button = g.add_button("Apply gains", **LOCKED)
                 self.apply_button.on_click(self._on_apply)
         with panel.recording_folder:
-            self.rec_path = g.add_text("File", initial_value=panel.recording_default, order=-2.0)
+            self.rec_path = g.add_text("File", initial_value=panel.recording_default, order=-2.0,
+                                       **LOCKED)
             self.rec_path.on_update(self._on_rec_path)
-            self.rec_button = g.add_button(panel.recording_label(), order=-1.0)
+            self.rec_button = g.add_button(panel.recording_label(), order=-1.0, **LOCKED)
             self.rec_button.on_click(self._on_record)
         with panel.view_folder:
-            self.release_button = g.add_button("Release browser hand")
+            self.release_button = g.add_button("Release browser hand", **LOCKED)
             self.release_button.on_click(self._on_release)
         self.lockable: list[Any] = [self.scheme, *self.sliders.values(), self.force_gains,
                                     self.apply_button, self.rec_path, self.rec_button,
