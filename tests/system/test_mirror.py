@@ -198,9 +198,14 @@ def test_two_sites_through_a_45_ms_mirror_feel_180_ms_survive_its_restart_and_ru
                        and r["rtt_low_ms"] is not None and 162.0 <= r["rtt_low_ms"] <= 198.0
                        and 162.0 <= r["rtt_median_ms"] <= 300.0 for r in rs)
         wait_until(at_180_ms, 90.0, "not 180 ms +- 10 % through the mirror", poll_s=0.5)
-        for s in sites:
-            sync = s.get("/api/metrics")["sync"]
-            assert sync["peer_range"] == 0 and max(sync["copy_discrepancy_m"].values()) < 0.02, sync
+        def coupled() -> bool:
+            # once the couplers have faded in (weight 1) the copies agree within 20 mm; a
+            # link that has only just come up is still fading in, its copies still apart
+            syncs = [s.get("/api/metrics")["sync"] for s in sites]
+            assert all(sync["peer_range"] == 0 for sync in syncs), syncs
+            return all(min(sync["peer_weight"].values()) == 1.0
+                       and max(sync["copy_discrepancy_m"].values()) < 0.02 for sync in syncs)
+        wait_until(coupled, 30.0, "the copies did not couple through the mirror", poll_s=0.5)
         assert [r["sites"] for r in mirror.status()["links"]] == [[1, 2]]
 
         mirror.stop()                                  # the same mirror comes back
