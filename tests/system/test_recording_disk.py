@@ -4,6 +4,7 @@ exactly those whole rows, readable as a trace."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import time
 
@@ -34,9 +35,11 @@ def test_a_full_disk_keeps_the_rows_and_stop_answers_507(tmp_path, tiny_disk):
         r = sp.post("/api/recording/start", {"name": "full.csv"})
         assert r.status_code == 200, r.text
         path = tiny_disk / "full.csv"
-        # 64 kB holds well under a second of rows at 1 kHz: wait for the disk to fill
-        wait_until(lambda: path.exists() and path.stat().st_size > 40_000, 30.0, "rows on disk")
-        time.sleep(0.5)
+        # 64 kB holds about 1.3 s of rows at 1 kHz: wait until the disk has no block left,
+        # then long enough for the writer's next rows to meet the full disk
+        wait_until(lambda: path.exists() and os.statvfs(tiny_disk).f_bavail == 0, 30.0,
+                   "the disk never filled")
+        time.sleep(1.0)
         r = sp.post("/api/recording/stop")
         assert r.status_code == 507, r.text
         detail = r.json()["detail"]
