@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import signal
 import statistics
 import subprocess
 import sys
@@ -27,7 +26,7 @@ from typing import Any
 
 import httpx
 
-from bench.common import percentiles, write_report
+from bench.common import percentiles, stop_processes, write_report
 from cohaptic.engine.defaults import SYNC_GUARD_M
 from cohaptic.netpath.namespaces import SiteNet, available, symmetric_delays
 
@@ -53,18 +52,6 @@ def start_sites(net: SiteNet, session: str, transport: str, tmp: Path) -> list[s
                                env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True))
         log.close()
     return procs
-
-
-def stop_sites(procs: list[subprocess.Popen]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(20)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
 
 
 def peer_row(client: httpx.Client, net: SiteNet, site: int) -> dict | None:
@@ -133,7 +120,7 @@ def one_run(session: str, transport: str, loss: float, seconds: float, tmp: Path
             rows = [peer_row(client, net, s) or {} for s in (1, 2)]
         finally:
             client.close()
-            stop_sites(procs)
+            stop_processes(procs)
     delta = {k: sum(after[s][k] - before[s][k] for s in (1, 2)) for k in ("recoveries", "peer_range", "connects")}
     rms_mm = math.sqrt(statistics.fmean(g * g for g in gaps_m)) * 1e3 if gaps_m else float("nan")
     peak_mm = max(gaps_m) * 1e3 if gaps_m else float("nan")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import platform
+import signal
+import subprocess
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -35,3 +37,16 @@ def write_report(topic: str, results: dict[str, Any]) -> Path:
     path.write_text(json.dumps(doc, indent=2, sort_keys=True))
     print(f"report: {path}")
     return path
+
+
+def stop_processes(procs: Sequence[subprocess.Popen], grace_s: float = 20.0) -> None:
+    """SIGTERM every process still running, then wait for each (SIGKILL past ``grace_s``)."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)

@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -32,6 +31,8 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+
+from bench.common import stop_processes
 
 PY = sys.executable
 SCENARIO_PUSH = 0          # push-together, the first of the simulated users' scenarios
@@ -128,15 +129,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         lost = {s: (c.get("/api/recording").json()["last"] or {}).get("lost_rows")
                 for s, c in clients.items()}
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        stop_processes(list(reversed(procs)))
     report = _cli("report", str(out / "out" / "recordings"), "--out", str(out / "report"),
                   "--title", f"{args.session} through a {args.delay_ms:g} ms mirror")
     print(report.stdout, end="")
